@@ -1,0 +1,58 @@
+"""The interface between format readers and raydata's conversion runner."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+from raydata.store import Episode
+
+
+@dataclass
+class ConvertOptions:
+    """Options of ``raydata convert``; each converter uses those that apply to its format.
+
+    ``size`` is ``(height, width)`` of stored images (centre crop + resize, K updated); ``None`` keeps
+    the source size. ``extra`` holds format-specific options (e.g. ``{"executor": "ray"}``).
+    """
+
+    size: tuple[int, int] | None = None
+    patch_size: int = 16
+    fps: float | None = None
+    task: str | None = None
+    world_frame: str | None = None
+    cameras: list[str] | None = None
+    recipe: Path | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Source:
+    """One unit of conversion, normally one episode: a recording, or one demo inside an HDF5 file.
+
+    ``id`` must be stable across runs (resume skips ids already in the store).
+    """
+
+    id: str
+    path: Path
+    converter: str
+    key: str | None = None
+
+
+@runtime_checkable
+class Converter(Protocol):
+    name: str
+    description: str
+
+    def claims(self, path: Path) -> bool:
+        """Whether ``path`` (a file or directory) is in this converter's format."""
+
+    def sources(self, path: Path, options: ConvertOptions) -> list[Source]:
+        """The episodes in ``path``. Raises :class:`raydata.errors.ConversionError` if unreadable."""
+
+    def convert(self, source: Source, options: ConvertOptions) -> Episode:
+        """Read one source into an episode. Raises ``ConversionError`` naming the file and topic."""
+
+    def inspect(self, path: Path) -> dict[str, Any]:
+        """A JSON-able description of ``path`` for ``raydata inspect``."""

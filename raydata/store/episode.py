@@ -1,0 +1,97 @@
+"""Records handed to the store writer and returned by the reader."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterable
+
+import numpy as np
+
+from raydata.geometry import Distortion
+
+
+@dataclass
+class CameraInfo:
+    """What is constant for one camera over an episode.
+
+    ``calibration`` is provenance, recorded in the attrs: e.g. ``{"method": "apriltag",
+    "reprojection_rms_px": 0.31, "date": "2026-12-01", "source": "camera_info topic"}``.
+    ``mount`` is ``"static"`` or ``"eye_in_hand"`` (informational; poses are stored per frame anyway).
+    """
+
+    height: int
+    width: int
+    patch_size: int = 16
+    distortion: Distortion | None = None
+    calibration: dict[str, Any] = field(default_factory=dict)
+    frame_id: str | None = None
+    mount: str | None = None
+
+
+@dataclass
+class CameraFrames:
+    """Per-frame data of one camera. ``intrinsics`` / ``cam_from_world`` of ``None`` mean uncalibrated.
+
+    A single ``(3, 3)`` K or ``(4, 4)`` pose is broadcast over the frames of the batch.
+    """
+
+    rgb: np.ndarray
+    intrinsics: np.ndarray | None = None
+    cam_from_world: np.ndarray | None = None
+
+
+@dataclass
+class Frames:
+    """A batch of ``T`` consecutive frames: timestamps in ns, actions, state vectors and cameras."""
+
+    timestamp: np.ndarray
+    action: np.ndarray
+    state: dict[str, np.ndarray] = field(default_factory=dict)
+    cameras: dict[str, CameraFrames] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(np.asarray(self.timestamp).shape[0])
+
+
+@dataclass
+class Episode:
+    """One demonstration. ``source_id`` identifies where it came from (resume skips known ids).
+
+    ``frames`` is one :class:`Frames` batch or an iterable of consecutive batches, so a long recording
+    can be streamed into the store without holding it in memory. ``report`` carries what a converter
+    wants in the conversion summary (``dropped_frames``, ``calibration`` source per camera, notes).
+    """
+
+    source_id: str
+    frames: Frames | Iterable[Frames]
+    cameras: dict[str, CameraInfo] = field(default_factory=dict)
+    task: str = ""
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+def concatenate_frames(batches: list[Frames]) -> Frames:
+    """One batch from consecutive batches (camera K/pose broadcast per batch are expanded)."""
+    if not batches:
+        raise ValueError("no frame batches to concatenate")
+    first = batches[0]
+
+    def cat(get: Any) -> np.ndarray | None:
+        parts = [get(b) for b in batches]
+        if parts[0] is None:
+            return None
+        return np.concatenate([np.broadcast_to(p, (len(b),) + np.shape(p)[-2:]) if np.ndim(p) == 2 else p
+                               for p, b in zip(parts, batches)])
+
+    return Frames(
+        timestamp=np.concatenate([b.timestamp for b in batches]),
+        action=np.concatenate([b.action for b in batches]),
+        state={k: np.concatenate([b.state[k] for b in batches]) for k in first.state},
+        cameras={
+            cam: CameraFrames(
+                rgb=np.concatenate([b.cameras[cam].rgb for b in batches]),
+                intrinsics=cat(lambda b, c=cam: b.cameras[c].intrinsics),
+                cam_from_world=cat(lambda b, c=cam: b.cameras[c].cam_from_world),
+            )
+            for cam in first.cameras
+        },
+    )

@@ -1,0 +1,179 @@
+"""Reader for store format v1: episodes, frames, action windows and normalisation stats.
+
+Only committed frames (up to ``meta/episode_ends[-1]``) are visible. Low-dimensional arrays
+(timestamps, actions, state, K, poses) are loaded into memory once; images and rays are read per
+frame, one chunk each, or per contiguous range.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import numpy as np
+import zarr
+
+from raydata.errors import StoreError
+from raydata.geometry import Distortion
+from raydata.store import format as fmt
+from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
+from raydata.store.stats import RunningStats
+from raydata.store.group import open_group, walk_arrays
+
+
+class StoreReader:
+    def __init__(self, url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> None:
+        self.url = str(url)
+        self.root = open_group(self.url, "r", storage_options)
+        info = self.root.attrs.get(fmt.ATTRS_KEY)
+        if not isinstance(info, dict) or info.get("format") != fmt.FORMAT_NAME:
+            raise StoreError(f"{self.url}: not a raydata store (no attrs['raydata'] with format 'raydata')")
+        if info.get("version") != fmt.FORMAT_VERSION:
+            raise StoreError(f"{self.url}: format version {info.get('version')} is not supported (expected {fmt.FORMAT_VERSION})")
+        self.info: dict[str, Any] = info
+        try:
+            self.episode_ends = np.asarray(self.root[fmt.EPISODE_ENDS][:], dtype=np.int64)
+        except KeyError:
+            raise StoreError(f"{self.url}: {fmt.EPISODE_ENDS} is missing") from None
+        self.episode_starts = np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
+
+    # -- description ---------------------------------------------------------------------------
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.episode_ends[-1]) if self.num_episodes else 0
+
+    @property
+    def cameras(self) -> dict[str, dict[str, Any]]:
+        return self.info["cameras"]
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.info["tasks"])
+
+    @property
+    def fps(self) -> float | None:
+        return self.info.get("fps")
+
+    @property
+    def state_keys(self) -> list[str]:
+        return sorted(self.info.get("state", {}))
+
+    def camera_info(self, camera: str) -> CameraInfo:
+        c = self._camera(camera)
+        return CameraInfo(
+            height=c["height"], width=c["width"], patch_size=c["patch_size"],
+            distortion=Distortion.from_dict(c.get("distortion")), calibration=c.get("calibration") or {},
+            frame_id=c.get("frame_id"), mount=c.get("mount"),
+        )
+
+    def _camera(self, camera: str) -> dict[str, Any]:
+        if camera not in self.cameras:
+            raise StoreError(f"{self.url}: no camera {camera!r}; cameras are {sorted(self.cameras)}")
+        return self.cameras[camera]
+
+    def has_array(self, path: str) -> bool:
+        return path in self.root
+
+    def array(self, path: str) -> zarr.Array:
+        """The raw zarr array (may hold an uncommitted tail past :attr:`num_frames`)."""
+        try:
+            return self.root[path]
+        except KeyError:
+            raise StoreError(f"{self.url}: array {path} is missing") from None
+
+    # -- episodes ------------------------------------------------------------------------------
+    def episode_range(self, episode: int) -> tuple[int, int]:
+        if not 0 <= episode < self.num_episodes:
+            raise IndexError(f"{self.url}: episode {episode} out of range (0..{self.num_episodes - 1})")
+        return int(self.episode_starts[episode]), int(self.episode_ends[episode])
+
+    def episode_of_frame(self, frame: np.ndarray | int) -> np.ndarray | int:
+        idx = np.searchsorted(self.episode_ends, frame, side="right")
+        return int(idx) if np.ndim(idx) == 0 else idx
+
+    @functools.cached_property
+    def episode_task_index(self) -> np.ndarray:
+        return np.asarray(self.root[fmt.EPISODE_TASK][: self.num_episodes], dtype=np.int64)
+
+    @functools.cached_property
+    def episode_sources(self) -> list[str]:
+        return [str(s) for s in self.root[fmt.EPISODE_SOURCE][: self.num_episodes]]
+
+    def episode_task(self, episode: int) -> str:
+        return self.tasks[int(self.episode_task_index[episode])]
+
+    # -- arrays --------------------------------------------------------------------------------
+    @functools.lru_cache(maxsize=None)
+    def lowdim(self, path: str) -> np.ndarray:
+        """A whole low-dimensional array (committed frames), cached in memory, read-only."""
+        values = self.array(path)[: self.num_frames]
+        values.setflags(write=False)
+        return values
+
+    def read(self, path: str, start: int, stop: int) -> np.ndarray:
+        """Frames ``[start, stop)`` of any per-frame array, checked against the committed length."""
+        if not 0 <= start <= stop <= self.num_frames:
+            raise IndexError(f"{self.url}: frames [{start}, {stop}) outside the committed 0..{self.num_frames}")
+        return self.array(path)[start:stop]
+
+    def load_episode(self, episode: int) -> Episode:
+        """Everything stored for one episode, as the writer was given it (plus rays)."""
+        start, stop = self.episode_range(episode)
+        cams: dict[str, CameraFrames] = {}
+        for cam, c in self.cameras.items():
+            cams[cam] = CameraFrames(
+                rgb=self.read(fmt.camera_array(cam, "rgb"), start, stop),
+                intrinsics=self.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop] if c["has_intrinsics"] else None,
+                cam_from_world=self.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop] if c["has_extrinsics"] else None,
+            )
+        frames = Frames(
+            timestamp=self.lowdim(fmt.TIMESTAMP)[start:stop],
+            action=self.lowdim(fmt.ACTION)[start:stop],
+            state={k: self.lowdim(fmt.state_array(k))[start:stop] for k in self.state_keys},
+            cameras=cams,
+        )
+        return Episode(
+            source_id=self.episode_sources[episode], frames=frames,
+            cameras={cam: self.camera_info(cam) for cam in self.cameras}, task=self.episode_task(episode),
+        )
+
+    def rays(self, camera: str, start: int, stop: int) -> np.ndarray:
+        if not self.has_array(fmt.camera_array(camera, "rays")):
+            raise StoreError(f"{self.url}: camera {camera!r} is uncalibrated and has no rays (run `raydata calibrate`)")
+        return self.read(fmt.camera_array(camera, "rays"), start, stop)
+
+    def action_window(self, frame: int, horizon: int) -> np.ndarray:
+        """Actions ``frame .. frame+horizon-1``; past the episode's end the last action repeats."""
+        idx = self.window_indices(np.asarray([frame]), horizon)[0]
+        return self.lowdim(fmt.ACTION)[idx]
+
+    def window_indices(self, frames: np.ndarray, horizon: int) -> np.ndarray:
+        """Frame indices ``(len(frames), horizon)`` of action windows, clamped to each episode's end."""
+        frames = np.asarray(frames, dtype=np.int64)
+        last = self.episode_ends[self.episode_of_frame(frames)] - 1
+        return np.minimum(frames[:, None] + np.arange(horizon), last[:, None])
+
+    # -- statistics ----------------------------------------------------------------------------
+    def stats(self, key: str = "action") -> RunningStats:
+        """Normalisation stats of ``"action"`` or ``"state/<key>"`` over all committed frames.
+
+        The attrs copy is used when it covers exactly the committed episodes; otherwise (a writer was
+        killed between writing stats and committing) they are recomputed from the data.
+        """
+        stored = self.info.get("stats", {})
+        if stored.get("episodes") == self.num_episodes and key in stored.get("arrays", {}):
+            return RunningStats.from_dict(stored["arrays"][key])
+        path = fmt.ACTION if key == "action" else f"data/{key}"
+        return RunningStats.of(self.lowdim(path))
+
+    def task_embeddings(self) -> np.ndarray | None:
+        return self.root[fmt.TASK_EMBEDDING][:] if fmt.TASK_EMBEDDING in self.root else None
+
+    def nbytes_stored(self) -> int:
+        """Bytes on storage, summed over all arrays (compressed)."""
+        return int(sum(array.nbytes_stored() for array in walk_arrays(self.root)))

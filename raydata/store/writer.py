@@ -1,0 +1,379 @@
+"""Episode-atomic, resumable writer for store format v1.
+
+Crash safety rests on two facts: zarr writes every key atomically on local disk (temp file + rename)
+and on object stores (one PUT), and an episode becomes visible only when ``meta/episode_ends`` grows,
+after all of its data is written. Frames past the last committed end are an uncommitted tail that
+readers ignore and the next writer truncates.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import fcntl
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import zarr
+
+from raydata import __version__
+from raydata.errors import StoreError, StoreInputError
+from raydata.geometry import Distortion, GeometryError, patch_rays, validate_intrinsics, validate_transform
+from raydata.store import format as fmt
+from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
+from raydata.store.group import is_local, open_group, walk_arrays
+from raydata.store.stats import RunningStats, merge_optional
+
+
+class StoreWriter:
+    """Appends episodes to a raydata store, creating it on first use.
+
+    >>> with StoreWriter("demo.zarr", fps=20) as writer:           # doctest: +SKIP
+    ...     if not writer.has_source("rec1.mcap"):
+    ...         writer.append_episode(episode)
+
+    One writer per store at a time (a lock file guards local stores). Reopening a store that a
+    killed writer left behind drops its uncommitted tail and carries on.
+    """
+
+    def __init__(
+        self,
+        url: str | os.PathLike[str],
+        *,
+        fps: float | None = None,
+        world_frame: str = "world",
+        source: dict[str, Any] | None = None,
+        layout: fmt.StoreLayout | None = None,
+        storage_options: dict[str, Any] | None = None,
+        overwrite: bool = False,
+    ) -> None:
+        self.url = str(url)
+        self.layout = layout or fmt.StoreLayout()
+        self._lock = self._acquire_lock()
+        self.root = open_group(self.url, "w" if overwrite else "a", storage_options)
+        info = dict(self.root.attrs.get(fmt.ATTRS_KEY, {}))
+        if not info:
+            info = {
+                "format": fmt.FORMAT_NAME,
+                "version": fmt.FORMAT_VERSION,
+                "fps": fps,
+                "world_frame": world_frame,
+                "tasks": [],
+                "cameras": {},
+                "action": {},
+                "state": {},
+                "conventions": fmt.CONVENTIONS,
+                "stats": {},
+                "source": source or {},
+                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "writer": f"raydata {__version__}",
+            }
+            self.root.attrs[fmt.ATTRS_KEY] = info
+            for path, dtype in ((fmt.EPISODE_ENDS, "int64"), (fmt.EPISODE_TASK, "int32"), (fmt.EPISODE_SOURCE, str)):
+                self.root.create_array(path, shape=(0,), chunks=(self.layout.meta_chunk,), dtype=dtype)
+        elif info.get("format") != fmt.FORMAT_NAME:
+            raise StoreError(f"{self.url}: not a raydata store (attrs['raydata']['format'] = {info.get('format')!r})")
+        elif info.get("version") != fmt.FORMAT_VERSION:
+            raise StoreError(f"{self.url}: store format version {info.get('version')}, this raydata writes {fmt.FORMAT_VERSION}")
+        self.info = info
+        self._ends = np.asarray(self.root[fmt.EPISODE_ENDS][:], dtype=np.int64)
+        self._sources = set(self._committed_sources())
+        self._truncate_to_committed()
+
+    # -- context management --------------------------------------------------------------------
+    def __enter__(self) -> StoreWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+    def _acquire_lock(self) -> Any:
+        if not is_local(self.url):
+            return None
+        path = Path(self.url.removeprefix("file://"))
+        path.mkdir(parents=True, exist_ok=True)
+        handle = open(path / ".raydata-writer.lock", "w")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            raise StoreError(f"{self.url}: another process is writing this store") from None
+        return handle
+
+    # -- state ---------------------------------------------------------------------------------
+    @property
+    def num_episodes(self) -> int:
+        return len(self._ends)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self._ends[-1]) if len(self._ends) else 0
+
+    def has_source(self, source_id: str) -> bool:
+        """Whether an episode from ``source_id`` is already committed (resume skips it)."""
+        return source_id in self._sources
+
+    def _committed_sources(self) -> list[str]:
+        n = self.num_episodes
+        return [str(s) for s in self.root[fmt.EPISODE_SOURCE][:n]] if n else []
+
+    def _data_arrays(self) -> list[zarr.Array]:
+        return walk_arrays(self.root["data"]) if "data" in self.root else []
+
+    def _truncate_to_committed(self) -> None:
+        n = self.num_frames
+        for array in self._data_arrays():
+            if array.shape[0] < n:
+                raise StoreError(
+                    f"{self.url}: {array.path} has {array.shape[0]} frames but committed episodes end at {n}; "
+                    "the store is damaged (run `raydata validate`)"
+                )
+            if array.shape[0] > n:
+                array.resize((n,) + array.shape[1:])
+        for path in (fmt.EPISODE_TASK, fmt.EPISODE_SOURCE):
+            array = self.root[path]
+            if array.shape[0] != self.num_episodes:
+                array.resize((self.num_episodes,))
+
+    # -- writing -------------------------------------------------------------------------------
+    @contextmanager
+    def episode(
+        self, source_id: str, task: str = "", cameras: dict[str, CameraInfo] | None = None
+    ) -> Iterator[EpisodeWriter]:
+        """Stream an episode in batches of frames; it is committed when the block exits cleanly.
+
+        On an exception the frames written so far are dropped and the store is as before.
+        """
+        if self.has_source(source_id):
+            raise StoreInputError(f"{self.url}: source {source_id!r} is already in the store")
+        ep = EpisodeWriter(self, source_id, task, dict(cameras or {}))
+        try:
+            yield ep
+        except BaseException:
+            self._truncate_to_committed()
+            raise
+        try:
+            ep._commit()
+        except BaseException:
+            self._truncate_to_committed()
+            raise
+
+    def append_episode(self, episode: Episode) -> int:
+        """Write one whole episode; returns its index."""
+        batches = [episode.frames] if isinstance(episode.frames, Frames) else episode.frames
+        with self.episode(episode.source_id, episode.task, episode.cameras) as ep:
+            for batch in batches:
+                ep.append(batch)
+        return self.num_episodes - 1
+
+    def _write_attrs(self) -> None:
+        self.root.attrs[fmt.ATTRS_KEY] = self.info
+
+    def _array(self, path: str, tail: tuple[int, ...], dtype: Any, kind: str) -> zarr.Array:
+        if path in self.root:
+            array = self.root[path]
+            if array.shape[1:] != tail:
+                raise StoreInputError(f"{self.url}: {path} holds frames of shape {array.shape[1:]}, got {tail}")
+            return array
+        if kind == "image":
+            chunks = (1,) + tail
+            shards = (self.layout.frames_per_shard,) + tail
+            compressor = self.layout.image_compressor()
+        else:
+            chunks = (self.layout.lowdim_chunk_frames,) + tail
+            shards = None
+            compressor = self.layout.float_compressor()
+        return self.root.create_array(
+            path, shape=(self.num_frames,) + tail, chunks=chunks, shards=shards, dtype=dtype,
+            compressors=compressor, fill_value=0,
+        )
+
+
+class EpisodeWriter:
+    """Appends frame batches of one episode past the committed end of the store."""
+
+    def __init__(self, writer: StoreWriter, source_id: str, task: str, cameras: dict[str, CameraInfo]) -> None:
+        self.writer = writer
+        self.source_id = source_id
+        self.task = task
+        self.cameras = cameras
+        self.length = 0
+        self._last_timestamp: int | None = None
+        self._stats: dict[str, RunningStats] = {}
+        self.index = writer.num_episodes
+
+    def _where(self, field: str, first: int | None = None) -> str:
+        where = f"{self.writer.url}: episode {self.index} ({self.source_id}), {field}"
+        return where if first is None else f"{where}, frame {first}"
+
+    def append(self, frames: Frames) -> None:
+        """Validate and write a batch of frames. Raises :class:`StoreInputError` naming the field."""
+        T = len(frames)
+        if T == 0:
+            return
+        batch = self._validated(frames, T)
+        w = self.writer
+        start = w.num_frames + self.length
+        arrays = [(w._array(path, value.shape[1:], value.dtype, kind), value) for path, value, kind in batch]
+        for array, _ in arrays:
+            array.resize((start + T,) + array.shape[1:])
+        for array, value in arrays:
+            array[start : start + T] = value
+        self.length += T
+        action = np.asarray(frames.action)
+        self._stats["action"] = merge_optional(self._stats.get("action"), RunningStats.of(action))
+        for key, value in frames.state.items():
+            self._stats[f"state/{key}"] = merge_optional(self._stats.get(f"state/{key}"), RunningStats.of(value))
+
+    def _validated(self, frames: Frames, T: int) -> list[tuple[str, np.ndarray, str]]:
+        w = self.writer
+        out: list[tuple[str, np.ndarray, str]] = []
+        ts = np.asarray(frames.timestamp)
+        if ts.shape != (T,) or not np.issubdtype(ts.dtype, np.integer):
+            raise StoreInputError(self._where("timestamp") + f": expected ({T},) integer nanoseconds, got {ts.shape} {ts.dtype}")
+        ts = ts.astype(np.int64)
+        prev = self._last_timestamp
+        steps = np.diff(ts if prev is None else np.concatenate([[prev], ts]))
+        if (steps < 0).any():
+            bad = int(np.argmax(steps < 0)) + (0 if prev is None else -1) + 1
+            raise StoreInputError(self._where("timestamp", self.length + bad) + ": timestamps go backwards (sort the source first)")
+        self._last_timestamp = int(ts[-1])
+        out.append((fmt.TIMESTAMP, ts, "lowdim"))
+        out.append((fmt.ACTION, self._finite_2d(frames.action, "action", T), "lowdim"))
+        known_state = set(w.info["state"]) if w.num_episodes else None
+        if known_state is not None and known_state != set(frames.state):
+            raise StoreInputError(self._where("state") + f": keys {sorted(frames.state)} differ from the store's {sorted(known_state)}")
+        for key, value in frames.state.items():
+            out.append((fmt.state_array(key), self._finite_2d(value, f"state/{key}", T), "lowdim"))
+        known_cams = set(w.info["cameras"]) if w.num_episodes else None
+        if known_cams is not None and known_cams != set(frames.cameras):
+            raise StoreInputError(self._where("cameras") + f": {sorted(frames.cameras)} differ from the store's {sorted(known_cams)}")
+        for cam, data in frames.cameras.items():
+            out.extend(self._camera_arrays(cam, data, T))
+        return out
+
+    def _finite_2d(self, value: Any, field: str, T: int) -> np.ndarray:
+        arr = np.asarray(value, dtype=np.float32)
+        if arr.ndim == 1:
+            arr = arr[:, None]
+        if arr.ndim != 2 or arr.shape[0] != T:
+            raise StoreInputError(self._where(field) + f": expected ({T}, D), got {np.shape(value)}")
+        bad = ~np.isfinite(arr).all(axis=1)
+        if bad.any():
+            raise StoreInputError(self._where(field, self.length + int(np.argmax(bad))) + ": NaN or inf")
+        return arr
+
+    def _camera_info(self, cam: str, rgb: np.ndarray) -> CameraInfo:
+        info = self.cameras.get(cam)
+        if info is None:
+            stored = self.writer.info["cameras"].get(cam)
+            info = CameraInfo(
+                height=rgb.shape[1], width=rgb.shape[2],
+                patch_size=stored["patch_size"] if stored else 16,
+                distortion=Distortion.from_dict(stored.get("distortion")) if stored else None,
+            )
+            self.cameras[cam] = info
+        return info
+
+    def _camera_arrays(self, cam: str, data: CameraFrames, T: int) -> list[tuple[str, np.ndarray, str]]:
+        rgb = np.asarray(data.rgb)
+        if rgb.ndim != 4 or rgb.shape[0] != T or rgb.shape[3] != 3 or rgb.dtype != np.uint8:
+            raise StoreInputError(self._where(f"camera {cam} rgb") + f": expected ({T}, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        info = self._camera_info(cam, rgb)
+        if rgb.shape[1:3] != (info.height, info.width):
+            raise StoreInputError(
+                self._where(f"camera {cam} rgb") + f": images are {rgb.shape[2]}x{rgb.shape[1]} (WxH), camera info says {info.width}x{info.height}"
+            )
+        stored = self.writer.info["cameras"].get(cam)
+        calibrated = (data.intrinsics is not None, data.cam_from_world is not None)
+        if stored is not None and (stored["has_intrinsics"], stored["has_extrinsics"]) != calibrated:
+            raise StoreInputError(
+                self._where(f"camera {cam}") + f": intrinsics/extrinsics given = {calibrated}, but earlier episodes have "
+                f"{(stored['has_intrinsics'], stored['has_extrinsics'])}; calibrate all episodes alike"
+            )
+        out = [(fmt.camera_array(cam, "rgb"), rgb, "image")]
+        K = pose = None
+        if data.intrinsics is not None:
+            K = np.broadcast_to(np.asarray(data.intrinsics, dtype=np.float64), (T, 3, 3))
+            try:
+                validate_intrinsics(K, what="K")
+            except GeometryError as exc:
+                raise StoreInputError(self._where(f"camera {cam} intrinsics") + f": {exc}") from None
+            out.append((fmt.camera_array(cam, "intrinsics"), K.astype(np.float32), "lowdim"))
+        if data.cam_from_world is not None:
+            pose = np.broadcast_to(np.asarray(data.cam_from_world, dtype=np.float64), (T, 4, 4))
+            try:
+                validate_transform(pose, what="cam_from_world")
+            except GeometryError as exc:
+                raise StoreInputError(self._where(f"camera {cam} cam_from_world") + f": {exc}") from None
+            out.append((fmt.camera_array(cam, "cam_from_world"), np.ascontiguousarray(pose), "lowdim"))
+        if K is not None and pose is not None:
+            # Rays come from the K as stored (float32), so a reader recomputing them agrees exactly.
+            rays = patch_rays(K.astype(np.float32), pose, info.height, info.width, info.patch_size, info.distortion)
+            out.append((fmt.camera_array(cam, "rays"), rays, "image"))
+        return out
+
+    def _commit(self) -> None:
+        w = self.writer
+        if self.length == 0:
+            raise StoreInputError(self._where("frames") + ": episode has no frames")
+        info = w.info
+        if self.task not in info["tasks"]:
+            info["tasks"].append(self.task)
+        task_index = info["tasks"].index(self.task)
+        if w.num_episodes == 0:
+            self._describe_first_episode(info)
+        stats = {key: RunningStats.from_dict(v) for key, v in info["stats"].get("arrays", {}).items()}
+        for key, s in self._stats.items():
+            stats[key] = merge_optional(stats.get(key), s)
+        info["stats"] = {"episodes": w.num_episodes + 1, "arrays": {k: s.to_dict() for k, s in stats.items()}}
+        w._write_attrs()
+        e = w.num_episodes
+        for path, value in ((fmt.EPISODE_TASK, task_index), (fmt.EPISODE_SOURCE, self.source_id)):
+            array = w.root[path]
+            array.resize((e + 1,))
+            array[e] = value
+        new_end = w.num_frames + self.length
+        ends = w.root[fmt.EPISODE_ENDS]
+        ends.resize((e + 1,))
+        ends[e] = new_end  # the commit point: before this write the episode does not exist
+        w._ends = np.append(w._ends, new_end)
+        w._sources.add(self.source_id)
+
+    def _describe_first_episode(self, info: dict[str, Any]) -> None:
+        w = self.writer
+        info["action"] = {**info.get("action", {}), "dim": int(w.root[fmt.ACTION].shape[1])}
+        if "data" in w.root and "state" in w.root["data"]:
+            for key, array in w.root["data"]["state"].arrays():
+                info["state"].setdefault(key, {})["dim"] = int(array.shape[1])
+        for cam, cinfo in self.cameras.items():
+            has_k = fmt.camera_array(cam, "intrinsics") in w.root
+            has_pose = fmt.camera_array(cam, "cam_from_world") in w.root
+            info["cameras"][cam] = {
+                "height": cinfo.height,
+                "width": cinfo.width,
+                "patch_size": cinfo.patch_size,
+                "distortion": cinfo.distortion.to_dict() if cinfo.distortion else None,
+                "distortion_model": cinfo.distortion.model if cinfo.distortion else "none",
+                "has_intrinsics": has_k,
+                "has_extrinsics": has_pose,
+                "calibrated": has_k and has_pose,
+                "calibration": cinfo.calibration,
+                "frame_id": cinfo.frame_id,
+                "mount": cinfo.mount,
+            }
+
+    def set_names(self, action_names: list[str] | None = None, state_names: dict[str, list[str]] | None = None) -> None:
+        """Record human-readable names of action and state dimensions in the attrs."""
+        info = self.writer.info
+        if action_names is not None:
+            info["action"]["names"] = list(action_names)
+        for key, names in (state_names or {}).items():
+            info["state"].setdefault(key, {})["names"] = list(names)
