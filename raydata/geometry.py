@@ -335,12 +335,16 @@ def undistort_pixels(pixels: np.ndarray, K: np.ndarray, distortion: Distortion |
     flat = pts.reshape(-1, 1, 2)
     if distortion is None:
         xy = (flat[:, 0, :] - K[:2, 2]) @ np.linalg.inv(K[:2, :2]).T
-    elif distortion.model == "equidistant":
-        xy = cv2.fisheye.undistortPoints(
-            flat, K, distortion.array, criteria=_UNDISTORT_CRITERIA
-        ).reshape(-1, 2)
-    else:
-        xy = cv2.undistortPointsIter(flat, K, distortion.array, None, None, _UNDISTORT_CRITERIA).reshape(-1, 2)
+        return xy.reshape(pts.shape)
+    if abs(K[0, 1]) > 1e-12:
+        # OpenCV's distortion models ignore skew; silently dropping it would bend every ray.
+        raise GeometryError("intrinsics with skew are not supported together with lens distortion")
+    if distortion.model == "equidistant":
+        xy = cv2.fisheye.undistortPoints(flat, K, distortion.array, criteria=_UNDISTORT_CRITERIA)
+    elif hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x
+        xy = cv2.undistortPointsIter(flat, K, distortion.array, None, None, _UNDISTORT_CRITERIA)
+    else:  # OpenCV 5 folded the iterative variant into undistortPoints
+        xy = cv2.undistortPoints(flat, K, distortion.array, criteria=_UNDISTORT_CRITERIA)
     return xy.reshape(pts.shape)
 
 

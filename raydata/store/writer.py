@@ -17,6 +17,7 @@ from typing import Any, Iterator
 
 import numpy as np
 import zarr
+from zarr.core.array import AsyncArray
 
 from raydata import __version__
 from raydata.errors import StoreError, StoreInputError
@@ -25,6 +26,20 @@ from raydata.store import format as fmt
 from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
 from raydata.store.group import is_local, open_group, walk_arrays
 from raydata.store.stats import RunningStats, merge_optional
+
+
+def _append_then_grow(array: zarr.Array, index: int, value: Any) -> None:
+    """Write ``array[index] = value`` past the end, then grow the shape to ``index + 1``.
+
+    ``resize`` followed by a write would publish the new length before the value exists, so a kill
+    in between shows a bogus trailing entry. Writing the chunk through a view with the larger shape
+    (nothing persisted) and then persisting the new shape makes the metadata write the single atomic
+    step that makes the entry visible.
+    """
+    grown = array._async_array.metadata.update_shape((index + 1,))
+    view = zarr.Array(AsyncArray(grown, array._async_array.store_path, array._async_array.config))
+    view[index] = value
+    array.resize((index + 1,))
 
 
 class StoreWriter:
@@ -341,9 +356,7 @@ class EpisodeWriter:
             array.resize((e + 1,))
             array[e] = value
         new_end = w.num_frames + self.length
-        ends = w.root[fmt.EPISODE_ENDS]
-        ends.resize((e + 1,))
-        ends[e] = new_end  # the commit point: before this write the episode does not exist
+        _append_then_grow(w.root[fmt.EPISODE_ENDS], e, new_end)  # the commit point
         w._ends = np.append(w._ends, new_end)
         w._sources.add(self.source_id)
 

@@ -1,0 +1,209 @@
+"""Joint refinement by pycolmap bundle adjustment (Ceres), shared by every calibration mode.
+
+All three modes are one problem: a camera rigidly mounted on a *rig* whose pose in a *world* is
+known (or is the unknown), looking at target points fixed in that world::
+
+    pixel = project(K, dist, cam_from_rig @ rig_from_world[i] @ X_world)
+
+* static camera, tags with known poses: one frame, ``cam_from_rig = I``, ``rig_from_world`` is the
+  unknown ``cam_from_world``, the tag corners are constant.
+* eye-in-hand: rig = end effector, world = robot base, ``rig_from_world[i] = ee_from_base`` from the
+  robot (constant), the unknown ``cam_from_ee`` is pycolmap's ``sensor_from_rig``; the fixed target's
+  corners in the base frame are refined too.
+* eye-to-hand: the roles swap: rig = robot base, world = the end-effector frame (in which the tag
+  on the gripper is fixed), ``rig_from_world[i] = base_from_ee``; the unknown is ``cam_from_base``.
+
+pycolmap (COLMAP) puts pixel centres at half-integers; observations and the principal point are
+shifted by +0.5 on the way in and back on the way out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+from raydata.calib.errors import CalibrationError
+from raydata.geometry import Distortion, make_transform, project_points
+
+__all__ = ["Observations", "RefineResult", "bundle_adjust", "reprojection_residuals"]
+
+
+@dataclass
+class Observations:
+    """Pixels ``uv (M, 2)`` of target points ``point_index (M,)`` seen in frame ``frame_index (M,)``."""
+
+    uv: np.ndarray
+    point_index: np.ndarray
+    frame_index: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.uv = np.asarray(self.uv, dtype=np.float64).reshape(-1, 2)
+        self.point_index = np.asarray(self.point_index, dtype=np.int64).ravel()
+        self.frame_index = np.asarray(self.frame_index, dtype=np.int64).ravel()
+
+
+@dataclass
+class RefineResult:
+    """Refined unknowns and the rms reprojection error (pixels) before and after."""
+
+    K: np.ndarray
+    distortion: Distortion | None
+    cam_from_rig: np.ndarray
+    points_world: np.ndarray  # (P, 3)
+    rms_before_px: float
+    rms_after_px: float
+    residuals_px: np.ndarray  # (M,) per-observation error norm after refinement
+    backend: str = "pycolmap"
+
+
+def reprojection_residuals(
+    K: np.ndarray, distortion: Distortion | None, cam_from_rig: np.ndarray, rig_from_world: np.ndarray,
+    points_world: np.ndarray, obs: Observations,
+) -> np.ndarray:
+    """Per-observation reprojection error norms (pixels)."""
+    err = np.empty(len(obs.uv))
+    for f in np.unique(obs.frame_index):
+        sel = obs.frame_index == f
+        uv, _ = project_points(K, cam_from_rig @ rig_from_world[f], points_world[obs.point_index[sel]], distortion)
+        err[sel] = np.linalg.norm(uv - obs.uv[sel], axis=1)
+    return err
+
+
+def _rms(err: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(err**2))) if err.size else float("nan")
+
+
+def _colmap_camera(K: np.ndarray, distortion: Distortion | None, width: int, height: int) -> pycolmap.Camera:
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5
+    if distortion is None:
+        model, extra = "PINHOLE", []
+    elif distortion.model == "equidistant":
+        model, extra = "OPENCV_FISHEYE", list(distortion.coeffs)
+    elif distortion.model == "plumb_bob" and len(distortion.coeffs) == 4:
+        model, extra = "OPENCV", list(distortion.coeffs)
+    else:  # k1 k2 p1 p2 k3 [k4 k5 k6]: FULL_OPENCV is OpenCV's rational model
+        model, extra = "FULL_OPENCV", (list(distortion.coeffs) + [0.0] * 8)[:8]
+    return pycolmap.Camera(camera_id=1, model=model, width=int(width), height=int(height),
+                           params=[fx, fy, cx, cy, *extra])
+
+
+def _from_colmap_camera(camera: pycolmap.Camera, distortion: Distortion | None) -> tuple[np.ndarray, Distortion | None]:
+    p = np.asarray(camera.params, dtype=np.float64)
+    K = np.array([[p[0], 0.0, p[2] - 0.5], [0.0, p[1], p[3] - 0.5], [0.0, 0.0, 1.0]])
+    if distortion is None:
+        return K, None
+    n = len(distortion.coeffs)
+    return K, Distortion(distortion.model, tuple(p[4:4 + n]))
+
+
+def _rigid(T: np.ndarray) -> pycolmap.Rigid3d:
+    return pycolmap.Rigid3d(np.asarray(T, dtype=np.float64)[:3, :4])
+
+
+def _matrix(r: pycolmap.Rigid3d) -> np.ndarray:
+    m = np.asarray(r.matrix(), dtype=np.float64)
+    return make_transform(m[:3, :3], m[:3, 3])
+
+
+def bundle_adjust(
+    K: np.ndarray,
+    distortion: Distortion | None,
+    image_size: tuple[int, int],
+    obs: Observations,
+    points_world: np.ndarray,
+    rig_from_world: np.ndarray,
+    cam_from_rig: np.ndarray,
+    *,
+    refine_points: bool,
+    refine_intrinsics: bool = False,
+    loss_scale_px: float | None = 1.0,
+) -> RefineResult:
+    """Refine ``cam_from_rig`` (and optionally the points and K) by pycolmap bundle adjustment.
+
+    ``rig_from_world (F, 4, 4)`` are the known, constant rig poses of the ``F`` frames (identity for
+    a static camera, whose ``cam_from_rig`` is then its ``cam_from_world``). ``image_size`` is
+    ``(height, width)``. ``loss_scale_px`` sets a Cauchy robust loss (``None``: plain least squares).
+    """
+    height, width = image_size
+    points_world = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    rig_from_world = np.asarray(rig_from_world, dtype=np.float64).reshape(-1, 4, 4)
+    cam_from_rig = np.asarray(cam_from_rig, dtype=np.float64)
+    before = reprojection_residuals(K, distortion, cam_from_rig, rig_from_world, points_world, obs)
+    n_frames = len(rig_from_world)
+    # COLMAP needs every point seen at least twice; one frame is entered twice, which scales the
+    # cost by 2 and leaves its minimiser unchanged.
+    repeat = 2 if n_frames == 1 else 1
+    frame_of = np.tile(np.arange(n_frames), repeat)
+
+    rec = pycolmap.Reconstruction()
+    camera = _colmap_camera(np.asarray(K, dtype=np.float64), distortion, width, height)
+    # COLMAP never refines the reference sensor's pose in its rig, so the reference sensor is a
+    # placeholder camera with empty images (one per frame, which keeps the rig in the problem),
+    # and ours is a non-reference sensor whose sensor_from_rig is the unknown.
+    ref = pycolmap.Camera(camera_id=2, model="PINHOLE", width=int(width), height=int(height),
+                          params=[1.0, 1.0, 0.5 * width, 0.5 * height])
+    rec.add_camera(camera)
+    rec.add_camera(ref)
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(ref.sensor_id)
+    rig.add_sensor(camera.sensor_id, _rigid(cam_from_rig))
+    rec.add_rig(rig)
+    config = pycolmap.BundleAdjustmentConfig()
+    for k, f in enumerate(frame_of):
+        sel = np.flatnonzero(obs.frame_index == f)
+        frame = pycolmap.Frame(frame_id=k + 1, rig_id=1)
+        images = [
+            pycolmap.Image(name=f"frame{k}", keypoints=obs.uv[sel] + 0.5, camera_id=1, image_id=2 * k + 1),
+            pycolmap.Image(name=f"ref{k}", camera_id=2, image_id=2 * k + 2),
+        ]
+        for image in images:
+            image.frame_id = k + 1
+            frame.add_data_id(image.data_id)
+        frame.rig_from_world = _rigid(rig_from_world[f])
+        rec.add_frame(frame)
+        for image in images:
+            rec.add_image(image)
+            config.add_image(image.image_id)
+        rec.register_frame(k + 1)
+        config.set_constant_rig_from_world_pose(k + 1)
+    tracks: dict[int, pycolmap.Track] = {}
+    for k, f in enumerate(frame_of):
+        sel = np.flatnonzero(obs.frame_index == f)
+        for j, m in enumerate(sel):
+            tracks.setdefault(int(obs.point_index[m]), pycolmap.Track()).add_element(2 * k + 1, j)
+    point_ids = {p: rec.add_point3D(points_world[p], track) for p, track in tracks.items()}
+    for pid in point_ids.values():
+        (config.add_variable_point if refine_points else config.add_constant_point)(pid)
+    if not refine_intrinsics:
+        config.set_constant_cam_intrinsics(1)
+    config.set_constant_cam_intrinsics(2)
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = refine_intrinsics
+    options.refine_principal_point = refine_intrinsics
+    options.refine_extra_params = False
+    options.refine_rig_from_world = False
+    options.refine_sensor_from_rig = True
+    options.refine_points3D = refine_points
+    options.print_summary = False
+    if loss_scale_px is not None:
+        options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        options.ceres.loss_function_scale = float(loss_scale_px)
+    solver = options.ceres.solver_options
+    solver.max_num_iterations = 200
+    solver.function_tolerance = solver.parameter_tolerance = 1e-12
+    solver.gradient_tolerance = 1e-12
+    solver.num_threads = 1
+    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    if not summary.is_solution_usable():
+        raise CalibrationError(f"bundle adjustment failed: {summary.brief_report()}")
+
+    K_out, dist_out = _from_colmap_camera(rec.camera(1), distortion)
+    cam_from_rig_out = _matrix(rec.rig(1).sensor_from_rig(camera.sensor_id))
+    pts_out = points_world.copy()
+    for p, pid in point_ids.items():
+        pts_out[p] = rec.point3D(pid).xyz
+    after = reprojection_residuals(K_out, dist_out, cam_from_rig_out, rig_from_world, pts_out, obs)
+    return RefineResult(K_out, dist_out, cam_from_rig_out, pts_out, _rms(before), _rms(after), after)

@@ -1,0 +1,97 @@
+"""Exact MuJoCo camera geometry and rendering: K, ``cam_from_world`` in OpenCV axes, images.
+
+One place derives camera geometry from a MuJoCo model, so the collector, the HDF5 converter and the
+tests agree bit for bit. MuJoCo cameras look along their local -z with y up (OpenGL axes) and
+``data.cam_xpos`` / ``data.cam_xmat`` give ``world_from_cam_gl`` after ``mj_forward``; hence
+``cam_from_world = CV_FROM_GL @ inverse(world_from_cam_gl)``. ``mujoco.Renderer`` returns images with
+row 0 at the top, so no flip is needed (robosuite's raw camera observations are bottom-up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from raydata.geometry import CV_FROM_GL, intrinsics_from_fovy, invert_transform, make_transform
+from raydata.sim.errors import SimError
+
+
+def camera_names(model: mujoco.MjModel) -> list[str]:
+    return [model.camera(i).name for i in range(model.ncam)]
+
+
+def camera_id(model: mujoco.MjModel, name: str) -> int:
+    """The id of camera ``name``; the error lists the model's cameras."""
+    cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+    if cid < 0:
+        raise SimError(f"unknown camera {name!r}; the model has cameras: {', '.join(camera_names(model))}")
+    return int(cid)
+
+
+def camera_mount(model: mujoco.MjModel, cid: int) -> str:
+    """``"static"`` for a camera welded to the world, else ``"eye_in_hand"`` (it moves with a body)."""
+    return "static" if int(model.body_weldid[model.cam_bodyid[cid]]) == 0 else "eye_in_hand"
+
+
+def camera_intrinsics(model: mujoco.MjModel, cid: int, height: int, width: int) -> np.ndarray:
+    """K (3x3, pixels, pixel-centre convention) of camera ``cid`` rendered at ``height x width``."""
+    return intrinsics_from_fovy(float(model.cam_fovy[cid]), height, width)
+
+
+def world_from_cam_gl(data: mujoco.MjData, cid: int) -> np.ndarray:
+    """The camera's pose in the world in MuJoCo/OpenGL axes (valid after ``mj_forward``)."""
+    return make_transform(data.cam_xmat[cid].reshape(3, 3), data.cam_xpos[cid])
+
+
+def cam_from_world(data: mujoco.MjData, cid: int) -> np.ndarray:
+    """``cam_from_world`` (4x4, metres) in OpenCV axes of camera ``cid`` (valid after ``mj_forward``)."""
+    return CV_FROM_GL @ invert_transform(world_from_cam_gl(data, cid))
+
+
+@dataclass
+class CameraView:
+    """One rendered camera at one instant."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8, row 0 at the top
+    intrinsics: np.ndarray  # (3, 3)
+    cam_from_world: np.ndarray  # (4, 4) OpenCV axes
+
+
+class CameraRig:
+    """Renders a fixed list of the model's cameras at one size; geometry comes with every image."""
+
+    def __init__(self, model: mujoco.MjModel, names: list[str], height: int, width: int) -> None:
+        if not names:
+            raise SimError("no cameras requested")
+        self.model = model
+        self.names = list(names)
+        self.ids = [camera_id(model, n) for n in self.names]
+        self.height, self.width = int(height), int(width)
+        # The offscreen framebuffer bounds the render size; enlarge it rather than fail.
+        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.width)
+        model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.height)
+        self._renderer = mujoco.Renderer(model, self.height, self.width)
+
+    def mounts(self) -> dict[str, str]:
+        return {n: camera_mount(self.model, c) for n, c in zip(self.names, self.ids)}
+
+    def render(self, data: mujoco.MjData, name: str) -> np.ndarray:
+        self._renderer.update_scene(data, camera=self.ids[self.names.index(name)])
+        return self._renderer.render()
+
+    def capture(self, data: mujoco.MjData) -> dict[str, CameraView]:
+        """Render every camera of the rig from ``data`` (``mj_forward`` must have run on it)."""
+        out: dict[str, CameraView] = {}
+        for name, cid in zip(self.names, self.ids):
+            self._renderer.update_scene(data, camera=cid)
+            out[name] = CameraView(
+                rgb=self._renderer.render().copy(),
+                intrinsics=camera_intrinsics(self.model, cid, self.height, self.width),
+                cam_from_world=cam_from_world(data, cid),
+            )
+        return out
+
+    def close(self) -> None:
+        self._renderer.close()

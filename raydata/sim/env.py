@@ -1,0 +1,116 @@
+"""A robosuite environment set up for recording: exact camera rig, added and perturbed cameras.
+
+robosuite is created with ``hard_reset=False`` because a hard reset reloads the XML and drops
+camera edits. The environment is reloaded once from its own saved XML (with any added cameras), so
+the live simulation is compiled from exactly the XML that collected demo files store, and replaying
+a file renders the same images.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from raydata.sim.cameras import CameraRig, camera_id, camera_mount, world_from_cam_gl
+from raydata.sim.errors import SimError
+from raydata.sim.modelxml import CameraSpec, add_cameras, set_camera_poses
+from raydata.sim.perturb import PerturbRanges, Perturbation, axis_plane_point, camera_specs, perturb_cameras
+from raydata.sim.state import Proprio
+from raydata.sim.tasks import SimTask
+
+DEFAULT_CAMERAS = ("agentview", "sideview", "robot0_eye_in_hand")
+
+
+def _robosuite() -> Any:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import robosuite
+    import robosuite.macros as macros
+
+    # Only robosuite's own camera observations depend on this (we render with mujoco.Renderer,
+    # which is top-down already); set it so that any robosuite image obs are upright too.
+    macros.IMAGE_CONVENTION = "opencv"
+    return robosuite
+
+
+class SimEnv:
+    """A robosuite task with a camera rig; ``reset(rng)`` optionally perturbs the static cameras."""
+
+    def __init__(
+        self,
+        task: SimTask,
+        cameras: list[str] | tuple[str, ...] = DEFAULT_CAMERAS,
+        size: tuple[int, int] = (128, 128),
+        seed: int = 0,
+        extra_cameras: list[CameraSpec] | None = None,
+        perturb: PerturbRanges | None = None,
+        control_freq: float = 20.0,
+    ) -> None:
+        robosuite = _robosuite()
+        np.random.seed(seed)  # robosuite's placement samplers draw from numpy's global generator
+        self.task = task
+        self.control_freq = float(control_freq)
+        self.env_kwargs = {
+            "robots": "Panda", "has_renderer": False, "has_offscreen_renderer": False, "use_camera_obs": False,
+            "hard_reset": False, "control_freq": int(control_freq), "ignore_done": True,
+        }
+        try:
+            self.env = robosuite.make(task.name, **self.env_kwargs)
+        except Exception as exc:  # robosuite raises bare exceptions for bad task settings
+            raise SimError(f"robosuite cannot create task {task.name!r}: {exc}") from exc
+        self.base_xml = add_cameras(self.env.sim.model.get_xml(), list(extra_cameras or []))
+        self.env.reset_from_xml_string(self.base_xml)
+        self.model = self.env.sim.model._model
+        self.data = self.env.sim.data._data
+        self.rig = CameraRig(self.model, list(cameras), *size)
+        self.proprio = Proprio(self.model)
+        self.perturb = perturb
+        self.perturbed = [n for n, m in self.rig.mounts().items() if m == "static"] if perturb else []
+        self.base_poses = {n: world_from_cam_gl(self.data, camera_id(self.model, n)) for n in self.perturbed}
+        self.look_at = {n: axis_plane_point(self.base_poses[n], self.table_height()) for n in self.perturbed}
+        self.last_perturbation: dict[str, Perturbation] = {}
+
+    def table_height(self) -> float:
+        """Height (metres, world z) of the work surface: the table top or the bins' floor."""
+        for attr in ("table_offset", "bin1_pos"):
+            if hasattr(self.env, attr):
+                return float(np.asarray(getattr(self.env, attr))[2])
+        return 0.8
+
+    def reset(self, rng: np.random.Generator | None = None) -> dict[str, Any]:
+        obs = self.env.reset()
+        if self.perturb is not None:
+            if rng is None:
+                raise SimError("a perturbed environment needs an rng at reset")
+            self.last_perturbation = {}
+            for name in self.perturbed:
+                self.last_perturbation.update(perturb_cameras(
+                    self.model, self.data, [name], self.look_at[name], rng, self.perturb,
+                    base_poses={name: self.base_poses[name]},
+                ))
+        return obs
+
+    def step(self, action: np.ndarray) -> dict[str, Any]:
+        obs, _, _, _ = self.env.step(action)
+        return obs
+
+    def success(self) -> bool:
+        return bool(self.env._check_success())
+
+    def model_xml(self) -> str:
+        """The XML of the current model, perturbed camera poses included (for demo files)."""
+        return set_camera_poses(self.base_xml, camera_specs(self.model, self.perturbed)) if self.perturbed else self.base_xml
+
+    def env_args(self) -> dict[str, Any]:
+        """robomimic's ``data.attrs["env_args"]``."""
+        return {"env_name": self.task.name, "type": 1, "env_version": _robosuite().__version__,
+                "env_kwargs": {**self.env_kwargs, "camera_names": list(self.rig.names),
+                               "camera_heights": self.rig.height, "camera_widths": self.rig.width}}
+
+    def mounts(self) -> dict[str, str]:
+        return {n: camera_mount(self.model, camera_id(self.model, n)) for n in self.rig.names}
+
+    def close(self) -> None:
+        self.rig.close()
+        self.env.close()
