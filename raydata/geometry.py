@@ -429,26 +429,37 @@ def rays_from_camera_directions(directions_cam: Any, cam_from_world: Any) -> Any
         o = origin[..., None, None, :].expand_as(d)
         return torch.cat([d, torch.cross(o, d, dim=-1)], dim=-1)
     T = np.asarray(cam_from_world, dtype=np.float64)
-    R = T[..., :3, :3]
-    origin = camera_center(T)
-    d = np.einsum("...ji,...hwj->...hwi", R, np.asarray(directions_cam, dtype=np.float64))
-    m = np.cross(np.broadcast_to(origin[..., None, None, :], d.shape), d)
-    return np.concatenate([d, m], axis=-1)
+    dirs = np.asarray(directions_cam, dtype=np.float64)
+    grid = dirs.shape[-3:-1]
+    # Row vectors: d_worldᵀ = d_camᵀ R, one BLAS matmul for all patches of all frames.
+    d = np.matmul(dirs.reshape(dirs.shape[:-3] + (-1, 3)), np.ascontiguousarray(T[..., :3, :3]))
+    o = camera_center(T)[..., None, :]
+    m = np.stack([o[..., 1] * d[..., 2] - o[..., 2] * d[..., 1],
+                  o[..., 2] * d[..., 0] - o[..., 0] * d[..., 2],
+                  o[..., 0] * d[..., 1] - o[..., 1] * d[..., 0]], axis=-1)
+    rays = np.concatenate([d, m], axis=-1)
+    return rays.reshape(rays.shape[:-2] + grid + (6,))
 
 
-def _per_camera(
-    K: np.ndarray, cam_from_world: np.ndarray, grid_fn: Any
-) -> tuple[np.ndarray, tuple[int, ...]]:
-    """Evaluate ``grid_fn(K)`` once per distinct K and gather it over the broadcast batch."""
+def _per_camera(K: np.ndarray, cam_from_world: np.ndarray, grid_fn: Any) -> np.ndarray:
+    """Rays of every pose, with the direction grid ``grid_fn(K)`` computed once per distinct K."""
     K = np.asarray(K, dtype=np.float64)
     T = np.asarray(cam_from_world, dtype=np.float64)
     validate_transform(T, "cam_from_world")
     batch = np.broadcast_shapes(K.shape[:-2], T.shape[:-2])
     Ks = np.broadcast_to(K, batch + (3, 3)).reshape(-1, 3, 3)
+    Ts = np.broadcast_to(T, batch + (4, 4)).reshape(-1, 4, 4)
     unique, inverse = np.unique(Ks.reshape(-1, 9), axis=0, return_inverse=True)
-    grids = np.stack([grid_fn(k.reshape(3, 3)) for k in unique])
-    dirs = grids[inverse.ravel()].reshape(batch + grids.shape[1:])
-    return rays_from_camera_directions(dirs, np.broadcast_to(T, batch + (4, 4))), batch
+    inverse = inverse.ravel()
+    out: np.ndarray | None = None
+    for j, k in enumerate(unique):
+        grid = grid_fn(k.reshape(3, 3))
+        if out is None:
+            out = np.empty((len(Ts),) + grid.shape[:2] + (6,))
+        selected = inverse == j
+        out[selected] = rays_from_camera_directions(grid, Ts[selected])
+    assert out is not None
+    return out.reshape(batch + out.shape[1:])
 
 
 def plucker_rays(
@@ -459,8 +470,7 @@ def plucker_rays(
     distortion: Distortion | None = None,
 ) -> np.ndarray:
     """Full-resolution Plücker rays ``(..., H, W, 6)`` float64 of every pixel centre."""
-    rays, _ = _per_camera(K, cam_from_world, lambda k: pixel_directions(k, height, width, distortion))
-    return rays
+    return _per_camera(K, cam_from_world, lambda k: pixel_directions(k, height, width, distortion))
 
 
 def patch_rays(
@@ -478,7 +488,7 @@ def patch_rays(
     once per distinct K (cached) and each pose rotates them; the moment is ``o × mean(d)``.
     """
     _check_patch(height, width, patch_size)
-    rays, _ = _per_camera(
+    rays = _per_camera(
         K, cam_from_world, lambda k: pooled_camera_directions(k, height, width, patch_size, distortion)
     )
     return rays.astype(dtype, copy=False)

@@ -112,9 +112,10 @@ class StoreWriter:
     def _acquire_lock(self) -> Any:
         if not is_local(self.url):
             return None
-        path = Path(self.url.removeprefix("file://"))
-        path.mkdir(parents=True, exist_ok=True)
-        handle = open(path / ".raydata-writer.lock", "w")
+        # Beside the store, not inside it: zarr warns about foreign files in a hierarchy.
+        path = Path(self.url.removeprefix("file://")).absolute()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(path.parent / f".{path.name}.raydata-lock", "w")
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
