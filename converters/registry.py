@@ -11,6 +11,8 @@ from raydata.errors import ConversionError
 
 # module:attribute of each built-in converter, tried in order.
 BUILTIN = [
+    "converters.ros:RosConverter",
+    "converters.robosuite:RobosuiteConverter",
 ]
 
 

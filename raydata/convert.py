@@ -1,13 +1,16 @@
 """Running converters over many sources into one store: ordered, resumable, parallel.
 
-Workers (processes, or Ray tasks when asked) read and decode sources; the parent process alone
-writes, in source order, so a parallel run produces the same store as a serial one. A source that
+Workers (processes, or Ray tasks when asked) read and decode sources into private staging stores;
+the parent process alone writes the output, appending staged episodes in source order (the writer
+recomputes rays from the same K and poses), so a parallel run produces the same store as a serial one. A source that
 fails is reported and skipped; the others still convert and earlier episodes stay intact.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -15,8 +18,12 @@ from typing import Any, Callable, Iterable, Iterator
 from converters import ConvertOptions, Source, converter_for
 from converters.registry import available_converters
 from raydata.errors import ConversionError, RaydataError
-from raydata.store import Episode, Frames, StoreWriter
-from raydata.store.episode import concatenate_frames
+from raydata.store import CameraFrames, Episode, Frames, StoreReader, StoreWriter
+from raydata.store import format as fmt
+from raydata.store.group import is_local
+
+# Frames per block when copying a staged episode: the store's shard size, so writes stay aligned.
+STAGE_BLOCK = fmt.StoreLayout().frames_per_shard
 
 
 @dataclass
@@ -76,11 +83,15 @@ def plan_sources(paths: Iterable[str | Path], options: ConvertOptions) -> tuple[
     """All sources in the inputs, and failures for inputs that cannot even be listed."""
     sources: list[Source] = []
     failures: list[SourceResult] = []
+    seen: set[str] = set()
     for path in expand_inputs(paths):
         try:
-            sources.extend(converter_for(path).sources(path, options))
+            found = converter_for(path).sources(path, options)
         except RaydataError as exc:
-            failures.append(SourceResult(Source(str(path), path, "?"), "failed", error=str(exc)))
+            failures.append(SourceResult(Source(str(Path(path).resolve()), path, "?"), "failed", error=str(exc)))
+            continue
+        # The same recording named twice (e.g. by a glob and by hand) converts once.
+        sources.extend(s for s in found if not (s.id in seen or seen.add(s.id)))
     return sources, failures
 
 
@@ -89,16 +100,77 @@ def _convert_one(source: Source, options: ConvertOptions) -> Episode:
     return conv.convert(source, options)
 
 
-def _materialised(source: Source, options: ConvertOptions) -> Episode:
-    """Worker entry point: episodes cross process boundaries whole."""
-    ep = _convert_one(source, options)
-    if not isinstance(ep.frames, Frames):
-        ep.frames = concatenate_frames(list(ep.frames))
-    return ep
+@dataclass
+class StagedEpisode:
+    """What a worker sends back: where its episode waits, and the small metadata (no frames)."""
+
+    source_id: str
+    url: str
+    cameras: dict[str, Any]
+    task: str
+    report: dict[str, Any]
 
 
-def _episodes(sources: list[Source], options: ConvertOptions, workers: int, executor: str) -> Iterator[tuple[Source, Callable[[], Episode]]]:
-    """Yield each source with a thunk returning its episode (or raising its error), in order."""
+def _staged(source: Source, options: ConvertOptions, staging: str, index: int) -> StagedEpisode:
+    """Worker entry point: convert ``source`` into a private store under ``staging``.
+
+    Shipping decoded frames back through pickling costs more than decoding them; writing them to
+    a local store (compressed, in shard-sized blocks) and sending the path keeps the parent's work
+    to an lz4 copy.
+    """
+    url = str(Path(staging) / f"{index:06d}.zarr")
+    try:
+        ep = _convert_one(source, options)
+        with StoreWriter(url, fps=options.fps, world_frame=options.world_frame or "world") as writer:
+            writer.append_episode(ep)
+    except BaseException:
+        shutil.rmtree(url, ignore_errors=True)
+        Path(_lock_path(url)).unlink(missing_ok=True)
+        raise
+    return StagedEpisode(ep.source_id, url, dict(ep.cameras), ep.task, ep.report)
+
+
+def _lock_path(url: str) -> str:
+    p = Path(url)
+    return str(p.parent / f".{p.name}.raydata-lock")
+
+
+def _staged_frames(url: str, block: int = STAGE_BLOCK) -> Iterator[Frames]:
+    """The one episode of a staging store, in blocks of ``block`` frames."""
+    r = StoreReader(url)
+    for start in range(0, r.num_frames, block):
+        stop = min(start + block, r.num_frames)
+        cams = {cam: CameraFrames(
+            rgb=r.read(fmt.camera_array(cam, "rgb"), start, stop),
+            intrinsics=r.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop] if c["has_intrinsics"] else None,
+            cam_from_world=r.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop] if c["has_extrinsics"] else None)
+            for cam, c in r.cameras.items()}
+        yield Frames(timestamp=r.lowdim(fmt.TIMESTAMP)[start:stop], action=r.lowdim(fmt.ACTION)[start:stop],
+                     state={k: r.lowdim(fmt.state_array(k))[start:stop] for k in r.state_keys}, cameras=cams)
+
+
+def _unstage(staged: StagedEpisode) -> Episode:
+    return Episode(staged.source_id, _staged_frames(staged.url), staged.cameras, staged.task, staged.report)
+
+
+def _remove_staged(staged: StagedEpisode) -> None:
+    shutil.rmtree(staged.url, ignore_errors=True)
+    Path(_lock_path(staged.url)).unlink(missing_ok=True)
+
+
+def staging_dir(out: str, options: ConvertOptions) -> str:
+    """Where workers stage episodes: ``options.extra["staging_dir"]``, else beside a local output
+    store (same filesystem; on a cluster, storage every node sees), else the system temp dir."""
+    root = options.extra.get("staging_dir")
+    if root is None and is_local(out):
+        root = Path(out.removeprefix("file://")).absolute().parent
+    Path(root or tempfile.gettempdir()).mkdir(parents=True, exist_ok=True)
+    return tempfile.mkdtemp(prefix=".raydata-staging-", dir=root)
+
+
+def _episodes(sources: list[Source], options: ConvertOptions, workers: int, executor: str,
+              staging: str) -> Iterator[tuple[Source, Callable[[], Episode | StagedEpisode]]]:
+    """Yield each source with a thunk returning its episode (serial) or staged episode, in order."""
     if workers <= 1 and executor == "process":
         for s in sources:
             yield s, (lambda s=s: _convert_one(s, options))
@@ -106,13 +178,20 @@ def _episodes(sources: list[Source], options: ConvertOptions, workers: int, exec
     if executor == "ray":
         from raydata.distributed import ray_map
 
-        for s, thunk in zip(sources, ray_map(_materialised, sources, options, address=options.extra.get("ray_address"))):
+        args = [(s, options, staging, i) for i, s in enumerate(sources)]
+        for s, thunk in zip(sources, ray_map(_staged, args, address=options.extra.get("ray_address"))):
             yield s, thunk
         return
+    # A bounded window of sources in flight, so staged episodes do not pile up on disk.
+    window = 2 * workers
     with cf.ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(_materialised, s, options) for s in sources]
-        for s, fut in zip(sources, futures):
-            yield s, fut.result
+        futures: dict[int, cf.Future[StagedEpisode]] = {}
+        submitted = 0
+        for i, s in enumerate(sources):
+            while submitted < min(len(sources), i + window):
+                futures[submitted] = pool.submit(_staged, sources[submitted], options, staging, submitted)
+                submitted += 1
+            yield s, futures.pop(i).result
 
 
 def convert(
@@ -137,15 +216,28 @@ def convert(
                 summary.results.append(SourceResult(s, "skipped"))
                 if on_source:
                     on_source(summary.results[-1])
-        for source, get_episode in _episodes(todo, options, workers, executor):
-            try:
-                episode = get_episode()
-                before = writer.num_frames
-                writer.append_episode(episode)
-                result = SourceResult(source, "converted", frames=writer.num_frames - before, report=episode.report)
-            except RaydataError as exc:
-                result = SourceResult(source, "failed", error=str(exc))
-            summary.results.append(result)
-            if on_source:
-                on_source(result)
+        staging = staging_dir(out, options) if todo and (workers > 1 or executor != "process") else None
+        try:
+            for source, get_episode in _episodes(todo, options, workers, executor, staging or ""):
+                staged = None
+                try:
+                    got = get_episode()
+                    staged = got if isinstance(got, StagedEpisode) else None
+                    episode = _unstage(got) if staged else got
+                    before = writer.num_frames
+                    writer.append_episode(episode)
+                    result = SourceResult(source, "converted", frames=writer.num_frames - before, report=episode.report)
+                except RaydataError as exc:
+                    result = SourceResult(source, "failed", error=str(exc))
+                except Exception as exc:  # a reader bug on odd input must not cost the other sources
+                    result = SourceResult(source, "failed", error=f"{source.id}: {type(exc).__name__}: {exc}")
+                finally:
+                    if staged is not None:
+                        _remove_staged(staged)
+                summary.results.append(result)
+                if on_source:
+                    on_source(result)
+        finally:
+            if staging:
+                shutil.rmtree(staging, ignore_errors=True)
     return summary

@@ -25,7 +25,7 @@ import numpy as np
 import pycolmap
 
 from raydata.calib.errors import CalibrationError
-from raydata.geometry import Distortion, make_transform, project_points
+from raydata.geometry import Distortion, invert_transform, make_transform, project_points
 
 __all__ = ["Observations", "RefineResult", "bundle_adjust", "reprojection_residuals"]
 
@@ -54,7 +54,7 @@ class RefineResult:
     points_world: np.ndarray  # (P, 3)
     rms_before_px: float
     rms_after_px: float
-    residuals_px: np.ndarray  # (M,) per-observation error norm after refinement
+    residuals_px: np.ndarray  # (M,) per-observation error norm after refinement, in the input order
     backend: str = "pycolmap"
 
 
@@ -132,16 +132,23 @@ def bundle_adjust(
     cam_from_rig = np.asarray(cam_from_rig, dtype=np.float64)
     before = reprojection_residuals(K, distortion, cam_from_rig, rig_from_world, points_world, obs)
     n_frames = len(rig_from_world)
-    # COLMAP needs every point seen at least twice; one frame is entered twice, which scales the
-    # cost by 2 and leaves its minimiser unchanged.
-    repeat = 2 if n_frames == 1 else 1
+    # COLMAP needs every point observed at least twice. A free point seen once can always absorb its
+    # residual, so those observations carry no information and are left out; with constant points
+    # every frame is entered twice instead, which doubles the cost and leaves its minimiser unchanged.
+    all_obs = obs
+    if refine_points:
+        seen = np.bincount(obs.point_index, minlength=len(points_world))
+        keep = seen[obs.point_index] >= 2
+        obs = Observations(obs.uv[keep], obs.point_index[keep], obs.frame_index[keep])
+    repeat = 1 if refine_points else 2
     frame_of = np.tile(np.arange(n_frames), repeat)
 
     rec = pycolmap.Reconstruction()
     camera = _colmap_camera(np.asarray(K, dtype=np.float64), distortion, width, height)
-    # COLMAP never refines the reference sensor's pose in its rig, so the reference sensor is a
-    # placeholder camera with empty images (one per frame, which keeps the rig in the problem),
-    # and ours is a non-reference sensor whose sensor_from_rig is the unknown.
+    # COLMAP never refines the reference sensor's pose in its rig, and freezes every sensor_from_rig
+    # of a rig whose reference sensor has no residuals. So the reference sensor is a placeholder
+    # camera at the rig origin that sees one constant anchor point per frame exactly (a zero,
+    # constant residual), and our camera is a non-reference sensor whose sensor_from_rig is refined.
     ref = pycolmap.Camera(camera_id=2, model="PINHOLE", width=int(width), height=int(height),
                           params=[1.0, 1.0, 0.5 * width, 0.5 * height])
     rec.add_camera(camera)
@@ -151,12 +158,13 @@ def bundle_adjust(
     rig.add_sensor(camera.sensor_id, _rigid(cam_from_rig))
     rec.add_rig(rig)
     config = pycolmap.BundleAdjustmentConfig()
+    anchor_uv = np.array([[0.5 * width, 0.5 * height]] * 2)  # where the ref camera sees (0, 0, 1)
     for k, f in enumerate(frame_of):
         sel = np.flatnonzero(obs.frame_index == f)
         frame = pycolmap.Frame(frame_id=k + 1, rig_id=1)
         images = [
             pycolmap.Image(name=f"frame{k}", keypoints=obs.uv[sel] + 0.5, camera_id=1, image_id=2 * k + 1),
-            pycolmap.Image(name=f"ref{k}", camera_id=2, image_id=2 * k + 2),
+            pycolmap.Image(name=f"ref{k}", keypoints=anchor_uv, camera_id=2, image_id=2 * k + 2),
         ]
         for image in images:
             image.frame_id = k + 1
@@ -168,6 +176,11 @@ def bundle_adjust(
             config.add_image(image.image_id)
         rec.register_frame(k + 1)
         config.set_constant_rig_from_world_pose(k + 1)
+        anchor = invert_transform(rig_from_world[f]) @ np.array([0.0, 0.0, 1.0, 1.0])
+        track = pycolmap.Track()
+        track.add_element(2 * k + 2, 0)
+        track.add_element(2 * k + 2, 1)
+        config.add_constant_point(rec.add_point3D(anchor[:3], track))
     tracks: dict[int, pycolmap.Track] = {}
     for k, f in enumerate(frame_of):
         sel = np.flatnonzero(obs.frame_index == f)
@@ -184,7 +197,7 @@ def bundle_adjust(
     options.refine_focal_length = refine_intrinsics
     options.refine_principal_point = refine_intrinsics
     options.refine_extra_params = False
-    options.refine_rig_from_world = False
+    options.refine_rig_from_world = True  # frames are held constant in the config
     options.refine_sensor_from_rig = True
     options.refine_points3D = refine_points
     options.print_summary = False
@@ -205,5 +218,5 @@ def bundle_adjust(
     pts_out = points_world.copy()
     for p, pid in point_ids.items():
         pts_out[p] = rec.point3D(pid).xyz
-    after = reprojection_residuals(K_out, dist_out, cam_from_rig_out, rig_from_world, pts_out, obs)
+    after = reprojection_residuals(K_out, dist_out, cam_from_rig_out, rig_from_world, pts_out, all_obs)
     return RefineResult(K_out, dist_out, cam_from_rig_out, pts_out, _rms(before), _rms(after), after)

@@ -29,9 +29,9 @@ def main() -> None:
 
 
 def _register() -> None:
-    from raydata.cli import convert_cmd, store_cmds
+    from raydata.cli import calibrate_cmd, convert_cmd, eval_cmd, sim_cmd, store_cmds, train_cmd
 
-    for command in (*store_cmds.COMMANDS, *convert_cmd.COMMANDS):
+    for command in (*store_cmds.COMMANDS, *convert_cmd.COMMANDS, *sim_cmd.COMMANDS, *calibrate_cmd.COMMANDS, *train_cmd.COMMANDS, *eval_cmd.COMMANDS):
         main.add_command(command)
 
 

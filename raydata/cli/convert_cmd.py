@@ -27,10 +27,16 @@ from raydata.convert import SourceResult, convert as run_convert
 @click.option("--executor", type=click.Choice(["process", "ray"]), default="process", show_default=True,
               help="Parallel engine: local processes, or a Ray cluster (--ray-address).")
 @click.option("--ray-address", help="Ray cluster address for --executor ray (default: start a local one).")
+@click.option("--perturb", is_flag=True, help="Simulator demos: re-render with perturbed static cameras (a Variant).")
+@click.option("--azimuth", type=float, default=20.0, show_default=True, help="--perturb azimuth half-range (degrees).")
+@click.option("--elevation", type=float, default=10.0, show_default=True, help="--perturb elevation half-range (degrees).")
+@click.option("--distance", type=float, default=0.10, show_default=True, help="--perturb distance half-range (fraction).")
+@click.option("--seed", type=int, default=0, show_default=True, help="--perturb seed (demo N draws from (seed, N)).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | None, size: str | None,
             patch_size: int, world_frame: str | None, task: str | None, cameras: str | None, workers: int,
-            executor: str, ray_address: str | None, as_json: bool) -> None:
+            executor: str, ray_address: str | None, perturb: bool, azimuth: float, elevation: float,
+            distance: float, seed: int, as_json: bool) -> None:
     """Convert recordings (MCAP, ROS 1/2 bags, robosuite/robomimic HDF5) in PATHS into a store.
 
     Sources already in the store are skipped, so rerunning after a failure resumes. A source that
@@ -39,7 +45,9 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
     options = ConvertOptions(
         size=parse_size(size), patch_size=patch_size, fps=fps, task=task, world_frame=world_frame,
         cameras=[c.strip() for c in cameras.split(",")] if cameras else None, recipe=recipe,
-        extra={"ray_address": ray_address} if ray_address else {},
+        extra={**({"ray_address": ray_address} if ray_address else {}),
+               **({"perturb": {"azimuth": azimuth, "elevation": elevation, "distance": distance, "seed": seed}}
+                  if perturb else {})},
     )
     with progress_bar() as bar:
         task_id = bar.add_task("sources", total=None)

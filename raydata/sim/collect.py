@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 
 from raydata.sim.env import DEFAULT_CAMERAS, SimEnv
+from raydata.sim.frames import ROBOT_BASE
 from raydata.sim.hdf5 import RobomimicWriter
 from raydata.sim.modelxml import CameraSpec
 from raydata.sim.perturb import PerturbRanges
@@ -118,8 +119,9 @@ def collect(
     summary = CollectSummary(task=task.name, store=str(out), hdf5=str(hdf5) if hdf5 else None)
     h5 = RobomimicWriter(hdf5, sim.env_args()) if hdf5 else None
     try:
-        with StoreWriter(out, fps=sim.control_freq, world_frame="mujoco_world",
-                         source={"simulator": "robosuite", "task": task.name, "seed": seed}) as writer:
+        source = {"simulator": "robosuite", "task": task.name, "seed": seed,
+                  "world_from_base": sim.world_from_base().tolist(), "perturbations": {}}
+        with StoreWriter(out, fps=sim.control_freq, world_frame=ROBOT_BASE, source=source) as writer:
             k = 0
             while summary.successes < episodes and k < (max_attempts or 3 * episodes):
                 t0 = time.perf_counter()
@@ -128,8 +130,13 @@ def collect(
                 summary.attempts.append(attempt)
                 if ok:
                     perturbation = {n: vars(p) for n, p in sim.last_perturbation.items()}
+                    source_id = f"sim:{task.name}:seed{seed}:attempt{k}"
+                    if perturbation:
+                        # Keyed by source id (meta/episode_source), not position: written with the
+                        # episode's attrs, so a crash before its commit leaves no misaligned entry.
+                        writer.info["source"].setdefault("perturbations", {})[source_id] = perturbation
                     episode = Episode(
-                        source_id=f"sim:{task.name}:seed{seed}:attempt{k}",
+                        source_id=source_id,
                         frames=rec.frames(actions, sim.control_freq),
                         cameras=rec.camera_infos(patch_size, {n: {"perturbation": p} for n, p in perturbation.items()}),
                         task=task.instruction,

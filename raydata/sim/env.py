@@ -8,15 +8,17 @@ a file renders the same images.
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import Any
 
 import numpy as np
 
-from raydata.sim.cameras import CameraRig, camera_id, camera_mount, world_from_cam_gl
+from raydata.sim.cameras import CameraRig, camera_id, camera_mount
 from raydata.sim.errors import SimError
+from raydata.sim.frames import ROBOT_BASE, world_from_body
 from raydata.sim.modelxml import CameraSpec, add_cameras, set_camera_poses
-from raydata.sim.perturb import PerturbRanges, Perturbation, axis_plane_point, camera_specs, perturb_cameras
+from raydata.sim.perturb import PerturbRanges, Perturbation, camera_specs, perturb_cameras, static_cameras
 from raydata.sim.state import Proprio
 from raydata.sim.tasks import SimTask
 
@@ -66,34 +68,26 @@ class SimEnv:
         self.rig = CameraRig(self.model, list(cameras), *size)
         self.proprio = Proprio(self.model)
         self.perturb = perturb
-        self.perturbed = [n for n, m in self.rig.mounts().items() if m == "static"] if perturb else []
-        self.base_poses = {n: world_from_cam_gl(self.data, camera_id(self.model, n)) for n in self.perturbed}
-        self.look_at = {n: axis_plane_point(self.base_poses[n], self.table_height()) for n in self.perturbed}
+        self.base_poses, self.look_at = static_cameras(self.model, self.data, self.rig.names) if perturb else ({}, {})
+        self.perturbed = list(self.base_poses)
         self.last_perturbation: dict[str, Perturbation] = {}
-
-    def table_height(self) -> float:
-        """Height (metres, world z) of the work surface: the table top or the bins' floor."""
-        for attr in ("table_offset", "bin1_pos"):
-            if hasattr(self.env, attr):
-                return float(np.asarray(getattr(self.env, attr))[2])
-        return 0.8
 
     def reset(self, rng: np.random.Generator | None = None) -> dict[str, Any]:
         obs = self.env.reset()
         if self.perturb is not None:
             if rng is None:
                 raise SimError("a perturbed environment needs an rng at reset")
-            self.last_perturbation = {}
-            for name in self.perturbed:
-                self.last_perturbation.update(perturb_cameras(
-                    self.model, self.data, [name], self.look_at[name], rng, self.perturb,
-                    base_poses={name: self.base_poses[name]},
-                ))
+            self.last_perturbation = perturb_cameras(self.model, self.data, self.perturbed, self.look_at, rng,
+                                                     self.perturb, base_poses=self.base_poses)
         return obs
 
     def step(self, action: np.ndarray) -> dict[str, Any]:
         obs, _, _, _ = self.env.step(action)
         return obs
+
+    def world_from_base(self) -> np.ndarray:
+        """The robot base's pose in MuJoCo's world (4x4, metres): the stored world frame."""
+        return world_from_body(self.model, self.data, ROBOT_BASE)
 
     def success(self) -> bool:
         return bool(self.env._check_success())
@@ -114,3 +108,18 @@ class SimEnv:
     def close(self) -> None:
         self.rig.close()
         self.env.close()
+
+
+@functools.lru_cache(maxsize=8)
+def default_model_xml(env_name: str, robots: str | tuple[str, ...] = "Panda") -> str:
+    """The MJCF XML that the installed robosuite builds for a task (for files that lack theirs)."""
+    robosuite = _robosuite()
+    try:
+        env = robosuite.make(env_name, robots=list(robots) if isinstance(robots, tuple) else robots,
+                             has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False)
+    except Exception as exc:  # robosuite raises bare exceptions for unknown tasks and robots
+        raise SimError(f"installed robosuite cannot build task {env_name!r} with robots {robots!r}: {exc}") from exc
+    try:
+        return env.sim.model.get_xml()
+    finally:
+        env.close()

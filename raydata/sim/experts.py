@@ -28,6 +28,7 @@ class PickPlacePlan:
     place_key: str | None = None  # observation key of the target position
     place_target: np.ndarray | None = None  # or a fixed target position (world, metres)
     release_dz: float = 0.05  # gripper height above the target when releasing
+    place_tol: float = 0.01  # horizontal distance to the target (metres) at which lowering starts
 
 
 class PickPlaceExpert:
@@ -93,7 +94,7 @@ class PickPlaceExpert:
             carry = place + [0.0, 0.0, max(plan.lift_height, plan.release_dz + 0.05)]
             if self.phase == "carry":
                 action, err = self._move(obs, np.array([carry[0], carry[1], self.grasp_at[2] + plan.lift_height]), CLOSE)
-                if np.linalg.norm((carry - obs["robot0_eef_pos"])[:2]) < 0.01:
+                if np.linalg.norm((carry - obs["robot0_eef_pos"])[:2]) < plan.place_tol:
                     self.phase, self.timer = "lower", 0
             elif self.phase == "lower":
                 action, err = self._move(obs, place + [0.0, 0.0, plan.release_dz], CLOSE)

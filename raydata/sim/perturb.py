@@ -134,25 +134,45 @@ def set_camera_pose(model: mujoco.MjModel, data: mujoco.MjData, name: str, world
     mujoco.mj_forward(model, data)
 
 
+def surface_height(model: mujoco.MjModel, data: mujoco.MjData) -> float:
+    """Height (metres, MuJoCo world z) of the work surface: robosuite's table top or the bins' floor."""
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "table_top")
+    if site >= 0:
+        return float(data.site_xpos[site][2])
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "bin1")
+    return float(data.xpos[body][2]) if body >= 0 else 0.8
+
+
+def static_cameras(model: mujoco.MjModel, data: mujoco.MjData, names: list[str]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The unperturbed poses (``world_from_cam``, MuJoCo axes) of the named static cameras and their
+    default look-at points (where each optical axis meets the work surface)."""
+    ids = {n: camera_id(model, n) for n in names}
+    poses = {n: world_from_cam_gl(data, c) for n, c in ids.items() if camera_mount(model, c) == "static"}
+    z = surface_height(model, data)
+    return poses, {n: axis_plane_point(T, z) for n, T in poses.items()}
+
+
 def perturb_cameras(
     model: mujoco.MjModel,
     data: mujoco.MjData,
     names: list[str],
-    look_at: np.ndarray,
+    look_at: np.ndarray | dict[str, np.ndarray],
     rng: np.random.Generator,
     ranges: PerturbRanges = PerturbRanges(),
     base_poses: dict[str, np.ndarray] | None = None,
 ) -> dict[str, Perturbation]:
-    """Draw and apply one perturbation per named static camera (seeded by ``rng``).
+    """Draw and apply one perturbation per named static camera, in order (seeded by ``rng``).
 
-    ``base_poses`` (``world_from_cam``, MuJoCo axes) are the unperturbed poses; without them the
-    current poses are used, so pass them when perturbing again in a later episode.
+    ``look_at`` is one point or one per camera. ``base_poses`` (``world_from_cam``, MuJoCo axes)
+    are the unperturbed poses; without them the current poses are used, so pass them when
+    perturbing again in a later episode.
     """
     drawn: dict[str, Perturbation] = {}
     for name in names:
         base = base_poses[name] if base_poses else world_from_cam_gl(data, camera_id(model, name))
+        point = look_at[name] if isinstance(look_at, dict) else look_at
         drawn[name] = sample_perturbation(rng, ranges)
-        set_camera_pose(model, data, name, orbit_camera(base, look_at, drawn[name]))
+        set_camera_pose(model, data, name, orbit_camera(base, point, drawn[name]))
     return drawn
 
 

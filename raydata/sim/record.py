@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 
 from raydata.sim.cameras import CameraRig
+from raydata.sim.frames import frame_from_world
 from raydata.sim.state import Proprio, flat_state
 from raydata.store import CameraFrames, CameraInfo, Frames
 
@@ -23,12 +24,15 @@ class EpisodeRecorder:
         self.K: dict[str, list[np.ndarray]] = {n: [] for n in rig.names}
         self.pose: dict[str, list[np.ndarray]] = {n: [] for n in rig.names}
         self.state: dict[str, list[np.ndarray]] = {}
+        self.world_from_frame: np.ndarray | None = None  # MuJoCo world <- the rig's frame, at the first instant
 
     def __len__(self) -> int:
         return len(self.states)
 
     def add(self, data: mujoco.MjData) -> None:
         """Record the current instant (``mj_forward`` must have run on ``data``)."""
+        if self.world_from_frame is None:
+            self.world_from_frame = np.linalg.inv(frame_from_world(self.rig.model, data, self.rig.frame))
         self.states.append(flat_state(data))
         for name, view in self.rig.capture(data).items():
             self.rgb[name].append(view.rgb)
@@ -54,11 +58,14 @@ class EpisodeRecorder:
     def camera_infos(self, patch_size: int, provenance: dict[str, dict[str, Any]] | None = None) -> dict[str, CameraInfo]:
         """Camera records; ``provenance`` adds per-camera calibration notes (e.g. the perturbation)."""
         provenance = provenance or {}
+        frame = {"world_frame": self.rig.frame or "mujoco_world"}
+        if self.world_from_frame is not None:
+            frame["world_from_frame"] = self.world_from_frame.tolist()
         return {
             name: CameraInfo(
                 height=self.rig.height, width=self.rig.width, patch_size=patch_size,
                 calibration={"method": "simulator", "exact": True, "source": "MuJoCo camera fovy, cam_xpos, cam_xmat",
-                             **provenance.get(name, {})},
+                             **frame, **provenance.get(name, {})},
                 frame_id=name, mount=mount,
             )
             for name, mount in self.rig.mounts().items()

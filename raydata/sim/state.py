@@ -12,6 +12,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from raydata.sim.errors import SimError
+from raydata.sim.frames import ROBOT_BASE
+from raydata.sim.frames import frame_from_world as frame_from_world_of
 
 # Grip site of the first robot's gripper: robosuite 1.5 names, then 1.0 names.
 _GRIP_SITES = ("gripper0_right_grip_site", "gripper0_grip_site")
@@ -48,9 +50,14 @@ def _joint_qpos_indices(model: mujoco.MjModel, prefix: str) -> list[int]:
 
 
 class Proprio:
-    """Robot 0's proprioception: joint positions, grip-site position and quaternion (xyzw), gripper."""
+    """Robot 0's proprioception: joint positions, grip-site position and quaternion (xyzw), gripper.
 
-    def __init__(self, model: mujoco.MjModel) -> None:
+    Poses are expressed in the body ``frame`` (default the robot base; ``None``: MuJoCo's world).
+    """
+
+    def __init__(self, model: mujoco.MjModel, frame: str | None = ROBOT_BASE) -> None:
+        self.model = model
+        self.frame = frame
         self.arm = _joint_qpos_indices(model, "robot0_")
         self.gripper = _joint_qpos_indices(model, "gripper0_")
         sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s) for s in _GRIP_SITES]
@@ -67,10 +74,12 @@ class Proprio:
         }
 
     def __call__(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        """Vectors (float64) of the current state; world frame, metres, radians."""
+        """Vectors (float64) of the current state; the rig's frame, metres, radians."""
+        frame_from_world = frame_from_world_of(self.model, data, self.frame)
+        R, t = frame_from_world[:3, :3], frame_from_world[:3, 3]
         return {
             "robot0_joint_pos": data.qpos[self.arm].copy(),
-            "robot0_eef_pos": data.site_xpos[self.site].copy(),
-            "robot0_eef_quat": Rotation.from_matrix(data.site_xmat[self.site].reshape(3, 3)).as_quat(),
+            "robot0_eef_pos": R @ data.site_xpos[self.site] + t,
+            "robot0_eef_quat": Rotation.from_matrix(R @ data.site_xmat[self.site].reshape(3, 3)).as_quat(),
             "robot0_gripper_qpos": data.qpos[self.gripper].copy(),
         }

@@ -26,7 +26,8 @@ class SimTask:
 
 def _can_bin(env: Any) -> PickPlacePlan:
     target = np.asarray(env.target_bin_placements[env.object_to_id["can"]], dtype=np.float64)
-    return PickPlacePlan("Can_pos", None, lift_height=0.2, place_target=target, release_dz=0.12)
+    return PickPlacePlan("Can_pos", None, lift_height=0.2, place_target=target, release_dz=0.12,
+                         place_tol=0.025)  # a loaded P controller stalls ~1-2 cm short; the bin is wide
 
 
 TASKS: dict[str, SimTask] = {
@@ -35,7 +36,7 @@ TASKS: dict[str, SimTask] = {
         "Stack", "stack the red cube on top of the green cube",
         lambda env: PickPlacePlan("cubeA_pos", "cubeA_quat", place_key="cubeB_pos", release_dz=0.05), max_steps=220,
     ),
-    "PickPlaceCan": SimTask("PickPlaceCan", "pick up the can and place it in its bin", _can_bin, max_steps=300),
+    "PickPlaceCan": SimTask("PickPlaceCan", "pick up the can and place it in its bin", _can_bin, max_steps=350),
     "NutAssemblySquare": SimTask("NutAssemblySquare", "fit the square nut onto the square peg", None),
     "Door": SimTask("Door", "open the door", None),
 }

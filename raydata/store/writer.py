@@ -8,6 +8,7 @@ readers ignore and the next writer truncates.
 
 from __future__ import annotations
 
+import asyncio
 import datetime as _dt
 import fcntl
 import os
@@ -18,6 +19,7 @@ from typing import Any, Iterator
 import numpy as np
 import zarr
 from zarr.core.array import AsyncArray
+from zarr.core.sync import sync
 
 from raydata import __version__
 from raydata.errors import StoreError, StoreInputError
@@ -220,7 +222,9 @@ class EpisodeWriter:
         self.source_id = source_id
         self.task = task
         self.cameras = cameras
-        self.length = 0
+        self.length = 0  # frames appended (validated), written or still buffered
+        self._written = 0  # frames of this episode already in the arrays
+        self._pending: list[list[tuple[str, np.ndarray, str]]] = []  # validated batches not yet written
         self._last_timestamp: int | None = None
         self._stats: dict[str, RunningStats] = {}
         self.index = writer.num_episodes
@@ -234,19 +238,43 @@ class EpisodeWriter:
         T = len(frames)
         if T == 0:
             return
-        batch = self._validated(frames, T)
-        w = self.writer
-        start = w.num_frames + self.length
-        arrays = [(w._array(path, value.shape[1:], value.dtype, kind), value) for path, value, kind in batch]
-        for array, _ in arrays:
-            array.resize((start + T,) + array.shape[1:])
-        for array, value in arrays:
-            array[start : start + T] = value
+        self._pending.append(self._validated(frames, T))
         self.length += T
+        self._flush(final=False)
         action = np.asarray(frames.action)
         self._stats["action"] = merge_optional(self._stats.get("action"), RunningStats.of(action))
         for key, value in frames.state.items():
             self._stats[f"state/{key}"] = merge_optional(self._stats.get(f"state/{key}"), RunningStats.of(value))
+
+    def _flush(self, final: bool) -> None:
+        """Write buffered frames up to the last shard boundary (all of them when ``final``).
+
+        Image arrays are sharded by ``frames_per_shard`` frames; a write that ends inside a shard
+        makes the next one read, merge and rewrite it, so writes end on shard boundaries (counted in
+        store frames) and the remainder waits for the next batch or the commit. Every array grows
+        once per flush and all arrays are written concurrently (zarr encodes on its thread pool).
+        """
+        w = self.writer
+        start = w.num_frames + self._written
+        buffered = self.length - self._written
+        shard = w.layout.frames_per_shard
+        n = buffered if final else (start + buffered) // shard * shard - start
+        if n <= 0:
+            return
+        merged = [(path, np.concatenate([b[i][1] for b in self._pending]) if len(self._pending) > 1 else value, kind)
+                  for i, (path, value, kind) in enumerate(self._pending[0])]
+        # zarr's default (skip chunks equal to the fill value) compares every chunk with a fresh
+        # array of zeros: half the CPU of a write. Camera frames are never all zeros worth skipping.
+        with zarr.config.set({"array.write_empty_chunks": True}):
+            arrays = [(w._array(path, value.shape[1:], value.dtype, kind), value) for path, value, kind in merged]
+
+        async def write() -> None:
+            await asyncio.gather(*(a._async_array.resize((start + n,) + a.shape[1:]) for a, _ in arrays))
+            await asyncio.gather(*(a._async_array.setitem(slice(start, start + n), v[:n]) for a, v in arrays))
+
+        sync(write())
+        self._written += n
+        self._pending = [[(path, value[n:], kind) for path, value, kind in merged]] if n < buffered else []
 
     def _validated(self, frames: Frames, T: int) -> list[tuple[str, np.ndarray, str]]:
         w = self.writer
@@ -340,6 +368,7 @@ class EpisodeWriter:
         w = self.writer
         if self.length == 0:
             raise StoreInputError(self._where("frames") + ": episode has no frames")
+        self._flush(final=True)
         info = w.info
         if self.task not in info["tasks"]:
             info["tasks"].append(self.task)

@@ -153,7 +153,7 @@ def preset(name: str) -> TrainConfig:
             ),
             policy=PolicyConfig(embed_dim=64, num_blocks=2, num_heads=2),
             data=DataConfig(num_workers=0),
-            optim=OptimConfig(lr=1e-3, batch_size=16, steps=300, epochs=None, ema_decay=0.99, weight_decay=0.0),
+            optim=OptimConfig(lr=3e-3, batch_size=16, steps=500, epochs=None, ema_decay=0.99, weight_decay=0.0),
             run=RunConfig(log_every=10, ckpt_every=100, bf16=False, tensorboard=False),
         )
     raise ConfigError(f"unknown preset {name!r}: choose paper or tiny")

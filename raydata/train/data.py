@@ -14,6 +14,7 @@ Rays are the store's patch-pooled Plücker rays; nothing is recomputed per sampl
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 from dataclasses import dataclass
@@ -35,16 +36,21 @@ log = logging.getLogger(__name__)
 class DecodedCache:
     """Decoded copies of per-frame store arrays as memory-mapped ``.npy`` files in a local folder.
 
-    The folder is keyed by the store URL and its committed episode ends, so appending episodes (or a
-    different store) gets a fresh cache. Files are written under a temporary name and renamed, so
+    The folder is keyed by the store URL, its attrs and its committed episode ends, so appending
+    episodes, editing camera geometry (or a different store) gets a fresh cache. Files are written under a temporary name and renamed, so
     concurrent builders (DDP ranks) and killed runs never leave a partial file behind.
     """
 
     def __init__(self, reader: StoreReader, cache_dir: str | os.PathLike[str], block_frames: int = 256) -> None:
-        key = hashlib.sha256(
-            f"{os.path.abspath(reader.url) if '://' not in reader.url else reader.url}".encode()
-            + reader.episode_ends.tobytes()
-        ).hexdigest()[:16]
+        url = reader.url if "://" in reader.url else os.path.abspath(reader.url)
+        # attrs change when geometry is edited (set_camera_geometry / recompute_rays), ends when episodes land
+        attrs = json.dumps(reader.info, sort_keys=True, default=str)
+        digest = hashlib.sha256(url.encode() + attrs.encode() + reader.episode_ends.tobytes())
+        for cam in sorted(reader.cameras):  # rays follow K and poses: hash them too (small, in memory)
+            for name in ("intrinsics", "cam_from_world"):
+                if reader.has_array(fmt.camera_array(cam, name)):
+                    digest.update(np.ascontiguousarray(reader.lowdim(fmt.camera_array(cam, name))).tobytes())
+        key = digest.hexdigest()[:16]
         self.folder = Path(cache_dir) / key
         self.reader = reader
         self.block_frames = block_frames
@@ -162,7 +168,7 @@ class StoreDataset(Dataset):
 
     def __getitem__(self, index: list[int] | np.ndarray) -> dict[str, torch.Tensor]:
         a = self.arrays
-        idx = np.sort(np.asarray(index, dtype=np.int64))  # sorted gathers read the memmaps in order
+        idx = np.asarray(index, dtype=np.int64)
         batch = {
             "images": torch.from_numpy(np.stack([rgb[idx] for rgb in a.rgb], axis=1)),
             "lang": torch.from_numpy(a.lang[a.task[idx]]),
@@ -201,7 +207,8 @@ class BatchIndexSampler(Sampler[list[int]]):
         while True:
             epoch, k = divmod(position, self.batches_per_epoch)
             order = np.random.default_rng(self.seed + epoch).permutation(self.num_frames)
-            batch = order[k * self.global_batch : (k + 1) * self.global_batch]
+            # Sorted, so memmap gathers run forwards; slicing after sorting keeps ranks == one process.
+            batch = np.sort(order[k * self.global_batch : (k + 1) * self.global_batch])
             yield batch[self.rank * local : (self.rank + 1) * local].tolist()
             position += 1
 

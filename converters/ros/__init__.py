@@ -1,0 +1,6 @@
+"""ROS and MCAP teleoperation recordings: sources (reading), messages (decoding), cameras (detection),
+recipe (YAML), converter (sync + episode), inspect (summary and suggested recipe)."""
+
+from converters.ros.converter import RosConverter
+
+__all__ = ["RosConverter"]

@@ -1,0 +1,90 @@
+"""The decoded images of one topic of a recording, with their times, camera_info and TF.
+
+For tools that need the pictures of one camera rather than a whole episode (``raydata calibrate
+--recording``). Reading and decoding go through :mod:`converters.ros.sources` and
+:mod:`converters.ros.messages`, so every format and image encoding the converter reads is read here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from converters.ros import messages as M
+from converters.ros.cameras import detect_cameras
+from converters.ros.sources import Recording
+from raydata.errors import ConversionError
+from raydata.tf_tree import TFBuffer
+
+__all__ = ["TopicImages", "image_topics", "read_image_topic"]
+
+
+@dataclass
+class TopicImages:
+    """Every ``stride``-th image of ``topic`` and what the recording says about its camera.
+
+    ``stamps_ns`` are header stamps (the log time where a message has none), ``indices`` the
+    position of each image among all of the topic's messages. ``info`` is the first message of
+    the camera_info topic of the same namespace (``None`` when the recording has none). ``tf``
+    holds every ``/tf`` and ``/tf_static`` transform of the recording.
+    """
+
+    path: Path
+    topic: str
+    camera: str
+    stamps_ns: np.ndarray  # (N,) int64 ns
+    indices: list[int]
+    images: list[np.ndarray]  # (H, W, 3) uint8 RGB
+    frame_id: str | None
+    info_topic: str | None
+    info: M.CameraInfoRecord | None
+    tf: TFBuffer
+
+
+def image_topics(recording: Recording) -> list[str]:
+    """Topics of ``sensor_msgs`` Image/CompressedImage or Foxglove RawImage/CompressedImage."""
+    return [t.topic for t in recording.topics if M.kind_of(t.msgtype) in (M.IMAGE, M.COMPRESSED)]
+
+
+def read_image_topic(recording: Recording, topic: str, *, stride: int = 1) -> TopicImages:
+    """Decode every ``stride``-th image of ``topic`` in one pass that also reads camera_info and TF.
+
+    Raises :class:`ConversionError` naming the recording when ``topic`` is missing or not an image
+    topic (listing the image topics), or holds no messages.
+    """
+    if stride < 1:
+        raise ConversionError(f"stride must be >= 1, got {stride}")
+    path = recording.path
+    info = recording.topic(topic)
+    kind = M.kind_of(info.msgtype) if info is not None else None
+    if kind not in (M.IMAGE, M.COMPRESSED):
+        what = "is not in the recording" if info is None else f"has type {info.msgtype}, not an image"
+        raise ConversionError(f"{path}: topic {topic} {what}; image topics: {', '.join(image_topics(recording)) or 'none'}")
+    camera = next(c for c in detect_cameras(recording.topics) if c.topic == topic)
+    tf_topics = {t.topic for t in recording.topics if M.kind_of(t.msgtype) == M.TF}
+    wanted = {topic, *tf_topics, *([camera.camera_info] if camera.camera_info else [])}
+    out = TopicImages(path, topic, camera.name, np.zeros(0, np.int64), [], [], None, camera.camera_info, None, TFBuffer())
+    stamps: list[int] = []
+    seen = 0
+    for m in recording.messages(wanted):
+        where = f"{path}: topic {m.topic}"
+        if m.topic == topic:
+            if seen % stride == 0:
+                out.images.append(M.decode_image(kind, m.msg, f"{where} message {seen}"))
+                out.indices.append(seen)
+                stamps.append(M.header_stamp_ns(m.msg) or m.log_time)
+                out.frame_id = out.frame_id or M.strip_frame(M.frame_id(m.msg)) or None
+            seen += 1
+        elif m.topic == camera.camera_info:
+            if out.info is None:
+                out.info = M.camera_info(m.msg, where)
+        if m.topic in tf_topics:
+            static = m.topic.rstrip("/").endswith("tf_static")
+            for tr in M.transforms(m.msg, where):
+                out.tf.add(tr.parent, tr.child, tr.stamp or m.log_time, tr.parent_from_child, static=static)
+    if not out.images:
+        raise ConversionError(f"{path}: topic {topic}: no image messages")
+    out.stamps_ns = np.asarray(stamps, dtype=np.int64)
+    return out

@@ -1,0 +1,293 @@
+"""AprilTag layouts, detection (cv2.aruco) and per-frame tag poses (IPPE_SQUARE).
+
+Tag layout file (YAML or JSON)::
+
+    family: tag36h11           # tag36h11 | tag36h10 | tag25h9 | tag16h5 (or an OpenCV DICT_* name)
+    size: 0.08                 # optional default edge of the black square, metres
+    tags:
+      0: {size: 0.08, world_from_tag: [[1, 0, 0, 0.5], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}
+      1: {size: 0.08}          # world_from_tag may be omitted where the mode does not need it
+
+The tag frame is AprilTag's/OpenCV's: origin at the tag centre, x right and y up as the tag is read
+upright, z out of the printed face. Corners in cv2.aruco order TL, TR, BR, BL sit at
+``(-s/2, s/2)``, ``(s/2, s/2)``, ``(s/2, -s/2)``, ``(-s/2, -s/2)``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from raydata.calib.errors import CalibrationFileError, DetectionError
+from raydata.calib.images import to_gray
+from raydata.geometry import Distortion, invert_transform, make_transform, validate_transform
+
+__all__ = [
+    "Tag",
+    "TagDetection",
+    "TagLayout",
+    "aruco_dictionary",
+    "detect_tags",
+    "load_tag_layout",
+    "tag_corners",
+    "tag_pose_candidates",
+]
+
+_FAMILIES = {
+    "tag36h11": cv2.aruco.DICT_APRILTAG_36h11,
+    "tag36h10": cv2.aruco.DICT_APRILTAG_36h10,
+    "tag25h9": cv2.aruco.DICT_APRILTAG_25h9,
+    "tag16h5": cv2.aruco.DICT_APRILTAG_16h5,
+}
+
+
+def aruco_dictionary(family: str) -> cv2.aruco.Dictionary:
+    """The cv2.aruco dictionary of an AprilTag family name (or any ``DICT_*`` name)."""
+    key = family.lower().replace("_", "").replace("apriltag", "tag")
+    if key in _FAMILIES:
+        return cv2.aruco.getPredefinedDictionary(_FAMILIES[key])
+    code = getattr(cv2.aruco, family.upper(), None) if family.upper().startswith("DICT_") else None
+    if code is None:
+        raise CalibrationFileError(f"unknown tag family {family!r}; expected one of {sorted(_FAMILIES)} or an OpenCV DICT_* name")
+    return cv2.aruco.getPredefinedDictionary(code)
+
+
+def tag_corners(size: float) -> np.ndarray:
+    """Corners TL, TR, BR, BL of a tag of edge ``size`` (metres) in its own frame, ``(4, 3)``."""
+    h = 0.5 * size
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+@dataclass(frozen=True)
+class Tag:
+    id: int
+    size: float
+    world_from_tag: np.ndarray | None
+
+    def corners_world(self) -> np.ndarray:
+        """The four corners in the world frame (needs ``world_from_tag``)."""
+        assert self.world_from_tag is not None
+        c = tag_corners(self.size)
+        return c @ self.world_from_tag[:3, :3].T + self.world_from_tag[:3, 3]
+
+
+@dataclass(frozen=True)
+class TagLayout:
+    family: str
+    tags: dict[int, Tag]
+    source: str = "<memory>"
+
+    def require_poses(self, what: str) -> None:
+        missing = sorted(i for i, t in self.tags.items() if t.world_from_tag is None)
+        if missing:
+            raise CalibrationFileError(f"{self.source}: {what} needs world_from_tag for every tag; missing for tags {missing}")
+
+
+def load_tag_layout(path: str | os.PathLike[str]) -> TagLayout:
+    """Read and validate a tag layout file (module docstring)."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise CalibrationFileError(f"{path}: cannot read tag layout: {exc.strerror}") from None
+    try:
+        data = json.loads(text) if str(path).endswith(".json") else yaml.safe_load(text)
+    except (ValueError, yaml.YAMLError) as exc:
+        raise CalibrationFileError(f"{path}: tag layout is not valid YAML/JSON: {exc}") from None
+    if not isinstance(data, dict) or "tags" not in data or not isinstance(data["tags"], dict) or not data["tags"]:
+        raise CalibrationFileError(f"{path}: a tag layout needs 'family' and a non-empty 'tags' mapping {{ID: {{size, world_from_tag}}}}")
+    family = str(data.get("family", "tag36h11"))
+    n_ids = aruco_dictionary(family).bytesList.shape[0]
+    default_size = data.get("size")
+    tags = {}
+    for key, spec in data["tags"].items():
+        try:
+            tag_id = int(key)
+        except (TypeError, ValueError):
+            raise CalibrationFileError(f"{path}: tag id {key!r} is not an integer") from None
+        if not 0 <= tag_id < n_ids:
+            raise CalibrationFileError(f"{path}: unknown tag id {tag_id}: family {family} has ids 0..{n_ids - 1}")
+        spec = spec or {}
+        size = spec.get("size", default_size)
+        if size is None:
+            raise CalibrationFileError(f"{path}: tag {tag_id}: size missing (edge of the black square in metres; "
+                                       "give tags.{tag_id}.size or a top-level size)")
+        size = float(size)
+        if not np.isfinite(size) or size <= 0 or size > 10:
+            raise CalibrationFileError(f"{path}: tag {tag_id}: size {size} m is not a plausible edge length")
+        pose = spec.get("world_from_tag")
+        if pose is not None:
+            try:
+                pose = np.asarray(pose, dtype=np.float64).reshape(4, 4)
+                validate_transform(pose, f"tag {tag_id} world_from_tag", atol=1e-4)
+            except (ValueError, TypeError) as exc:
+                raise CalibrationFileError(f"{path}: tag {tag_id}: world_from_tag must be a 4x4 rigid transform ({exc})") from None
+        tags[tag_id] = Tag(tag_id, size, pose)
+    return TagLayout(family, tags, str(path))
+
+
+@dataclass(frozen=True)
+class TagDetection:
+    id: int
+    corners: np.ndarray  # (4, 2) pixels, TL TR BR BL
+
+
+def _detector(family: str, refine: str) -> cv2.aruco.ArucoDetector:
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = {
+        "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+        "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+        "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+        "none": cv2.aruco.CORNER_REFINE_NONE,
+    }[refine]
+    params.cornerRefinementWinSize = 3
+    params.cornerRefinementMaxIterations = 100
+    params.cornerRefinementMinAccuracy = 0.001
+    return cv2.aruco.ArucoDetector(aruco_dictionary(family), params)
+
+
+def refine_quad_edges(gray: np.ndarray, corners: np.ndarray, search_px: float = 3.0) -> np.ndarray:
+    """Corners re-estimated as intersections of the four edge lines, each fitted to sub-pixel edge points.
+
+    Along each edge, intensity profiles across it are sampled (bilinear) and the point where the
+    profile crosses halfway between the dark inside and the light outside is taken: unbiased for
+    straight edges under symmetric blur, unlike corner-window methods.
+    """
+    img = gray.astype(np.float32)
+    c = np.asarray(corners, dtype=np.float64)
+    centre = c.mean(axis=0)
+    lines = []
+    offsets = np.linspace(-search_px, search_px, int(8 * search_px) + 1)
+    for i in range(4):
+        a, b = c[i], c[(i + 1) % 4]
+        length = float(np.linalg.norm(b - a))
+        if length < 8:
+            return c
+        tangent = (b - a) / length
+        normal = np.array([-tangent[1], tangent[0]])
+        if np.dot(normal, centre - a) > 0:
+            normal = -normal  # point outwards, towards the white quiet zone
+        ts = np.linspace(0.12, 0.88, max(8, int(length / 2)))
+        base = a + ts[:, None] * (b - a)
+        samples = base[:, None, :] + offsets[None, :, None] * normal
+        prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        points = []
+        for k in range(len(ts)):
+            p = prof[k]
+            lo, hi = p[:3].mean(), p[-3:].mean()
+            if hi - lo < 20:
+                continue
+            half = 0.5 * (lo + hi)
+            idx = np.flatnonzero((p[:-1] < half) & (p[1:] >= half))
+            if len(idx) != 1:
+                continue
+            j = idx[0]
+            frac = (half - p[j]) / (p[j + 1] - p[j])
+            points.append(base[k] + (offsets[j] + frac * (offsets[1] - offsets[0])) * normal)
+        if len(points) < 4:
+            return c
+        pts = np.asarray(points)
+        mean = pts.mean(axis=0)
+        _, _, vt = np.linalg.svd(pts - mean)
+        lines.append((mean, vt[0]))
+    out = np.empty_like(c)
+    for i in range(4):
+        (p1, d1), (p2, d2) = lines[(i - 1) % 4], lines[i]
+        A = np.column_stack([d1, -d2])
+        if abs(np.linalg.det(A)) < 1e-9:
+            return c
+        s = np.linalg.solve(A, p2 - p1)
+        out[i] = p1 + s[0] * d1
+    if np.abs(out - c).max() > search_px:
+        return c
+    return out
+
+
+def detect_tags(image: np.ndarray, family: str = "tag36h11", refine: str = "apriltag") -> list[TagDetection]:
+    """Tags in an RGB or grey image, with corners TL, TR, BR, BL in pixels (centres at integers).
+
+    ``refine="apriltag"`` (default) is cv2.aruco's AprilTag quad fit followed by
+    :func:`refine_quad_edges`. The quad fit alone reports corners in the AprilTag library's
+    convention (pixel centres at +0.5; measured on synthetic renders here: +0.44 px in x and y, with
+    0.05 px scatter), so half a pixel is taken off before the edge fit. ``subpix`` is
+    cv2.cornerSubPix, biased towards the tag centre by about 0.15 px on blurred edges; ``none`` and
+    ``contour`` are cv2.aruco's other modes.
+    """
+    gray = to_gray(image)
+    corners, ids, _ = _detector(family, refine).detectMarkers(gray)
+    if ids is None:
+        return []
+    out = []
+    for c, i in zip(corners, ids.ravel()):
+        c = np.asarray(c, dtype=np.float64).reshape(4, 2)
+        if refine == "apriltag":
+            c = refine_quad_edges(gray, c - 0.5)
+        out.append(TagDetection(int(i), c))
+    return out
+
+
+def tag_pose_candidates(
+    corners_px: np.ndarray, size: float, K: np.ndarray, distortion: Distortion | None
+) -> list[np.ndarray]:
+    """``cam_from_tag`` solutions of IPPE_SQUARE (usually two: the planar ambiguity), best first."""
+    dist = np.zeros(5) if distortion is None else distortion.array
+    pixels = np.asarray(corners_px, dtype=np.float64).reshape(4, 1, 2)
+    if distortion is not None and distortion.model == "equidistant":
+        # solvePnP has no fisheye model: undistort to a pinhole view with the same K first.
+        pixels = cv2.fisheye.undistortPoints(pixels, K, dist, P=K)
+        dist = np.zeros(5)
+    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(tag_corners(size), pixels, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    return [make_transform(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvecs[:n], tvecs[:n])]
+
+
+def detections_by_frame(
+    frames: list[tuple[str, np.ndarray]], layout: TagLayout, refine: str = "apriltag"
+) -> tuple[dict[str, list[TagDetection]], dict[str, str]]:
+    """Detections of layout tags per frame, and the frames without any (name -> reason).
+
+    Raises :class:`DetectionError` naming the frames when no frame shows a layout tag.
+    """
+    found: dict[str, list[TagDetection]] = {}
+    missing: dict[str, str] = {}
+    other_ids: set[int] = set()
+    for name, image in frames:
+        dets = detect_tags(image, layout.family, refine)
+        known = [d for d in dets if d.id in layout.tags]
+        other_ids.update(d.id for d in dets if d.id not in layout.tags)
+        if known:
+            found[name] = known
+        else:
+            missing[name] = "no layout tag detected" + (f" (saw ids {sorted(d.id for d in dets)})" if dets else "")
+    if not found:
+        hint = f"; detected only ids {sorted(other_ids)}, not in the layout {sorted(layout.tags)}" if other_ids else ""
+        names = list(missing)
+        listed = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
+        raise DetectionError(f"no {layout.family} tag from {layout.source} detected in any of {len(names)} frames "
+                             f"({listed}){hint}")
+    return found, missing
+
+
+def world_from_tag_points(layout: TagLayout, detections: list[TagDetection]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stacked image points ``(4N, 2)``, world corners ``(4N, 3)`` and ids ``(4N,)`` (id*4 + corner)."""
+    uv = np.concatenate([d.corners for d in detections])
+    xyz = np.concatenate([layout.tags[d.id].corners_world() for d in detections])
+    ids = np.concatenate([d.id * 4 + np.arange(4) for d in detections])
+    return uv, xyz, ids
+
+
+def cam_from_world_candidates(layout: TagLayout, detections: list[TagDetection], K: np.ndarray,
+                              distortion: Distortion | None) -> list[np.ndarray]:
+    """Every IPPE_SQUARE solution of every detected tag, as a ``cam_from_world`` guess."""
+    out = []
+    for d in detections:
+        tag = layout.tags[d.id]
+        assert tag.world_from_tag is not None
+        tag_from_world = invert_transform(tag.world_from_tag)
+        out.extend(cam_from_tag @ tag_from_world for cam_from_tag in tag_pose_candidates(d.corners, tag.size, K, distortion))
+    return out

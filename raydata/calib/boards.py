@@ -1,0 +1,179 @@
+"""Calibration boards (checkerboard, circle grid, ChArUco) and intrinsics by cv2.calibrateCamera.
+
+Board frame: origin at the first point OpenCV reports (for the modified circle grid of
+industrial_calibration: the big dot), x along a row, y along a column, z = x × y; units metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from raydata.calib.apriltag import aruco_dictionary
+from raydata.calib.errors import CalibrationError, DetectionError
+from raydata.calib.images import check_image_sizes, to_gray
+from raydata.calib.result import CalibrationResult, FrameObservation
+from raydata.geometry import Distortion
+
+__all__ = ["BoardSpec", "calibrate_intrinsics", "detect_board"]
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """``kind``: checkerboard | circles | acircles | charuco. ``cols x rows`` inner corners (checkerboard),
+    dots (circles) or squares (charuco); ``spacing`` in metres between corners/dot centres/squares;
+    ``marker`` the ChArUco marker edge (metres) and ``dictionary`` its family."""
+
+    kind: str
+    cols: int
+    rows: int
+    spacing: float
+    marker: float | None = None
+    dictionary: str = "DICT_5X5_100"
+
+    def object_points(self) -> np.ndarray:
+        """All board points ``(N, 3)`` in OpenCV's order (row-major from the first point)."""
+        if self.kind == "charuco":
+            grid = np.stack(np.meshgrid(np.arange(1, self.cols), np.arange(1, self.rows)), -1).reshape(-1, 2)
+            return np.c_[grid * self.spacing, np.zeros(len(grid))]
+        j, i = np.meshgrid(np.arange(self.rows), np.arange(self.cols), indexing="ij")
+        x = i * self.spacing
+        if self.kind == "acircles":
+            x = (2 * i + j % 2) * self.spacing
+        return np.c_[x.ravel(), (j * self.spacing).ravel(), np.zeros(x.size)].astype(np.float64)
+
+
+def _dot_area(gray: np.ndarray, centre: np.ndarray, radius: int) -> int:
+    """Dark pixels (Otsu threshold) within ``radius`` of a dot centre: the dot's area in pixels."""
+    x, y = int(round(centre[0])), int(round(centre[1]))
+    # The threshold comes from a window twice the disc, so that it always holds paper as well as ink.
+    x0, y0 = max(0, x - 2 * radius), max(0, y - 2 * radius)
+    patch = gray[y0:y + 2 * radius + 1, x0:x + 2 * radius + 1]
+    if patch.size == 0:
+        return 0
+    _, dark = cv2.threshold(patch, 0, 1, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
+    yy, xx = np.mgrid[y0:y0 + patch.shape[0], x0:x0 + patch.shape[1]]
+    return int(dark[(xx - x) ** 2 + (yy - y) ** 2 <= radius**2].sum())
+
+
+def _orient_by_big_dot(gray: np.ndarray, centres: np.ndarray, cols: int, rows: int) -> np.ndarray:
+    """Reorder a symmetric grid so that its largest corner dot (a modified circle grid's origin) is first."""
+    grid = centres.reshape(rows, cols, 2)
+    pitch = float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=-1)))
+    corners = {(0, 0): grid[0, 0], (0, 1): grid[0, -1], (1, 0): grid[-1, 0], (1, 1): grid[-1, -1]}
+    areas = {k: _dot_area(gray, c, int(0.45 * pitch)) for k, c in corners.items()}
+    big = max(areas, key=areas.get)
+    if sorted(areas.values())[-1] < 1.5 * sorted(areas.values())[-2]:
+        return centres  # no big dot: keep OpenCV's order
+    if big[0]:
+        grid = grid[::-1]
+    if big[1]:
+        grid = grid[:, ::-1]
+    if rows == cols:
+        # The big dot is the origin; the row direction must keep x × y pointing out of the board
+        # (OpenCV's order does for a board seen from the front): flip to a transpose if needed.
+        a, b = grid[0, 1] - grid[0, 0], grid[1, 0] - grid[0, 0]
+        if a[0] * b[1] - a[1] * b[0] < 0:
+            grid = grid.transpose(1, 0, 2)
+    return grid.reshape(-1, 2)
+
+
+def detect_board(image: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(image_points (N, 2), object_points (N, 3), ids (N,))`` of a board in ``image``, or ``None``."""
+    gray = to_gray(image)
+    all_points = spec.object_points()
+    if spec.kind == "checkerboard":
+        ok, c = cv2.findChessboardCornersSB(gray, (spec.cols, spec.rows), flags=cv2.CALIB_CB_ACCURACY)
+        if not ok:
+            return None
+        uv = c.reshape(-1, 2).astype(np.float64)
+    elif spec.kind in ("circles", "acircles"):
+        flags = cv2.CALIB_CB_SYMMETRIC_GRID if spec.kind == "circles" else cv2.CALIB_CB_ASYMMETRIC_GRID
+        ok, c = cv2.findCirclesGrid(gray, (spec.cols, spec.rows), flags=flags)
+        if not ok:
+            return None
+        uv = c.reshape(-1, 2).astype(np.float64)
+        if spec.kind == "circles":
+            uv = _orient_by_big_dot(gray, uv, spec.cols, spec.rows)
+    elif spec.kind == "charuco":
+        if spec.marker is None:
+            raise CalibrationError("a ChArUco board needs --marker (marker edge in metres)")
+        board = cv2.aruco.CharucoBoard((spec.cols, spec.rows), spec.spacing, spec.marker, aruco_dictionary(spec.dictionary))
+        corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(gray)
+        if ids is None or len(ids) < 6:
+            return None
+        ids = ids.ravel().astype(np.int64)
+        return corners.reshape(-1, 2).astype(np.float64), all_points[ids], ids
+    else:
+        raise CalibrationError(f"unknown board {spec.kind!r}; expected checkerboard, circles, acircles or charuco")
+    return uv, all_points, np.arange(len(uv))
+
+
+def board_observations(frames: list[tuple[str, np.ndarray]], spec: BoardSpec) -> tuple[list[FrameObservation], dict[str, str]]:
+    """Board detections per frame, and the frames without one; error naming frames if none has one."""
+    found, missing = [], {}
+    for name, image in frames:
+        det = detect_board(image, spec)
+        if det is None:
+            missing[name] = f"no {spec.cols}x{spec.rows} {spec.kind} board detected"
+        else:
+            found.append(FrameObservation(name, det[0], det[1], det[2]))
+    if not found:
+        names = ", ".join(list(missing)[:10])
+        raise DetectionError(f"no {spec.cols}x{spec.rows} {spec.kind} board detected in any of {len(frames)} frames ({names})")
+    return found, missing
+
+
+def calibrate_intrinsics(
+    frames: list[tuple[str, np.ndarray]],
+    spec: BoardSpec,
+    *,
+    model: str = "plumb_bob",
+    camera: str = "camera",
+    max_rms_px: float = 2.0,
+    fix_k3: bool = True,
+) -> CalibrationResult:
+    """K and distortion from board views by cv2.calibrateCamera (cv2.fisheye.calibrate for equidistant).
+
+    Frames whose own rms exceeds ``max_rms_px`` after a first solve are dropped and the solve repeated.
+    """
+    height, width = check_image_sizes(frames)
+    obs, rejected = board_observations(frames, spec)
+    if len(obs) < 3:
+        raise CalibrationError(f"intrinsics need at least 3 board views, found {len(obs)} ({[o.name for o in obs]}); "
+                               f"frames without a board: {list(rejected)}")
+    K = dist = None
+    per_frame: dict[str, float] = {}
+    for _ in range(2):
+        objp = [o.object_points.astype(np.float32).reshape(-1, 1, 3) for o in obs]
+        imgp = [o.image_points.astype(np.float32).reshape(-1, 1, 2) for o in obs]
+        if model == "equidistant":
+            flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+            _, K, dist, rvecs, tvecs = cv2.fisheye.calibrate(objp, imgp, (width, height), None, None, flags=flags)
+        else:
+            flags = cv2.CALIB_RATIONAL_MODEL if model == "rational_polynomial" else (cv2.CALIB_FIX_K3 if fix_k3 else 0)
+            _, K, dist, rvecs, tvecs = cv2.calibrateCamera(objp, imgp, (width, height), None, None, flags=flags)
+        distortion = Distortion(model, np.asarray(dist).ravel()[: {"equidistant": 4, "rational_polynomial": 8}.get(model, 5)])
+        per_frame = {}
+        for o, r, t in zip(obs, rvecs, tvecs):
+            if model == "equidistant":
+                proj, _ = cv2.fisheye.projectPoints(o.object_points.reshape(-1, 1, 3), r, t, K, dist)
+            else:
+                proj, _ = cv2.projectPoints(o.object_points, r, t, K, dist)
+            per_frame[o.name] = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - o.image_points) ** 2, axis=1))))
+        bad = [o for o in obs if per_frame[o.name] > max_rms_px]
+        if not bad or len(obs) - len(bad) < 3:
+            break
+        for o in bad:
+            rejected[o.name] = f"rms {per_frame[o.name]:.2f} px > {max_rms_px} px"
+        obs = [o for o in obs if o not in bad]
+    all_err = np.concatenate([[per_frame[o.name]] * len(o.image_points) for o in obs])
+    rms = float(np.sqrt(np.mean(all_err**2)))
+    return CalibrationResult(
+        camera=camera, method=f"board-{spec.kind}", height=height, width=width, K=np.asarray(K, np.float64),
+        distortion=distortion, reprojection_rms_px=rms, frames_used=[o.name for o in obs], frames_rejected=rejected,
+        per_frame_rms_px={o.name: per_frame[o.name] for o in obs}, refinement="cv2.calibrateCamera (LM over all views)",
+        extra={"observations": obs, "board": f"{spec.cols}x{spec.rows} {spec.kind} @ {spec.spacing} m"},
+    )

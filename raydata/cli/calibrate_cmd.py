@@ -1,0 +1,245 @@
+"""``raydata calibrate``: AprilTag (static, eye-to-hand, eye-in-hand) and board calibration."""
+
+from __future__ import annotations
+
+import datetime
+from pathlib import Path
+
+import click
+import numpy as np
+
+from raydata.calib.errors import CalibrationError
+from raydata.calib.files import FORMATS, load_calibration_file, save_calibration_file
+from raydata.calib.recording import RecordingCamera, load_recording_camera
+from raydata.calib.result import CalibrationResult
+from raydata.cli.common import console_err, print_json
+from raydata.geometry import invert_transform
+
+
+def _intrinsics(path: str | None, camera: str | None, rec: RecordingCamera | None = None) -> tuple[np.ndarray, object, str]:
+    """K, distortion and their source: ``--intrinsics``, else the recording's camera_info (said on stderr)."""
+    if path is None and rec is not None:
+        K, dist, source = rec.intrinsics()
+        console_err.print(f"intrinsics: {source}")
+        return K, dist, source
+    if path is None:
+        raise CalibrationError("--apriltag and hand-eye need --intrinsics FILE (ROS camera_info, Kalibr, OpenCV or raydata "
+                               "YAML); get one with `raydata calibrate --board ...`")
+    cams = [c for c in load_calibration_file(path) if c.K is not None]
+    if camera and len(cams) > 1:
+        cams = [c for c in cams if c.name == camera] or cams
+    if not cams:
+        raise CalibrationError(f"{path}: holds no intrinsics")
+    if rec is not None:
+        console_err.print(f"intrinsics: {path} (--intrinsics; the recording's camera_info is not used)")
+    return cams[0].K, cams[0].distortion, str(path)
+
+
+def _target_observations(frames, tags, board):
+    """Target points (in the target's own frame) per frame, for hand-eye modes."""
+    from raydata.calib.apriltag import detections_by_frame, load_tag_layout, tag_corners
+    from raydata.calib.boards import board_observations
+    from raydata.calib.result import FrameObservation
+
+    if board is not None:
+        return board_observations(frames, board)
+    layout = load_tag_layout(tags)
+    found, missing = detections_by_frame(frames, layout)
+    obs = []
+    for name, dets in found.items():
+        pts, uvs, ids = [], [], []
+        for d in dets:
+            tag = layout.tags[d.id]
+            c = tag_corners(tag.size)
+            if tag.world_from_tag is not None:  # tags of a multi-tag target: poses in the target frame
+                c = c @ tag.world_from_tag[:3, :3].T + tag.world_from_tag[:3, 3]
+            elif len(layout.tags) > 1:
+                raise CalibrationError(f"{tags}: with several tags, give each one's world_from_tag (pose in the target frame)")
+            pts.append(c), uvs.append(d.corners), ids.append(d.id * 4 + np.arange(4))
+        obs.append(FrameObservation(name, np.concatenate(uvs), np.concatenate(pts), np.concatenate(ids)))
+    return obs, missing
+
+
+@click.command("calibrate")
+@click.option("--apriltag", "use_apriltag", is_flag=True, help="Calibrate from AprilTags (needs --tags).")
+@click.option("--board", type=click.Choice(["charuco", "checkerboard", "circles", "acircles"]),
+              help="Intrinsics + distortion from a board (cv2.calibrateCamera).")
+@click.option("--images", type=click.Path(exists=True, file_okay=False), help="Folder of calibration images.")
+@click.option("--store", help="Read images from this raydata store (with --camera) and write the result into it.")
+@click.option("--camera", help="Camera name (in --store, or the name to give the result).")
+@click.option("--recording", type=click.Path(exists=True),
+              help="Read images from this MCAP / ROS 1 bag / ROS 2 bag directory (with --topic).")
+@click.option("--topic", help="With --recording: the image topic (sensor_msgs Image/CompressedImage, Foxglove images).")
+@click.option("--stride", type=int, default=1, show_default=True, help="Use every N-th store frame / recording image.")
+@click.option("--tags", type=click.Path(exists=True, dir_okay=False), help="Tag layout YAML: {family, tags: {ID: {size, world_from_tag}}}.")
+@click.option("--intrinsics", type=click.Path(exists=True, dir_okay=False), help="Camera intrinsics file (ROS/Kalibr/OpenCV/raydata).")
+@click.option("--poses", type=click.Path(exists=True), help="Robot base_from_ee poses: folder of N.yaml or one YAML/JSON.")
+@click.option("--ee-pose-key", help="With --store: the state key holding world_from_ee per frame, (N, 7) x y z qx qy qz qw "
+                                    "or (N, 16) row-major 4x4, metres (instead of --poses).")
+@click.option("--base-frame", help="With --recording: TF frame of the robot base (e.g. base_link).")
+@click.option("--ee-frame", help="With --recording: TF frame of the end effector (e.g. tool0); robot poses base_from_ee "
+                                 "come from TF at each image's stamp (instead of --poses).")
+@click.option("--mount", type=click.Choice(["static", "eye-to-hand", "eye-in-hand"]), default=None,
+              help="static: tags with known poses; eye-to-hand: tag on gripper; eye-in-hand: wrist camera. "
+                   "Default: static, or eye-in-hand when robot poses are given.")
+@click.option("--cols", type=int, help="Board columns (inner corners / dots / squares).")
+@click.option("--rows", type=int, help="Board rows.")
+@click.option("--spacing", type=float, help="Board square / dot spacing in metres.")
+@click.option("--marker", type=float, help="ChArUco marker edge in metres.")
+@click.option("--dictionary", default="DICT_5X5_100", show_default=True, help="ChArUco marker dictionary.")
+@click.option("--model", type=click.Choice(["plumb_bob", "rational_polynomial", "equidistant"]), default="plumb_bob",
+              show_default=True, help="Distortion model for --board.")
+@click.option("--refine-intrinsics", is_flag=True, help="Static mode: also refine focal lengths and principal point in BA.")
+@click.option("--max-rms", type=float, default=3.0, show_default=True, help="Reject frames above this rms (px).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), help="Write the calibration to this file.")
+@click.option("--format", "out_format", type=click.Choice(FORMATS), default="raydata", show_default=True)
+@click.option("--report", type=click.Path(file_okay=False), help="Write a PNG report per camera into this folder.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
+def calibrate(use_apriltag, board, images, store, camera, recording, topic, stride, tags, intrinsics, poses, ee_pose_key,
+              base_frame, ee_frame, mount, cols, rows, spacing, marker, dictionary, model, refine_intrinsics, max_rms,
+              output, out_format, report, as_json) -> None:
+    """Calibrate a camera: intrinsics from a board, or its pose from AprilTags (static, eye-to-hand, eye-in-hand).
+
+    \b
+    raydata calibrate --apriltag --images DIR --tags LAYOUT.yaml --intrinsics camera_info.yaml --json
+    raydata calibrate --board circles --cols 10 --rows 10 --spacing 0.0254 --images DIR -o cam.yaml
+    raydata calibrate --board circles ... --poses poses/ --intrinsics cam.yaml --mount eye-in-hand --json
+    raydata calibrate --apriltag --recording run.mcap --topic /wrist/image_raw --tags board.yaml \\
+        --base-frame base_link --ee-frame tool0 --json
+    """
+    from raydata.calib.boards import BoardSpec, calibrate_intrinsics
+    from raydata.calib.handeye import calibrate_eye_in_hand, calibrate_eye_to_hand, load_robot_poses
+    from raydata.calib.images import check_image_sizes, load_image_folder, load_store_camera
+
+    if not use_apriltag and board is None:
+        raise click.UsageError("choose --apriltag or --board")
+    if sum(x is not None for x in (images, store, recording)) != 1:
+        raise click.UsageError("give exactly one of --images DIR, --store S --camera C or --recording PATH --topic T")
+    if (recording is None) != (topic is None):
+        raise click.UsageError("--recording and --topic go together")
+    if (base_frame is None) != (ee_frame is None) or (ee_frame and recording is None):
+        raise click.UsageError("--base-frame and --ee-frame go together, with --recording")
+    if ee_frame and poses:
+        raise click.UsageError("give robot poses by --poses or --base-frame/--ee-frame (TF), not both")
+    if store is not None and not camera:
+        raise click.UsageError("--store needs --camera")
+    if ee_pose_key and store is None:
+        raise click.UsageError("--ee-pose-key reads robot poses from --store; with --images use --poses")
+    if ee_pose_key and poses:
+        raise click.UsageError("give robot poses by --poses or --ee-pose-key, not both")
+    rec = None
+    if recording:
+        rec = load_recording_camera(recording, topic, stride)
+        frames = rec.frames
+    else:
+        frames = load_image_folder(images) if images else load_store_camera(store, camera, stride)
+    world_from_ee = _store_ee_poses(store, ee_pose_key) if ee_pose_key else None
+    name = camera or (Path(images).name if images else rec.camera if rec else "camera")
+    spec = None
+    if board is not None:
+        if None in (cols, rows, spacing):
+            raise click.UsageError("--board needs --cols, --rows and --spacing")
+        spec = BoardSpec(board, cols, rows, spacing, marker, dictionary)
+    k_source = None
+    mode = mount or ("eye-in-hand" if poses or ee_pose_key or ee_frame else "static")
+
+    if use_apriltag and mode == "static":
+        from raydata.calib.apriltag import load_tag_layout
+        from raydata.calib.static import calibrate_static_camera
+
+        if tags is None:
+            raise click.UsageError("--apriltag needs --tags LAYOUT.yaml")
+        K, dist, k_source = _intrinsics(intrinsics, camera, rec)
+        result = calibrate_static_camera(frames, load_tag_layout(tags), K, dist, camera=name,
+                                         refine_intrinsics=refine_intrinsics, max_rms_px=max_rms)
+    elif poses is None and world_from_ee is None and ee_frame is None and spec is not None:
+        result = calibrate_intrinsics(frames, spec, model=model, camera=name, max_rms_px=max_rms)
+    else:
+        if poses is None and world_from_ee is None and ee_frame is None:
+            raise click.UsageError(f"--mount {mode} needs --poses (robot base_from_ee per frame), --ee-pose-key with --store, "
+                                   "or --base-frame/--ee-frame with --recording")
+        if use_apriltag and tags is None:
+            raise click.UsageError("--apriltag needs --tags LAYOUT.yaml")
+        size = check_image_sizes(frames)
+        if ee_frame:
+            robot, no_tf = rec.base_from_ee(base_frame, ee_frame)
+        else:
+            robot = load_robot_poses(poses) if poses else {f"frame {i}": T for i, T in enumerate(world_from_ee)}
+            no_tf = {}
+        K, dist, k_source = _intrinsics(intrinsics, camera, rec)
+        obs, missing = _target_observations(frames, tags, spec if not use_apriltag else None)
+        solve = calibrate_eye_in_hand if mode == "eye-in-hand" else calibrate_eye_to_hand
+        result = solve(obs, robot, K, dist, size, camera=name)
+        result.frames_rejected.update(missing)
+        result.frames_rejected.update({n: why for n, why in no_tf.items() if n in result.frames_rejected})
+
+    inputs = {"images": images, "store": store, "recording": recording, "topic": topic, "tags": tags,
+              "intrinsics": intrinsics, "poses": poses, "ee_pose_key": ee_pose_key, "base_frame": base_frame,
+              "ee_frame": ee_frame, "board": board}
+    if rec is not None and k_source:
+        result.extra["intrinsics_source"] = k_source
+    _finish(result, frames, store, camera, world_from_ee, output, out_format, report, as_json, inputs)
+
+
+def _store_ee_poses(store: str, key: str) -> np.ndarray:
+    """``world_from_ee (N, 4, 4)`` of every store frame from state ``key`` (see :func:`poses_from_state`)."""
+    from raydata.calib.handeye import poses_from_state
+    from raydata.store import StoreReader
+    from raydata.store import format as fmt
+
+    reader = StoreReader(store)
+    if key not in reader.state_keys:
+        raise CalibrationError(f"{store}: no state key {key!r} for the end-effector pose; state keys are {reader.state_keys}")
+    return poses_from_state(reader.lowdim(fmt.state_array(key)), f"{store}: {fmt.state_array(key)}")
+
+
+def _finish(result: CalibrationResult, frames, store, camera, world_from_ee, output, out_format, report, as_json,
+            inputs) -> None:
+    if report:
+        from raydata.calib.report import write_report
+
+        path = write_report(result, dict(frames), Path(report))
+        console_err.print(f"report: {path}")
+    if store:
+        _write_store(result, store, camera, world_from_ee, inputs)
+    if output:
+        save_calibration_file(output, result.to_calibration(), format=out_format)
+        console_err.print(f"wrote {output} ({out_format})")
+    if as_json:
+        print_json({"cameras": {result.camera: {k: v for k, v in result.to_json().items()}}})
+    else:
+        console_err.print(f"[bold]{result.camera}[/]: {result.method}, rms {result.reprojection_rms_px:.3f} px "
+                          f"(before refinement {result.rms_before_refinement_px}), frames used {len(result.frames_used)}, "
+                          f"rejected {len(result.frames_rejected)}")
+
+
+def _write_store(result: CalibrationResult, store: str, camera: str, world_from_ee: np.ndarray | None,
+                 inputs: dict) -> None:
+    from raydata.store import StoreReader, set_camera_geometry
+    from raydata.store import format as fmt
+
+    calibration = {
+        "method": result.method, "reprojection_rms_px": result.reprojection_rms_px,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "inputs": {k: v for k, v in inputs.items() if v}, "frames_used": len(result.frames_used),
+    }
+    if result.cam_from_world is not None:
+        pose = result.cam_from_world
+    elif result.cam_from_ee is not None:
+        # A wrist camera moves with the arm: cam_from_world(t) = cam_from_ee @ ee_from_world(t) for
+        # every frame, which needs the store's own end-effector poses (a poses file covers only the
+        # calibration views); refuse rather than guess.
+        if world_from_ee is None:
+            raise CalibrationError(f"{store}: writing an eye-in-hand result needs every frame's end-effector pose: "
+                                   "give --ee-pose-key STATE_KEY, or save it with -o and apply cam_from_ee when converting")
+        pose = result.cam_from_ee @ invert_transform(world_from_ee)
+        calibration["cam_from_ee"] = result.cam_from_ee.tolist()
+    else:
+        pose = StoreReader(store).lowdim(fmt.camera_array(camera, "cam_from_world"))
+        calibration["extrinsics"] = "unchanged"
+    set_camera_geometry(store, camera, intrinsics=result.K, cam_from_world=pose, distortion=result.distortion,
+                        calibration=calibration)
+    console_err.print(f"wrote calibration of {camera} into {store} and recomputed its rays")
+
+
+COMMANDS = [calibrate]

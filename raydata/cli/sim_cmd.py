@@ -1,0 +1,110 @@
+"""``raydata sim collect`` (scripted-expert demos) and ``raydata demo`` (the built-in pipeline run)."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from raydata.cli.common import console, parse_size, print_json, progress_bar
+
+
+def _cameras(value: str | None) -> list[str] | None:
+    return [c.strip() for c in value.split(",") if c.strip()] if value else None
+
+
+@click.group()
+def sim() -> None:
+    """Simulated demonstrations (robosuite): scripted experts, camera perturbation."""
+
+
+@sim.command()
+@click.argument("task")
+@click.option("--episodes", type=int, default=10, show_default=True, help="Successful demos to keep.")
+@click.option("-o", "--out", required=True, help="Output store (path or zarr URL); appended to if it exists.")
+@click.option("--cameras", help="Comma-separated MuJoCo camera names [default: agentview,sideview,robot0_eye_in_hand].")
+@click.option("--size", default="128x128", show_default=True, help="Rendered image size HxW.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of placements and perturbations.")
+@click.option("--hdf5", type=click.Path(dir_okay=False, path_type=Path), help="Also write robomimic-compatible HDF5 here.")
+@click.option("--perturb", is_flag=True, help="Perturb static cameras per episode (azimuth ±20°, elevation ±10°, distance ±10%).")
+@click.option("--azimuth", type=float, default=20.0, show_default=True, help="--perturb azimuth half-range (degrees).")
+@click.option("--elevation", type=float, default=10.0, show_default=True, help="--perturb elevation half-range (degrees).")
+@click.option("--distance", type=float, default=0.10, show_default=True, help="--perturb distance half-range (fraction).")
+@click.option("--patch-size", type=int, default=16, show_default=True, help="Ray-map patch size.")
+@click.option("--max-attempts", type=int, help="Give up after this many attempts [default: 3 x episodes].")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def collect(task: str, episodes: int, out: str, cameras: str | None, size: str, seed: int, hdf5: Path | None,
+            perturb: bool, azimuth: float, elevation: float, distance: float, patch_size: int,
+            max_attempts: int | None, as_json: bool) -> None:
+    """Run TASK's scripted expert (Lift, Stack, PickPlaceCan) and keep the successful demos.
+
+    Prints the expert's success rate; exits 1 if fewer than --episodes demos succeeded.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from raydata.sim.collect import Attempt, collect as run_collect
+    from raydata.sim.env import DEFAULT_CAMERAS
+    from raydata.sim.perturb import PerturbRanges
+    from raydata.sim.tasks import get_task
+
+    get_task(task)  # fail fast on an unknown task, before robosuite loads
+    with progress_bar() as bar:
+        tid = bar.add_task(f"{task} demos", total=episodes)
+
+        def on_attempt(a: Attempt) -> None:
+            if a.success:
+                bar.advance(tid)
+            else:
+                bar.console.print(f"[yellow]attempt {a.index} failed[/] after {a.steps} steps", highlight=False)
+
+        summary = run_collect(
+            task, episodes, out, cameras=_cameras(cameras) or DEFAULT_CAMERAS, size=parse_size(size) or (128, 128),
+            seed=seed, hdf5=hdf5, perturb=PerturbRanges(azimuth, elevation, distance) if perturb else None,
+            patch_size=patch_size, max_attempts=max_attempts, on_attempt=on_attempt,
+        )
+    d = summary.to_dict()
+    if as_json:
+        print_json(d)
+    else:
+        console.print(f"{out}: {d['episodes']} demos of {task} ({d['frames']} frames) from {d['attempts']} attempts; "
+                      f"expert success rate {d['expert_success_rate']:.0%}" + (f"; HDF5: {hdf5}" if hdf5 else ""))
+    sys.exit(0 if summary.successes >= episodes else 1)
+
+
+@click.command()
+@click.option("-o", "--out", "out_dir", default="raydata-demo", show_default=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for demo.zarr, demo.hdf5 and contact_sheet.png.")
+@click.option("--episodes", type=int, default=2, show_default=True, help="Scripted Lift demos to collect.")
+@click.option("--size", default="128x128", show_default=True, help="Rendered image size HxW.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def demo(out_dir: Path, episodes: int, size: str, seed: int, as_json: bool) -> None:
+    """The whole pipeline, no data needed: scripted Lift demos (agentview, sideview, eye-in-hand) ->
+    store with K, per-frame poses and rays -> validation -> summary and contact sheet PNG."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from raydata.sim.collect import Attempt
+    from raydata.sim.demo import run_demo
+
+    with progress_bar() as bar:
+        tid = bar.add_task("Lift demos", total=episodes)
+        result = run_demo(out_dir, episodes=episodes, size=parse_size(size) or (128, 128), seed=seed,
+                          on_attempt=lambda a: bar.advance(tid) if a.success else None)
+    s = result.summary
+    if as_json:
+        print_json({**s, "problems": result.problems, "contact_sheet": str(result.contact_sheet), "seconds": result.seconds})
+    else:
+        console.print(f"[bold]raydata demo[/] ({result.seconds:.1f} s)")
+        console.print(f"  expert: {s['episodes']}/{s['attempts']} Lift attempts succeeded ({s['expert_success_rate']:.0%})")
+        console.print(f"  store:  {result.store}: {s['store_episodes']} episodes, {s['store_frames']} frames, {s['stored_mb']} MB")
+        for cam, info in s["cameras"].items():
+            console.print(f"          {cam}: {info['height']}x{info['width']}, {info['mount']}, rays {info['height'] // info['patch_size']}x{info['width'] // info['patch_size']}x6")
+        console.print(f"  hdf5:   {result.hdf5} (robomimic layout; `raydata convert` re-renders it)")
+        console.print("  validate: " + ("[green]valid[/]" if not result.problems else f"[red]{len(result.problems)} problems[/]"))
+        for p in result.problems:
+            console.print(f"    {p}", highlight=False)
+        console.print(f"  contact sheet: {result.contact_sheet}")
+    sys.exit(1 if any(p.startswith("error") for p in result.problems) else 0)
+
+
+COMMANDS = [sim, demo]

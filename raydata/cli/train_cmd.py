@@ -1,0 +1,141 @@
+"""``raydata train rayvit`` (the reference RayViT trainer) and ``raydata embed-tasks``."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import click
+
+from raydata.cli.common import console_err, print_json
+
+
+@click.group("train")
+def train_group() -> None:
+    """Train policies on raydata stores."""
+
+
+@train_group.command("rayvit")
+@click.option("--store", required=True, help="Store URL (local path or fsspec URL).")
+@click.option("--preset", type=click.Choice(["paper", "tiny"]), default="paper", show_default=True,
+              help="paper: the paper's hyper-parameters; tiny: CPU smoke-test sizes.")
+@click.option("--encoder", type=click.Choice(["rayvit", "rayvit-cls", "rgb"]), default=None, help="[default: rayvit]")
+@click.option("--backbone", default=None, help="timm model name [default: vit_small_patch16_dinov3].")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None, help="Backbone state dict (.safetensors/.pt).")
+@click.option("--steps", type=int, default=None, help="Optimiser steps (overrides --epochs).")
+@click.option("--epochs", type=float, default=None, help="Epochs over the store's frames.")
+@click.option("--batch-size", type=int, default=None, help="Global batch per optimiser step.")
+@click.option("--grad-accum", type=int, default=None, help="Micro-batches per optimiser step.")
+@click.option("--lr", type=float, default=None)
+@click.option("--cameras", default=None, help="Comma-separated cameras [default: all].")
+@click.option("--anchor-camera", default=None, help="Cross-view loss anchor [default: the eye-in-hand camera].")
+@click.option("--cos-weight", type=float, default=None, help="Cross-view cosine loss weight (0 disables) [default: 0.01].")
+@click.option("--cos-layer", type=int, default=None, help="1-based block for the cosine loss [default: 10].")
+@click.option("--workers", type=int, default=None, help="DataLoader workers.")
+@click.option("--cache-dir", default=None, help="Decoded image cache [default: OUT/cache].")
+@click.option("--augment/--no-augment", default=None, help="Colour jitter.")
+@click.option("--compile/--no-compile", "compile_", default=None, help="torch.compile the model.")
+@click.option("--device", default=None, help="cpu, cuda, cuda:1 [default: cuda when available].")
+@click.option("--seed", type=int, default=None)
+@click.option("--out", default=None, help="Run folder [default: runs/rayvit].")
+@click.option("--log-every", type=int, default=None, help="Steps between metrics rows.")
+@click.option("--ckpt-every", type=int, default=None, help="Steps between checkpoints.")
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoints/last.pt.")
+@click.option("--dry-run", is_flag=True, help="Resolve the config and build the model, do not train.")
+@click.option("--json", "as_json", is_flag=True, help="Print the config and parameter counts as JSON.")
+def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | None, weights: str | None,
+               steps: int | None, epochs: float | None, batch_size: int | None, grad_accum: int | None,
+               lr: float | None, cameras: str | None, anchor_camera: str | None, cos_weight: float | None,
+               cos_layer: int | None, workers: int | None, cache_dir: str | None, augment: bool | None,
+               compile_: bool | None, device: str | None, seed: int | None, out: str | None,
+               log_every: int | None, ckpt_every: int | None, resume: bool,
+               dry_run: bool, as_json: bool) -> None:
+    """Train a RayViT / RayViT-cls / RGB encoder with the xLSTM diffusion policy on STORE.
+
+    Multi-GPU: torchrun --nproc_per_node N $(which raydata) train rayvit --store S ...
+    """
+    from raydata.train.config import preset as make_preset
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    cfg = make_preset(preset)
+    cfg.data.store = store
+    overrides = [
+        (cfg.encoder, "name", encoder), (cfg.encoder, "backbone", backbone), (cfg.encoder, "weights", weights),
+        (cfg.encoder, "anchor_camera", anchor_camera), (cfg.encoder, "cos_weight", cos_weight),
+        (cfg.encoder, "cos_layer", cos_layer), (cfg.optim, "batch_size", batch_size),
+        (cfg.optim, "grad_accum", grad_accum), (cfg.optim, "lr", lr), (cfg.optim, "seed", seed),
+        (cfg.data, "num_workers", workers), (cfg.data, "cache_dir", cache_dir), (cfg.data, "augment", augment),
+        (cfg.run, "compile", compile_), (cfg.run, "device", device), (cfg.run, "out", out),
+        (cfg.run, "log_every", log_every), (cfg.run, "ckpt_every", ckpt_every),
+    ]
+    for section, name, value in overrides:
+        if value is not None:
+            setattr(section, name, value)
+    if backbone is not None and preset == "tiny":
+        cfg.encoder.backbone_kwargs = {}
+    if cameras:
+        cfg.data.cameras = [c.strip() for c in cameras.split(",") if c.strip()]
+    if steps is not None:
+        cfg.optim.steps, cfg.optim.epochs = steps, None
+    elif epochs is not None:
+        cfg.optim.steps, cfg.optim.epochs = None, epochs
+    cfg.validate()
+
+    if dry_run:
+        from raydata.store import StoreReader
+        from raydata.train.loop import build_model
+
+        model, meta = build_model(cfg, StoreReader(store))
+        report = {"config": cfg.to_dict(), "parameters": model.param_counts(),
+                  "cameras": meta["cameras"], "anchor_camera": meta["anchor"], "image_size": meta["image_size"],
+                  "backbone_weights": meta["weights_info"]}
+        if as_json:
+            print_json(report)
+        else:
+            for k, v in report["parameters"].items():
+                console_err.print(f"{k:>14}: {v / 1e6:8.3f} M")
+            console_err.print(f"backbone weights: {meta['weights_info']}")
+        return
+
+    from raydata.train.loop import train
+
+    result = train(cfg, resume=resume, progress=True)
+    summary = {"out": str(result.out), "step": result.step, "checkpoint": str(result.checkpoint),
+               "final_loss": result.losses[-1] if result.losses else None}
+    if as_json:
+        print_json(summary)
+    else:
+        console_err.print(f"trained {result.step} steps; checkpoint {result.checkpoint}")
+
+
+@click.command("embed-tasks")
+@click.argument("store")
+@click.option("--clip", "clip_weights", type=click.Path(exists=True), default=None,
+              help="Local CLIP weights: open_clip checkpoint file or transformers CLIP folder.")
+@click.option("--model", "model_name", default="ViT-B-32", show_default=True, help="open_clip model name.")
+@click.option("--json", "as_json", is_flag=True)
+def embed_tasks_cmd(store: str, clip_weights: str | None, model_name: str, as_json: bool) -> None:
+    """Write frozen CLIP text embeddings of the store's tasks into meta/task_embedding.
+
+    Without --clip a deterministic PLACEHOLDER embedding (hash-seeded, not a language model) is written
+    and labelled as such in the attrs.
+    """
+    from raydata.store import StoreReader
+    from raydata.train.language import clip_embeddings, placeholder_embeddings, write_task_embeddings
+
+    tasks = StoreReader(store).tasks
+    if clip_weights:
+        emb = clip_embeddings(tasks, clip_weights, model_name)
+        provenance = {"model": f"clip {model_name}", "weights": str(Path(clip_weights).resolve()), "placeholder": False}
+    else:
+        emb = placeholder_embeddings(tasks)
+        provenance = {"model": "placeholder: sha256-seeded unit vectors", "placeholder": True}
+        console_err.print("[yellow]no --clip weights: writing PLACEHOLDER task embeddings (not CLIP)[/]")
+    write_task_embeddings(store, emb, provenance)
+    if as_json:
+        print_json({"store": store, "tasks": tasks, "shape": list(emb.shape), **provenance})
+    else:
+        console_err.print(f"wrote meta/task_embedding {emb.shape} for {len(tasks)} task(s)")
+
+
+COMMANDS = [train_group, embed_tasks_cmd]

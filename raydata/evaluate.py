@@ -1,0 +1,379 @@
+"""Closed-loop evaluation on robosuite: success under the training cameras (Default) and under
+perturbed static cameras (Variant), the RayViT paper's protocol (``../shared/RAYVIT.md``).
+
+Any object satisfying :class:`ChunkPolicy` can be evaluated: the trained
+:class:`raydata.train.rollout.Policy` (through :class:`TrainedPolicy`) and the scripted experts
+(:class:`ExpertPolicy`, which validates the harness itself). Each observation carries every
+camera's *current* K and ``cam_from_world`` in the policy's world frame, so a ray-conditioned
+policy computes its rays from the cameras it actually sees.
+
+Episode ``i`` of every condition starts from the same object placement (robosuite draws placements
+from numpy's global generator, seeded per episode), so the drop Default − Variant measures the
+cameras, not the luck of the draw. Variant cameras are drawn with :func:`raydata.sim.perturb.perturb_cameras`
+after each ``reset`` (the environment never hard-resets, which would reload the XML and drop the edit).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence
+
+import mujoco
+import numpy as np
+
+from raydata.errors import RaydataError
+from raydata.sim.cameras import CameraRig, camera_intrinsics
+from raydata.sim.cameras import cam_from_world as mujoco_cam_from_world
+from raydata.sim.env import DEFAULT_CAMERAS, SimEnv
+from raydata.sim.errors import SimError
+from raydata.sim.frames import ROBOT_BASE, frame_from_world
+from raydata.sim.perturb import PerturbRanges
+from raydata.sim.tasks import TASKS, SimTask
+
+CONDITIONS = ("default", "variant")
+MUJOCO_WORLD = "mujoco_world"  # the world_frame name of stores expressed in MuJoCo's world
+
+
+class EvalError(RaydataError):
+    """An evaluation that cannot run: unknown task or condition, missing checkpoint, camera or frame mismatch."""
+
+
+@dataclass
+class Observation:
+    """What a policy sees at a re-planning step. Poses are OpenCV ``cam_from_world`` (4x4, metres)
+    in the policy's world frame; ``env_obs`` is robosuite's observation dict (for scripted experts)."""
+
+    images: dict[str, np.ndarray]  # (H, W, 3) uint8, row 0 at the top; {} if the policy uses no images
+    intrinsics: dict[str, np.ndarray]  # (3, 3) K of that image, pixels
+    cam_from_world: dict[str, np.ndarray]  # (4, 4)
+    task: str  # the language instruction
+    env_obs: dict[str, Any]
+    step: int  # control steps executed so far in the episode
+
+
+class ChunkPolicy(Protocol):
+    """Observation -> action chunk ``(H, A)``; the harness executes it open-loop, then re-plans."""
+
+    name: str
+    cameras: Sequence[str]  # cameras to render for it
+    image_size: tuple[int, int]  # (H, W) to render at
+    world_frame: str  # frame of the poses it expects: a body name (e.g. robot0_base) or "mujoco_world"
+    uses_images: bool  # False: render only each episode's first frame (rendering is ~85 % of CPU time)
+
+    def reset(self, sim: SimEnv, seed: int) -> None: ...
+
+    def __call__(self, obs: Observation) -> np.ndarray: ...
+
+
+class ExpertPolicy:
+    """A task's scripted expert as a policy: chunks of one action, i.e. closed loop. It acts on
+    robosuite's object observations, so it needs no images (camera geometry still comes every step)."""
+
+    uses_images = False
+
+    def __init__(self, cameras: Sequence[str] = DEFAULT_CAMERAS, image_size: tuple[int, int] = (128, 128),
+                 world_frame: str = ROBOT_BASE) -> None:
+        self.name = "scripted expert"
+        self.cameras = list(cameras)
+        self.image_size = image_size
+        self.world_frame = world_frame
+        self._expert: Callable[[dict[str, Any]], np.ndarray] | None = None
+
+    def reset(self, sim: SimEnv, seed: int) -> None:
+        self._expert = sim.task.expert(sim.env)  # the plan reads the freshly placed objects
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        assert self._expert is not None, "reset() first"
+        return self._expert(obs.env_obs)[None]
+
+
+class TrainedPolicy:
+    """A :class:`raydata.train.rollout.Policy` checkpoint; its diffusion noise is seeded per episode."""
+
+    uses_images = True
+
+    def __init__(self, policy: Any, world_frame: str, name: str = "policy") -> None:
+        import torch
+
+        self.policy = policy
+        self.name = name
+        self.cameras = list(policy.cameras)
+        self.image_size = tuple(policy.meta["image_size"])
+        self.world_frame = world_frame
+        self._generator = torch.Generator(device=policy.device)
+
+    @classmethod
+    def load(cls, checkpoint: str | Path, device: str | None = None, world_frame: str | None = None) -> TrainedPolicy:
+        """Load ``checkpoint`` (a ``.pt`` file, a run folder or its ``checkpoints/`` folder).
+
+        The world frame comes from ``world_frame``, else the checkpoint's metadata, else the attrs
+        of the store it was trained on.
+        """
+        from raydata.train.rollout import Policy
+
+        path = resolve_checkpoint(checkpoint)
+        policy = Policy.load(path, device=device)
+        frame = world_frame or policy.meta.get("world_frame") or _store_world_frame(policy.meta, path)
+        return cls(policy, frame, name=str(path))
+
+    def reset(self, sim: SimEnv, seed: int) -> None:
+        action_dim = int(self.policy.meta["action_dim"])
+        if action_dim != sim.env.action_dim:
+            raise EvalError(f"{self.name}: policy outputs {action_dim}-D actions, {sim.task.name} takes "
+                            f"{sim.env.action_dim}-D (robosuite OSC_POSE)")
+        if sim.task.instruction not in self.policy.tasks:
+            raise EvalError(f"{self.name}: task instruction {sim.task.instruction!r} of {sim.task.name} was not "
+                            f"in the training store; its tasks are {self.policy.tasks}")
+        self._generator.manual_seed(seed)
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        return self.policy(obs.images, obs.intrinsics, obs.cam_from_world, obs.task, generator=self._generator)
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """The ``.pt`` file for a file, a run folder (``checkpoints/last.pt``) or a checkpoints folder."""
+    p = Path(path)
+    for candidate in (p, p / "checkpoints" / "last.pt", p / "last.pt"):
+        if candidate.is_file():
+            return candidate
+    raise EvalError(f"checkpoint {p} not found (looked for {p}, {p / 'checkpoints' / 'last.pt'}, {p / 'last.pt'})")
+
+
+def _store_world_frame(meta: dict[str, Any], checkpoint: Path) -> str:
+    from raydata.store import StoreReader
+
+    store = meta.get("store")
+    try:
+        return str(StoreReader(store).info["world_frame"])
+    except Exception as exc:  # gone, moved or unreadable: the user must say which frame
+        raise EvalError(f"{checkpoint}: its metadata has no world_frame and its training store {store!r} cannot "
+                        f"be read ({exc}); pass --world-frame (e.g. {ROBOT_BASE} or {MUJOCO_WORLD})") from None
+
+
+@dataclass
+class EpisodeRecord:
+    """One evaluation episode. ``perturbation``: per perturbed camera, the drawn change;
+    ``look_at``: the orbit centre in the policy's world frame (metres); ``cam_from_world``: the poses
+    of the first observation."""
+
+    condition: str
+    episode: int
+    seed: int
+    success: bool
+    steps: int
+    replans: int
+    seconds: float
+    perturbation: dict[str, dict[str, float]] = field(default_factory=dict)
+    look_at: dict[str, list[float]] = field(default_factory=dict)
+    cam_from_world: dict[str, list[list[float]]] = field(default_factory=dict)
+
+
+@dataclass
+class EvalResult:
+    task: str
+    policy: str
+    episodes: int
+    conditions: list[str]
+    ranges: PerturbRanges
+    seed: int
+    max_steps: int
+    world_frame: str
+    records: list[EpisodeRecord] = field(default_factory=list)
+    first_observation: dict[str, Observation] = field(default_factory=dict)  # condition -> episode 0, step 0
+
+    def success_rate(self, condition: str) -> float | None:
+        rows = [r for r in self.records if r.condition == condition]
+        return sum(r.success for r in rows) / len(rows) if rows else None
+
+    @property
+    def drop(self) -> float | None:
+        """Default − Variant success rate (fraction); None unless both ran."""
+        d, v = self.success_rate("default"), self.success_rate("variant")
+        return None if d is None or v is None else d - v
+
+    def to_dict(self) -> dict[str, Any]:
+        summary = {}
+        for c in self.conditions:
+            rows = [r for r in self.records if r.condition == c]
+            summary[c] = {"success_rate": self.success_rate(c), "successes": sum(r.success for r in rows),
+                          "episodes": len(rows), "mean_steps": float(np.mean([r.steps for r in rows])) if rows else None}
+        return {"task": self.task, "policy": self.policy, "episodes": self.episodes, "seed": self.seed,
+                "max_steps": self.max_steps, "world_frame": self.world_frame, "ranges": asdict(self.ranges),
+                "conditions": summary, "drop": self.drop, "records": [asdict(r) for r in self.records]}
+
+
+def get_eval_task(name: str) -> SimTask:
+    task = TASKS.get(name)
+    if task is None:
+        raise EvalError(f"unknown task {name!r}; raydata evaluates on: {', '.join(TASKS)}")
+    return task
+
+
+def _rig_frame(world_frame: str) -> str | None:
+    return None if world_frame == MUJOCO_WORLD else world_frame
+
+
+class _Session:
+    """One condition's environment and camera rig, built for a policy."""
+
+    def __init__(self, task: SimTask, policy: ChunkPolicy, condition: str, ranges: PerturbRanges, seed: int) -> None:
+        try:
+            self.sim = SimEnv(task, list(policy.cameras), tuple(policy.image_size), seed=seed,
+                              perturb=ranges if condition == "variant" else None)
+        except SimError as exc:
+            raise EvalError(f"{policy.name} cannot observe {task.name}: {exc}") from None
+        frame = _rig_frame(policy.world_frame)
+        try:
+            frame_from_world(self.sim.model, self.sim.data, frame)
+        except SimError:
+            self.sim.close()
+            raise EvalError(f"{policy.name} expects poses in world frame {policy.world_frame!r}, which {task.name} "
+                            f"lacks (use a body name such as {ROBOT_BASE} or {MUJOCO_WORLD})") from None
+        self.frame = frame
+        self.rig = self.sim.rig if self.sim.rig.frame == frame else CameraRig(
+            self.sim.model, list(policy.cameras), *policy.image_size, frame=frame)
+
+    def observe(self, env_obs: dict[str, Any], step: int, render: bool) -> Observation:
+        model, data = self.sim.model, self.sim.data
+        mujoco.mj_forward(model, data)  # robosuite leaves positions one integration step stale
+        if render:
+            views = self.rig.capture(data)
+            images = {n: v.rgb for n, v in views.items()}
+            K = {n: v.intrinsics for n, v in views.items()}
+            poses = {n: v.cam_from_world for n, v in views.items()}
+        else:  # the same geometry as CameraRig.capture, without the render
+            world_from_frame = np.linalg.inv(frame_from_world(model, data, self.frame))
+            images = {}
+            K = {n: camera_intrinsics(model, c, self.rig.height, self.rig.width) for n, c in zip(self.rig.names, self.rig.ids)}
+            poses = {n: mujoco_cam_from_world(data, c) @ world_from_frame for n, c in zip(self.rig.names, self.rig.ids)}
+        return Observation(images=images, intrinsics=K, cam_from_world=poses,
+                           task=self.sim.task.instruction, env_obs=env_obs, step=step)
+
+    def look_at(self) -> dict[str, list[float]]:
+        """The orbit centres of the perturbed cameras in the rig's frame."""
+        T = frame_from_world(self.sim.model, self.sim.data, self.frame)
+        return {n: (T[:3, :3] @ p + T[:3, 3]).tolist() for n, p in self.sim.look_at.items()}
+
+    def close(self) -> None:
+        if self.rig is not self.sim.rig:
+            self.rig.close()
+        self.sim.close()
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The seed of episode ``episode``'s placement, perturbation and policy noise (same in every condition)."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+def run_episode(session: _Session, policy: ChunkPolicy, condition: str, episode: int, seed: int,
+                max_steps: int) -> tuple[EpisodeRecord, Observation]:
+    """Reset, perturb (Variant), then alternate: observe, predict a chunk, execute it open-loop.
+    Ends at the first step the task's success check holds, or after ``max_steps`` control steps."""
+    sim = session.sim
+    t0 = time.perf_counter()
+    s = episode_seed(seed, episode)
+    np.random.seed(s)  # robosuite's placement samplers draw from numpy's global generator
+    env_obs = sim.reset(np.random.default_rng(s))
+    policy.reset(sim, s)
+    steps = replans = 0
+    success = False
+    first: Observation | None = None
+    while steps < max_steps and not success:
+        obs = session.observe(env_obs, steps, render=policy.uses_images or first is None)
+        first = first or obs
+        chunk = np.asarray(policy(obs), dtype=np.float64)
+        replans += 1
+        if chunk.ndim != 2 or chunk.shape[1] != sim.env.action_dim or len(chunk) == 0:
+            raise EvalError(f"{policy.name} returned an action chunk of shape {chunk.shape}; "
+                            f"expected (H, {sim.env.action_dim})")
+        for action in chunk:
+            env_obs = sim.step(action)
+            steps += 1
+            success = sim.success()
+            if success or steps >= max_steps:
+                break
+    assert first is not None
+    record = EpisodeRecord(
+        condition=condition, episode=episode, seed=s, success=success, steps=steps, replans=replans,
+        seconds=time.perf_counter() - t0,
+        perturbation={n: asdict(p) for n, p in sim.last_perturbation.items()} if condition == "variant" else {},
+        look_at=session.look_at() if condition == "variant" else {},
+        cam_from_world={n: T.tolist() for n, T in first.cam_from_world.items()},
+    )
+    return record, first
+
+
+def evaluate(policy: ChunkPolicy, task_name: str, episodes: int = 10, conditions: Sequence[str] = CONDITIONS,
+             ranges: PerturbRanges = PerturbRanges(), seed: int = 0, max_steps: int | None = None,
+             on_episode: Callable[[EpisodeRecord], None] | None = None) -> EvalResult:
+    """Evaluate ``policy`` on ``task_name`` for ``episodes`` episodes per condition.
+
+    ``max_steps`` defaults to twice the task's expert attempt limit (control steps at 20 Hz).
+    """
+    task = get_eval_task(task_name)
+    unknown = [c for c in conditions if c not in CONDITIONS]
+    if unknown or not conditions:
+        raise EvalError(f"unknown condition(s) {unknown or list(conditions)}; choose from {', '.join(CONDITIONS)}")
+    if episodes < 1:
+        raise EvalError(f"episodes must be >= 1, got {episodes}")
+    limit = max_steps or 2 * task.max_steps
+    result = EvalResult(task=task.name, policy=policy.name, episodes=episodes, conditions=list(conditions),
+                        ranges=ranges, seed=seed, max_steps=limit, world_frame=policy.world_frame)
+    for condition in conditions:
+        session = _Session(task, policy, condition, ranges, seed)
+        try:
+            for e in range(episodes):
+                record, first = run_episode(session, policy, condition, e, seed, limit)
+                result.records.append(record)
+                result.first_observation.setdefault(condition, first)
+                if on_episode:
+                    on_episode(record)
+        finally:
+            session.close()
+    return result
+
+
+def eval_figure(result: EvalResult, out: str | Path, patch_size: int = 16) -> Path:
+    """A PNG: per camera, the first frame of episode 0 under each condition with its ray-direction
+    map, and every camera's frustum per condition in the world frame. Returns ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from raydata.geometry import patch_rays
+    from raydata.viz import plot_frustums, ray_map_rgb
+
+    conds = [c for c in result.conditions if c in result.first_observation]
+    cams = list(result.first_observation[conds[0]].images)
+    cols = 2 * len(conds)
+    fig = plt.figure(figsize=(2.0 * cols + 4.0, 2.1 * max(len(cams), 2)))
+    grid = fig.add_gridspec(len(cams), cols + 2)
+    frustums: dict[str, tuple[np.ndarray, np.ndarray, int, int]] = {}
+    for row, cam in enumerate(cams):
+        for i, cond in enumerate(conds):
+            obs = result.first_observation[cond]
+            rgb, K, pose = obs.images[cam], obs.intrinsics[cam], obs.cam_from_world[cam]
+            h, w = rgb.shape[:2]
+            p = patch_size if h % patch_size == 0 and w % patch_size == 0 else 1
+            panels = [(rgb, f"{cam}\n{cond}"), (ray_map_rgb(patch_rays(K, pose, h, w, p), (h, w)), f"{cond} rays")]
+            for j, (img, title) in enumerate(panels):
+                ax = fig.add_subplot(grid[row, 2 * i + j])
+                ax.imshow(img)
+                ax.set_xticks([])
+                ax.set_yticks([])
+                ax.set_title(title, fontsize=7)
+            frustums[f"{cam} ({cond})"] = (K, pose, h, w)
+    ax3 = fig.add_subplot(grid[:, cols:], projection="3d")
+    plot_frustums(ax3, frustums)
+    ax3.set_title(f"cameras, world frame ({result.world_frame})", fontsize=8)
+    rates = ", ".join(f"{c} {result.success_rate(c):.0%}" for c in result.conditions)
+    fig.suptitle(f"{result.task}: {result.policy} — {rates}", fontsize=9)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -1,0 +1,30 @@
+"""The stored world frame of simulator data: the robot base, as DESIGN.md's default.
+
+MuJoCo's world origin is an arena detail (robosuite puts it under the table); the robot base is
+what real datasets are expressed in. Stores therefore hold ``cam_from_base = cam_from_world @
+world_from_base`` and proprio in the base frame, and record ``world_from_base`` so users can go
+back to MuJoCo's world.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from raydata.geometry import invert_transform, make_transform
+from raydata.sim.errors import SimError
+
+ROBOT_BASE = "robot0_base"  # robosuite's body name of the first robot's base (1.0 to 1.5)
+
+
+def world_from_body(model: mujoco.MjModel, data: mujoco.MjData, name: str) -> np.ndarray:
+    """The pose (4x4, metres) of body ``name`` in MuJoCo's world (valid after ``mj_forward``)."""
+    bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+    if bid < 0:
+        raise SimError(f"model has no body {name!r} to use as the world frame (not a robosuite robot?)")
+    return make_transform(data.xmat[bid].reshape(3, 3), data.xpos[bid])
+
+
+def frame_from_world(model: mujoco.MjModel, data: mujoco.MjData, frame: str | None) -> np.ndarray:
+    """``frame_from_world`` for a body name; identity for ``None`` (MuJoCo's world)."""
+    return np.eye(4) if frame is None else invert_transform(world_from_body(model, data, frame))

@@ -1,0 +1,323 @@
+"""The training loop, top to bottom (in the spirit of nanoGPT's train.py).
+
+Single process: ``raydata train rayvit --store S``. Many GPUs / nodes: ``torchrun --nproc_per_node N
+$(which raydata) train rayvit --store S``; torchrun's RANK / WORLD_SIZE / LOCAL_RANK select DDP.
+``batch_size`` is the global batch per optimiser step (split over ranks and accumulation steps).
+
+Reproducibility: the frame order comes from :class:`BatchIndexSampler` (seed, position) and the
+diffusion noise / sigmas / augmentation of step ``s`` from a generator seeded by ``(seed, s)``,
+drawn for the whole global batch and sliced per rank. So a resumed run continues the same loss
+curve, and N ranks compute the same losses as one process with the same global batch.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import csv
+import logging
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+from torch.utils.data import DataLoader
+
+from raydata.store import StoreReader
+from raydata.train.config import ConfigError, TrainConfig
+from raydata.train.data import BatchIndexSampler, StoreDataset, anchor_camera, color_jitter, load_arrays, pick_cameras
+from raydata.train.diffusion import sample_training_sigmas
+from raydata.train.policy import RayViTPolicy
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_DIR = "checkpoints"
+LAST = "last.pt"
+METRICS = ["step", "epoch", "loss", "loss_il", "loss_cos", "lr", "samples_per_s"]
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    step: int
+    losses: list[float] = field(default_factory=list)   # per optimiser step, mean over ranks
+    checkpoint: Path | None = None
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device: torch.device) -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return Dist()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, dict[str, Any]]:
+    """The policy for a store, and the metadata a rollout needs to rebuild it without the store."""
+    cameras = pick_cameras(reader, cfg.data.cameras)
+    anchor = anchor_camera(reader, cameras, cfg.encoder.anchor_camera)
+    if anchor is None and cfg.encoder.cos_weight > 0 and len(cameras) > 1:
+        log.warning("no eye-in-hand camera among %s: cross-view cosine loss disabled (pass --anchor-camera)", cameras)
+    stats = reader.stats("action")
+    first = reader.cameras[cameras[0]]
+    meta = {
+        "cameras": cameras, "anchor": anchor, "image_size": [first["height"], first["width"]],
+        "action_dim": int(np.asarray(stats.mean).size),
+        "camera_info": {c: {"patch_size": reader.cameras[c]["patch_size"], "distortion": reader.cameras[c].get("distortion")}
+                        for c in cameras},
+        "tasks": reader.tasks, "store": reader.url,
+    }
+    model = RayViTPolicy(cfg, tuple(meta["image_size"]), cameras, meta["action_dim"], anchor,
+                         torch.as_tensor(np.asarray(stats.mean)), torch.as_tensor(np.asarray(stats.std)))
+    meta["weights_info"] = model.encoder.weights_info
+    return model, meta
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW; weight decay on matrices only (not biases, norms, tokens or position embeddings)."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in params if p.dim() >= 2 and p.shape[:2] != (1, 1)]
+    decay_ids = {id(p) for p in decay}
+    rest = [p for p in params if id(p) not in decay_ids]
+    o = cfg.optim
+    return torch.optim.AdamW([{"params": decay, "weight_decay": o.weight_decay}, {"params": rest, "weight_decay": 0.0}],
+                             lr=o.lr, betas=tuple(o.betas))
+
+
+@torch.no_grad()
+def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
+    """EMA with warm-up (timm ModelEmaV3): the decay ramps as (1 + step) / (10 + step) up to ``decay``."""
+    decay = min(decay, (1 + step) / (10 + step))
+    for e, p in zip(ema.parameters(), model.parameters()):
+        e.lerp_(p.detach(), 1 - decay)
+    for e, b in zip(ema.buffers(), model.buffers()):
+        e.copy_(b)
+
+
+def step_noise(seed: int, step: int, micro: int, batch: int, horizon: int, action_dim: int, views: int,
+               cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    """Sigmas, noise and jitter parameters of one global micro-batch, a pure function of (seed, step, micro)."""
+    g = torch.Generator().manual_seed((seed * 1_000_003 + step) * 1024 + micro)
+    p = cfg.policy
+    return {
+        "sigma": sample_training_sigmas(batch, p.sigma_loc, p.sigma_scale, p.sigma_min, p.sigma_max, generator=g),
+        "noise": torch.randn((batch, horizon, action_dim), generator=g),
+        "jitter": torch.rand((batch, views, 3), generator=g) * 2 - 1,
+    }
+
+
+def rng_state() -> dict[str, Any]:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(path: Path, **payload: Any) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)  # a kill mid-save never corrupts the previous checkpoint
+
+
+def _model_sections(cfg: TrainConfig) -> dict[str, Any]:
+    d = cfg.to_dict()
+    enc = {k: v for k, v in d["encoder"].items() if k not in ("weights", "cos_weight")}
+    return {"encoder": enc, "policy": d["policy"], "cameras": d["data"]["cameras"]}
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> TrainResult:
+    cfg.validate()
+    # -- devices and processes ---------------------------------------------------------------------
+    device = torch.device(cfg.run.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    ddp = setup_distributed(device)
+    if device.type == "cuda":
+        device = torch.device("cuda", ddp.local_rank)
+        torch.cuda.set_device(device)
+    torch.manual_seed(cfg.optim.seed + ddp.rank)
+    out = Path(cfg.run.out)
+    ckpt_dir = out / CHECKPOINT_DIR
+    if ddp.main:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        cfg.save(out / "config.json")
+
+    # -- data --------------------------------------------------------------------------------------
+    reader = StoreReader(cfg.data.store)
+    model, meta = build_model(cfg, reader)
+    o, p = cfg.optim, cfg.policy
+    micro_global = o.batch_size // o.grad_accum               # frames per micro-step, all ranks
+    if micro_global % ddp.world:
+        raise ConfigError(f"batch {o.batch_size} / grad_accum {o.grad_accum} is not divisible by {ddp.world} ranks")
+    local = micro_global // ddp.world
+    cache_dir = cfg.data.cache_dir or str(out / "cache")
+    with_rays = model.encoder.ray_mlp is not None
+
+    def arrays() -> Any:
+        return load_arrays(reader, meta["cameras"], p.horizon, with_rays, p.lang_dim, cache_dir,
+                           model.action_mean.numpy(), model.action_std.numpy())
+
+    if ddp.world > 1:  # rank 0 decodes the cache, the others then open it
+        if ddp.main:
+            data = arrays()
+        dist.barrier()
+        if not ddp.main:
+            data = arrays()
+    else:
+        data = arrays()
+    dataset = StoreDataset(data)
+    meta["task_embedding"] = data.lang
+
+    # -- model, optimiser, EMA ---------------------------------------------------------------------
+    model.to(device)
+    ema = copy.deepcopy(model).requires_grad_(False).eval()
+    optimizer = make_optimizer(model, cfg)
+    step = 0
+    last = ckpt_dir / LAST
+    if resume and last.exists():
+        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        if _model_sections(TrainConfig.from_dict(ckpt["config"])) != _model_sections(cfg):
+            raise ConfigError(f"{last}: checkpoint was trained with a different model config; use another --out")
+        model.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step = int(ckpt["step"])
+        set_rng_state(ckpt["rng"])
+        log.info("resumed from %s at step %d", last, step)
+    elif resume:
+        log.warning("--resume: no checkpoint at %s, starting from scratch", last)
+
+    sampler = BatchIndexSampler(len(dataset), micro_global, o.seed, ddp.rank, ddp.world, start=step * o.grad_accum)
+    steps_per_epoch = max(1, sampler.batches_per_epoch // o.grad_accum)
+    total_steps = o.steps if o.steps is not None else math.ceil(o.epochs * steps_per_epoch)
+    loader = DataLoader(dataset, batch_size=None, sampler=sampler, num_workers=cfg.data.num_workers,
+                        pin_memory=device.type == "cuda", persistent_workers=cfg.data.num_workers > 0,
+                        prefetch_factor=4 if cfg.data.num_workers > 0 else None)
+    train_model: torch.nn.Module = model
+    if ddp.world > 1:
+        train_model = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
+    if cfg.run.compile:
+        train_model = torch.compile(train_model)
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda" and cfg.run.bf16)
+
+    # -- logging -----------------------------------------------------------------------------------
+    metrics_path = out / "metrics.csv"
+    tb = None
+    if ddp.main:
+        _truncate_metrics(metrics_path, step)
+        if cfg.run.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            tb = SummaryWriter(str(out / "tensorboard"))
+    bar = None
+    if progress and ddp.main:
+        from raydata.cli.common import progress_bar
+        bar = progress_bar()
+        bar.start()
+        task = bar.add_task(f"train {cfg.encoder.name}", total=total_steps, completed=step)
+
+    # -- the loop ----------------------------------------------------------------------------------
+    result = TrainResult(out=out, step=step)
+    batches = iter(loader)
+    model.train()
+    t0, samples = time.perf_counter(), 0
+    while step < total_steps:
+        sums = torch.zeros(3)
+        for micro in range(o.grad_accum):
+            batch = {k: v.to(device, non_blocking=True) for k, v in next(batches).items()}
+            noise = step_noise(o.seed, step, micro, micro_global, p.horizon, model.action_mean.numel(),
+                               len(meta["cameras"]), cfg)
+            noise = {k: v[ddp.rank * local : (ddp.rank + 1) * local].to(device) for k, v in noise.items()}
+            images = color_jitter(batch["images"], noise["jitter"]) if cfg.data.augment else batch["images"]
+            sync = micro == o.grad_accum - 1 or ddp.world == 1
+            ctx = train_model.no_sync() if not sync and isinstance(train_model, DDP) else contextlib.nullcontext()
+            with ctx, autocast:
+                loss = train_model(images, batch.get("rays"), batch["lang"], batch["actions"], noise["sigma"], noise["noise"])
+            (loss.loss / o.grad_accum).backward()
+            sums += torch.stack([loss.loss.detach(), loss.il, loss.cos]).float().cpu() / o.grad_accum
+            samples += local * ddp.world
+        if o.grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        update_ema(ema, model, o.ema_decay, step)
+        step += 1
+
+        if ddp.world > 1:
+            dist.all_reduce(sums)
+            sums /= ddp.world
+        result.losses.append(float(sums[0]))
+        if bar is not None:
+            bar.update(task, completed=step, description=f"train {cfg.encoder.name} loss {float(sums[0]):.4f}")
+        if ddp.main and (step % cfg.run.log_every == 0 or step == total_steps):
+            rate = samples / max(time.perf_counter() - t0, 1e-9)
+            row = {"step": step, "epoch": step / steps_per_epoch, "loss": float(sums[0]), "loss_il": float(sums[1]),
+                   "loss_cos": float(sums[2]), "lr": optimizer.param_groups[0]["lr"], "samples_per_s": rate}
+            _append_metrics(metrics_path, row)
+            if tb is not None:
+                for k, v in row.items():
+                    if k != "step":
+                        tb.add_scalar(f"train/{k}", v, step)
+            t0, samples = time.perf_counter(), 0
+        if ddp.main and (step % cfg.run.ckpt_every == 0 or step == total_steps):
+            payload = {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                       "step": step, "rng": rng_state(), "config": cfg.to_dict(), "meta": meta}
+            save_checkpoint(last, **payload)
+            result.checkpoint = last
+        if ddp.world > 1 and step % cfg.run.ckpt_every == 0:
+            dist.barrier()
+
+    if bar is not None:
+        bar.stop()
+    if tb is not None:
+        tb.close()
+    result.step = step
+    result.checkpoint = last if last.exists() else None
+    if ddp.world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return result
+
+
+def _append_metrics(path: Path, row: dict[str, float]) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=METRICS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop rows logged after the checkpoint we resume from (or all rows for a fresh run)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+    path.unlink()
+    for r in rows:
+        _append_metrics(path, {k: float(r[k]) for k in METRICS})
