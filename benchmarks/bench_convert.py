@@ -53,8 +53,8 @@ def decode_only(payloads: list[bytes], size: tuple[int, int]) -> float:
 
     t = time.perf_counter()
     for p in payloads:
-        img = cv2.cvtColor(cv2.imdecode(np.frombuffer(p, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        crop_resize(img, size)
+        # Colour conversion after the resize, as convert does: the cheapest correct order.
+        cv2.cvtColor(crop_resize(cv2.imdecode(np.frombuffer(p, np.uint8), cv2.IMREAD_COLOR), size), cv2.COLOR_BGR2RGB)
     return time.perf_counter() - t
 
 

@@ -194,6 +194,7 @@ class RobosuiteConverter:
             source_id=source.id, frames=frames,
             cameras=rec.camera_infos(options.patch_size, provenance),
             task=options.task or instruction_for(meta["env_name"]), report=report,
+            world_frame=frame or "mujoco_world",
         )
 
     @staticmethod

@@ -1,9 +1,10 @@
 """Running converters over many sources into one store: ordered, resumable, parallel.
 
-Workers (processes, or Ray tasks when asked) read and decode sources into private staging stores;
-the parent process alone writes the output, appending staged episodes in source order (the writer
-recomputes rays from the same K and poses), so a parallel run produces the same store as a serial one. A source that
-fails is reported and skipped; the others still convert and earlier episodes stay intact.
+Serially, episodes stream from the converter straight into the store. In parallel, workers
+(processes, or Ray tasks when asked) convert sources into private staging stores and the parent
+alone writes the output, appending staged episodes in source order (the writer recomputes rays
+from the same K and poses), so a parallel run produces the same store as a serial one. A source
+that fails is reported and skipped; the others still convert and earlier episodes stay intact.
 """
 
 from __future__ import annotations
@@ -109,6 +110,7 @@ class StagedEpisode:
     cameras: dict[str, Any]
     task: str
     report: dict[str, Any]
+    world_frame: str | None
 
 
 def _staged(source: Source, options: ConvertOptions, staging: str, index: int) -> StagedEpisode:
@@ -121,13 +123,13 @@ def _staged(source: Source, options: ConvertOptions, staging: str, index: int) -
     url = str(Path(staging) / f"{index:06d}.zarr")
     try:
         ep = _convert_one(source, options)
-        with StoreWriter(url, fps=options.fps, world_frame=options.world_frame or "world") as writer:
+        with StoreWriter(url, fps=options.fps, world_frame=options.world_frame) as writer:
             writer.append_episode(ep)
     except BaseException:
         shutil.rmtree(url, ignore_errors=True)
         Path(_lock_path(url)).unlink(missing_ok=True)
         raise
-    return StagedEpisode(ep.source_id, url, dict(ep.cameras), ep.task, ep.report)
+    return StagedEpisode(ep.source_id, url, dict(ep.cameras), ep.task, ep.report, ep.world_frame)
 
 
 def _lock_path(url: str) -> str:
@@ -150,7 +152,8 @@ def _staged_frames(url: str, block: int = STAGE_BLOCK) -> Iterator[Frames]:
 
 
 def _unstage(staged: StagedEpisode) -> Episode:
-    return Episode(staged.source_id, _staged_frames(staged.url), staged.cameras, staged.task, staged.report)
+    return Episode(staged.source_id, _staged_frames(staged.url), staged.cameras, staged.task, staged.report,
+                   staged.world_frame)
 
 
 def _remove_staged(staged: StagedEpisode) -> None:
@@ -209,7 +212,7 @@ def convert(
     for f in failures:
         if on_source:
             on_source(f)
-    with StoreWriter(out, fps=options.fps, world_frame=options.world_frame or "world") as writer:
+    with StoreWriter(out, fps=options.fps, world_frame=options.world_frame) as writer:
         todo = [s for s in sources if not writer.has_source(s.id)]
         for s in sources:
             if writer.has_source(s.id):

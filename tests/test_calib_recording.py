@@ -16,8 +16,7 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation, Slerp
 
-from raydata.calib.apriltag import Tag, TagLayout
-from raydata.calib.synthetic import board_texture, look_at, render_planar, render_tags
+from raydata.calib.synthetic import board_texture, look_at, render_planar, render_tags, tag_texture
 from raydata.cli import main
 from raydata.geometry import invert_transform, make_transform
 from tests.ros_fixtures import WRITERS, Event
@@ -138,7 +137,6 @@ def _wrist_scene(n_views: int = 12) -> tuple[list[Event], dict[str, np.ndarray]]
     return ev, truth
 
 
-@pytest.mark.slow
 def test_eye_in_hand_with_robot_poses_from_recorded_tf(tmp_path: Path) -> None:
     events, _ = _wrist_scene()
     rec = _write(tmp_path, "ros1_bag", events)  # ROS 1: /tf as tf/tfMessage
@@ -155,6 +153,32 @@ def test_eye_in_hand_with_robot_poses_from_recorded_tf(tmp_path: Path) -> None:
     deg = _pose_errors(invert_transform(got), invert_transform(CAM_FROM_EE))[1]
     assert mm < 1.0 and deg < 0.1, (mm, deg)  # the issue's bound (noise-free renders)
     assert cam["reprojection_rms_px"] < 0.1
+
+
+def test_eye_to_hand_with_a_tag_on_the_gripper_and_tf_poses(tmp_path: Path) -> None:
+    """The arm stops for each view (two equal TF samples around the image), as in a scripted calibration."""
+    rng = np.random.default_rng(3)
+    ee_from_target = make_transform(Rotation.from_rotvec([0.0, 0.2, 0.1]).as_matrix(), [0.0, 0.01, 0.08])
+    events = [_info("/front/camera_info", T0)]
+    for i in range(12):
+        cam_from_target = make_transform(Rotation.from_rotvec(rng.normal(scale=0.3, size=3)).as_matrix() @ np.diag([1, -1, -1.0]),
+                                         [rng.normal(scale=0.04), rng.normal(scale=0.03), 0.4 + rng.normal(scale=0.04)])
+        base_from_ee = invert_transform(CAM_FROM_WORLD) @ cam_from_target @ invert_transform(ee_from_target)
+        t = T0 + i * SEGMENT_NS
+        events += [Event("/tf", "tf", t + dt, {"transforms": [("base_link", "tool0", t + dt, base_from_ee)]})
+                   for dt in (-20_000_000, 20_000_000)]
+        gray = render_planar(K, SIZE, [(tag_texture("tag36h11", 3)[0], cam_from_target, 0.06)], noise_std=3.0, rng=rng)
+        events.append(_image(FRONT, t, gray))
+    rec = _write(tmp_path, "ros2_bag_sqlite3", events)
+    (tmp_path / "tag.yaml").write_text("family: tag36h11\ntags: {3: {size: 0.06}}\n")
+    code, out, err = _invoke("--apriltag", "--mount", "eye-to-hand", "--recording", rec, "--topic", FRONT,
+                             "--tags", str(tmp_path / "tag.yaml"), "--base-frame", "base_link", "--ee-frame", "tool0", "--json")
+    assert code == 0, err
+    cam = _json(out)
+    assert cam["method"] == "handeye-eye-to-hand" and cam["frames_used"] == 12 and cam["frames_rejected"] == 0
+    mm, deg = _pose_errors(np.asarray(cam["cam_from_world"]), CAM_FROM_WORLD)
+    assert mm < 1.0 and deg < 0.1, (mm, deg)
+    np.testing.assert_allclose(np.asarray(cam["ee_from_target"])[:3, 3], ee_from_target[:3, 3], atol=3e-3)
 
 
 def test_board_intrinsics_from_a_recording_topic(tmp_path: Path) -> None:

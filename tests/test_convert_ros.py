@@ -99,6 +99,7 @@ def test_converted_geometry_equals_ground_truth(tmp_path: Path, fmt_name: str, r
         want = cv2.resize(src, SIZE[::-1], interpolation=cv2.INTER_AREA)
         assert np.abs(rgb.astype(int) - want).max() <= 1
     cams = r.cameras
+    assert r.info["world_frame"] == "base"  # declared by the episode: its poses map from TF's base
     assert cams["wrist"]["mount"] == "eye_in_hand" and cams["front"]["mount"] == "static"
     assert cams["wrist"]["distortion"]["model"] == "plumb_bob"
     if not foxglove:

@@ -356,3 +356,17 @@ def test_every_write_boundary_of_a_commit_is_safe(tmp_path: Path, monkeypatch: p
         with StoreWriter(url) as resumed:
             resumed.append_episode(synthetic_episode(1))
         assert StoreReader(url).episode_sources == ["synthetic-0", "synthetic-1"]
+
+
+def test_world_frame_is_declared_by_episodes_and_must_agree(store_url: str) -> None:
+    first = synthetic_episode(0)
+    first.world_frame = "robot0_base"
+    with StoreWriter(store_url) as writer:
+        writer.append_episode(first)
+        other = synthetic_episode(1)
+        other.world_frame = "map"
+        with pytest.raises(StoreInputError, match="frame 'map', but the store's world frame is 'robot0_base'"):
+            writer.append_episode(other)
+        writer.append_episode(synthetic_episode(2))  # no frame named: the store's applies
+    reader = StoreReader(store_url)
+    assert reader.info["world_frame"] == "robot0_base" and reader.num_episodes == 2

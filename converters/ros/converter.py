@@ -101,8 +101,10 @@ class RosConverter:
         except BaseException:
             recording.close()
             raise
+        # The store records the frame poses map from; poses from calibration files have their own.
+        from_tf = any(c.pose_source.startswith("TF") for c in job.cameras)
         return Episode(source.id, job.batches(), job.camera_infos(), task=options.task or recipe.task or "",
-                       report=job.report())
+                       report=job.report(), world_frame=job.world if from_tf else None)
 
     def inspect(self, path: Path) -> dict[str, Any]:
         from converters.ros.inspect import describe
@@ -459,11 +461,13 @@ class _Conversion:
             self.rec.close()
 
     def _decode(self, cam: _Camera, msg: Any) -> np.ndarray:
-        image = M.decode_image(cam.kind, msg, self._where(cam.topic))
-        if image.shape[:2] != cam.src_hw:
-            raise ConversionError(f"{self._where(cam.topic)}: image size changed from {cam.src_hw[1]}x{cam.src_hw[0]} "  # type: ignore[index]
-                                  f"to {image.shape[1]}x{image.shape[0]} within the recording")
-        return crop_resize(image, self.options.size)
+        def prepare(image: np.ndarray) -> np.ndarray:
+            if image.shape[:2] != cam.src_hw:
+                raise ConversionError(f"{self._where(cam.topic)}: image size changed from {cam.src_hw[1]}x{cam.src_hw[0]} "  # type: ignore[index]
+                                      f"to {image.shape[1]}x{image.shape[0]} within the recording")
+            return crop_resize(image, self.options.size)
+
+        return M.decode_image(cam.kind, msg, self._where(cam.topic), prepare)
 
     def _batch(self, frames: np.ndarray, picks: dict[str, np.ndarray], Ks: dict[str, np.ndarray | None],
                decoded: dict[str, dict[int, cf.Future[np.ndarray]]], start: int, stop: int) -> Frames:

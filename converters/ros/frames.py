@@ -37,7 +37,6 @@ class TopicImages:
     stamps_ns: np.ndarray  # (N,) int64 ns
     indices: list[int]
     images: list[np.ndarray]  # (H, W, 3) uint8 RGB
-    frame_id: str | None
     info_topic: str | None
     info: M.CameraInfoRecord | None
     tf: TFBuffer
@@ -65,7 +64,7 @@ def read_image_topic(recording: Recording, topic: str, *, stride: int = 1) -> To
     camera = next(c for c in detect_cameras(recording.topics) if c.topic == topic)
     tf_topics = {t.topic for t in recording.topics if M.kind_of(t.msgtype) == M.TF}
     wanted = {topic, *tf_topics, *([camera.camera_info] if camera.camera_info else [])}
-    out = TopicImages(path, topic, camera.name, np.zeros(0, np.int64), [], [], None, camera.camera_info, None, TFBuffer())
+    out = TopicImages(path, topic, camera.name, np.zeros(0, np.int64), [], [], camera.camera_info, None, TFBuffer())
     stamps: list[int] = []
     seen = 0
     for m in recording.messages(wanted):
@@ -75,7 +74,6 @@ def read_image_topic(recording: Recording, topic: str, *, stride: int = 1) -> To
                 out.images.append(M.decode_image(kind, m.msg, f"{where} message {seen}"))
                 out.indices.append(seen)
                 stamps.append(M.header_stamp_ns(m.msg) or m.log_time)
-                out.frame_id = out.frame_id or M.strip_frame(M.frame_id(m.msg)) or None
             seen += 1
         elif m.topic == camera.camera_info:
             if out.info is None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import base64
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -97,10 +97,19 @@ _RAW_ENCODINGS: dict[str, tuple[int, Any, int | None]] = {
 }
 
 
-def decode_raw_image(msg: Any, where: str) -> np.ndarray:
+Prepare = Callable[[np.ndarray], np.ndarray]
+
+
+def _keep(image: np.ndarray) -> np.ndarray:
+    return image
+
+
+def decode_raw_image(msg: Any, where: str, prepare: Prepare = _keep) -> np.ndarray:
     """``sensor_msgs/Image`` / ``foxglove.RawImage`` -> ``(H, W, 3)`` uint8 RGB.
 
-    Rows may be padded (``step > width * bytes_per_pixel``); 16-bit depth/mono is scaled by 1/256.
+    Rows may be padded (``step > width * bytes_per_pixel``); 16-bit mono/depth keeps the high byte
+    (``value >> 8``). ``prepare`` (e.g. crop + resize) runs on the decoded pixels before the colour
+    conversion: it acts per channel, so the result is the same and the conversion touches fewer pixels.
     """
     encoding = str(_field(msg, "encoding", default="")).lower()
     if encoding not in _RAW_ENCODINGS:
@@ -120,21 +129,23 @@ def decode_raw_image(msg: Any, where: str) -> np.ndarray:
     pixels = pixels.reshape(height, width, channels) if channels > 1 else pixels.reshape(height, width)
     if itemsize == 2:
         pixels = (pixels.astype(np.uint16) >> 8).astype(np.uint8)
-    return np.ascontiguousarray(pixels) if code is None else cv2.cvtColor(pixels, code)
+    pixels = prepare(np.ascontiguousarray(pixels))
+    return pixels if code is None else cv2.cvtColor(pixels, code)
 
 
-def decode_compressed_image(msg: Any, where: str) -> np.ndarray:
+def decode_compressed_image(msg: Any, where: str, prepare: Prepare = _keep) -> np.ndarray:
     """``sensor_msgs/CompressedImage`` / ``foxglove.CompressedImage`` (JPEG, PNG) -> RGB uint8."""
     data = _bytes(_field(msg, "data"))
     image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if image is None:
         fmt = _field(msg, "format", default="?")
         raise ConversionError(f"{where}: cannot decode compressed image (format {fmt!r}, {data.size} bytes)")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(prepare(image), cv2.COLOR_BGR2RGB)
 
 
-def decode_image(kind: str, msg: Any, where: str) -> np.ndarray:
-    return decode_compressed_image(msg, where) if kind == COMPRESSED else decode_raw_image(msg, where)
+def decode_image(kind: str, msg: Any, where: str, prepare: Prepare = _keep) -> np.ndarray:
+    """Any image message -> RGB uint8; ``prepare`` sees the decoded pixels first (see :func:`decode_raw_image`)."""
+    return decode_compressed_image(msg, where, prepare) if kind == COMPRESSED else decode_raw_image(msg, where, prepare)
 
 
 # -- calibration, transforms, joints ----------------------------------------------------------------

@@ -65,9 +65,8 @@ def eval_cmd(checkpoint: Path | None, expert: bool, task: str, episodes: int, co
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "eval.json").write_text(json.dumps(report, indent=2))
-        report["figure"] = str(eval_figure(result, out / "eval_cameras.png",
-                                           policy.policy.meta["camera_info"][policy.cameras[0]]["patch_size"]
-                                           if isinstance(policy, TrainedPolicy) else 16))
+        patch = policy.policy.meta["camera_info"][policy.cameras[0]]["patch_size"] if isinstance(policy, TrainedPolicy) else 16
+        report["figure"] = str(eval_figure(result, out / "eval_cameras.png", patch))
     if as_json:
         print_json(report)
         return

@@ -60,6 +60,7 @@ class Episode:
     ``frames`` is one :class:`Frames` batch or an iterable of consecutive batches, so a long recording
     can be streamed into the store without holding it in memory. ``report`` carries what a converter
     wants in the conversion summary (``dropped_frames``, ``calibration`` source per camera, notes).
+    ``world_frame`` names the frame its poses map from; all episodes of a store must agree.
     """
 
     source_id: str
@@ -67,6 +68,7 @@ class Episode:
     cameras: dict[str, CameraInfo] = field(default_factory=dict)
     task: str = ""
     report: dict[str, Any] = field(default_factory=dict)
+    world_frame: str | None = None
 
 
 def concatenate_frames(batches: list[Frames]) -> Frames:

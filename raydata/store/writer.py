@@ -60,7 +60,7 @@ class StoreWriter:
         url: str | os.PathLike[str],
         *,
         fps: float | None = None,
-        world_frame: str = "world",
+        world_frame: str | None = None,
         source: dict[str, Any] | None = None,
         layout: fmt.StoreLayout | None = None,
         storage_options: dict[str, Any] | None = None,
@@ -163,15 +163,27 @@ class StoreWriter:
     # -- writing -------------------------------------------------------------------------------
     @contextmanager
     def episode(
-        self, source_id: str, task: str = "", cameras: dict[str, CameraInfo] | None = None
+        self,
+        source_id: str,
+        task: str = "",
+        cameras: dict[str, CameraInfo] | None = None,
+        world_frame: str | None = None,
     ) -> Iterator[EpisodeWriter]:
         """Stream an episode in batches of frames; it is committed when the block exits cleanly.
 
         On an exception the frames written so far are dropped and the store is as before.
+        ``world_frame`` (the frame poses map from) is recorded by the first episode that names it;
+        an episode naming another frame is refused, since its rays would not be comparable.
         """
         if self.has_source(source_id):
             raise StoreInputError(f"{self.url}: source {source_id!r} is already in the store")
-        ep = EpisodeWriter(self, source_id, task, dict(cameras or {}))
+        stored = self.info.get("world_frame")
+        if world_frame and stored and world_frame != stored:
+            raise StoreInputError(
+                f"{self.url}: episode {self.num_episodes} ({source_id}) has poses in frame {world_frame!r}, "
+                f"but the store's world frame is {stored!r}"
+            )
+        ep = EpisodeWriter(self, source_id, task, dict(cameras or {}), world_frame)
         try:
             yield ep
         except BaseException:
@@ -186,7 +198,7 @@ class StoreWriter:
     def append_episode(self, episode: Episode) -> int:
         """Write one whole episode; returns its index."""
         batches = [episode.frames] if isinstance(episode.frames, Frames) else episode.frames
-        with self.episode(episode.source_id, episode.task, episode.cameras) as ep:
+        with self.episode(episode.source_id, episode.task, episode.cameras, episode.world_frame) as ep:
             for batch in batches:
                 ep.append(batch)
         return self.num_episodes - 1
@@ -217,14 +229,17 @@ class StoreWriter:
 class EpisodeWriter:
     """Appends frame batches of one episode past the committed end of the store."""
 
-    def __init__(self, writer: StoreWriter, source_id: str, task: str, cameras: dict[str, CameraInfo]) -> None:
+    def __init__(
+        self, writer: StoreWriter, source_id: str, task: str, cameras: dict[str, CameraInfo], world_frame: str | None
+    ) -> None:
         self.writer = writer
+        self.world_frame = world_frame
         self.source_id = source_id
         self.task = task
         self.cameras = cameras
         self.length = 0  # frames appended (validated), written or still buffered
-        self._written = 0  # frames of this episode already in the arrays
-        self._pending: list[list[tuple[str, np.ndarray, str]]] = []  # validated batches not yet written
+        self._written = 0  # frames of this episode already in the image arrays
+        self._pending: dict[str, tuple[str, list[np.ndarray]]] = {}  # path -> (kind, validated values not yet written)
         self._last_timestamp: int | None = None
         self._stats: dict[str, RunningStats] = {}
         self.index = writer.num_episodes
@@ -238,7 +253,8 @@ class EpisodeWriter:
         T = len(frames)
         if T == 0:
             return
-        self._pending.append(self._validated(frames, T))
+        for path, value, kind in self._validated(frames, T):
+            self._pending.setdefault(path, (kind, []))[1].append(value)
         self.length += T
         self._flush(final=False)
         action = np.asarray(frames.action)
@@ -247,34 +263,43 @@ class EpisodeWriter:
             self._stats[f"state/{key}"] = merge_optional(self._stats.get(f"state/{key}"), RunningStats.of(value))
 
     def _flush(self, final: bool) -> None:
-        """Write buffered frames up to the last shard boundary (all of them when ``final``).
+        """Write buffered image frames up to the last shard boundary; at the commit, everything.
 
         Image arrays are sharded by ``frames_per_shard`` frames; a write that ends inside a shard
-        makes the next one read, merge and rewrite it, so writes end on shard boundaries (counted in
-        store frames) and the remainder waits for the next batch or the commit. Every array grows
-        once per flush and all arrays are written concurrently (zarr encodes on its thread pool).
+        makes the next one read, merge and rewrite it, so image writes end on shard boundaries
+        (counted in store frames) and the remainder waits. Low-dimensional arrays live in one large
+        chunk, which every write would rewrite whole, so they are written once per episode, at the
+        commit. Every array grows once per write and all arrays are written concurrently.
         """
         w = self.writer
         start = w.num_frames + self._written
         buffered = self.length - self._written
         shard = w.layout.frames_per_shard
         n = buffered if final else (start + buffered) // shard * shard - start
-        if n <= 0:
+        if n <= 0 and not final:
             return
-        merged = [(path, np.concatenate([b[i][1] for b in self._pending]) if len(self._pending) > 1 else value, kind)
-                  for i, (path, value, kind) in enumerate(self._pending[0])]
+        writes: list[tuple[str, str, int, np.ndarray]] = []  # path, kind, first store frame, values
+        for path, (kind, parts) in self._pending.items():
+            if not parts or (kind == "lowdim" and not final):
+                continue
+            values = np.concatenate(parts) if len(parts) > 1 else parts[0]
+            if kind == "lowdim":
+                writes.append((path, kind, w.num_frames, values))
+                parts.clear()
+            elif n > 0:
+                writes.append((path, kind, start, values[:n]))
+                parts[:] = [values[n:]] if n < buffered else []
         # zarr's default (skip chunks equal to the fill value) compares every chunk with a fresh
         # array of zeros: half the CPU of a write. Camera frames are never all zeros worth skipping.
         with zarr.config.set({"array.write_empty_chunks": True}):
-            arrays = [(w._array(path, value.shape[1:], value.dtype, kind), value) for path, value, kind in merged]
+            arrays = [(w._array(path, v.shape[1:], v.dtype, kind), first, v) for path, kind, first, v in writes]
 
         async def write() -> None:
-            await asyncio.gather(*(a._async_array.resize((start + n,) + a.shape[1:]) for a, _ in arrays))
-            await asyncio.gather(*(a._async_array.setitem(slice(start, start + n), v[:n]) for a, v in arrays))
+            await asyncio.gather(*(a._async_array.resize((first + len(v),) + a.shape[1:]) for a, first, v in arrays))
+            await asyncio.gather(*(a._async_array.setitem(slice(first, first + len(v)), v) for a, first, v in arrays))
 
         sync(write())
-        self._written += n
-        self._pending = [[(path, value[n:], kind) for path, value, kind in merged]] if n < buffered else []
+        self._written += max(n, 0)
 
     def _validated(self, frames: Frames, T: int) -> list[tuple[str, np.ndarray, str]]:
         w = self.writer
@@ -375,6 +400,8 @@ class EpisodeWriter:
         task_index = info["tasks"].index(self.task)
         if w.num_episodes == 0:
             self._describe_first_episode(info)
+        if self.world_frame and not info.get("world_frame"):
+            info["world_frame"] = self.world_frame
         stats = {key: RunningStats.from_dict(v) for key, v in info["stats"].get("arrays", {}).items()}
         for key, s in self._stats.items():
             stats[key] = merge_optional(stats.get(key), s)

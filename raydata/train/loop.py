@@ -85,6 +85,8 @@ def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, di
         "camera_info": {c: {"patch_size": reader.cameras[c]["patch_size"], "distortion": reader.cameras[c].get("distortion")}
                         for c in cameras},
         "tasks": reader.tasks, "store": reader.url,
+        # Rollouts must express camera poses in the frame the rays were trained in.
+        "world_frame": reader.info.get("world_frame"),
     }
     model = RayViTPolicy(cfg, tuple(meta["image_size"]), cameras, meta["action_dim"], anchor,
                          torch.as_tensor(np.asarray(stats.mean)), torch.as_tensor(np.asarray(stats.std)))

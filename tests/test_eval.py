@@ -1,0 +1,177 @@
+"""``raydata eval``: the Default/Variant protocol through the scripted expert and a tiny trained checkpoint."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+pytest.importorskip("robosuite")
+torch = pytest.importorskip("torch")
+
+from click.testing import CliRunner  # noqa: E402
+
+from raydata.cli import main  # noqa: E402
+from raydata.evaluate import ExpertPolicy, evaluate  # noqa: E402
+from raydata.geometry import camera_center, patch_rays, project_points  # noqa: E402
+from raydata.sim.collect import collect  # noqa: E402
+from raydata.sim.perturb import azimuth_elevation_distance  # noqa: E402
+from raydata.store import StoreReader  # noqa: E402
+from raydata.train.config import preset  # noqa: E402
+from raydata.train.loop import train  # noqa: E402
+from raydata.train.rollout import Policy  # noqa: E402
+
+CAMS = ["agentview", "sideview", "robot0_eye_in_hand"]
+STATIC = ["agentview", "sideview"]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny CPU models on a shared 2-core machine
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def expert_result():
+    return evaluate(ExpertPolicy(CAMS, (32, 32)), "Lift", episodes=1, seed=3)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A tiny RayViT checkpoint trained for 2 steps on one collected Lift demo (robot-base world frame)."""
+    d = tmp_path_factory.mktemp("eval")
+    collect("Lift", 1, d / "lift.zarr", cameras=["agentview", "robot0_eye_in_hand"], size=(32, 32), patch_size=16)
+    cfg = preset("tiny")
+    cfg.data.store, cfg.run.out = str(d / "lift.zarr"), str(d / "run")
+    cfg.optim.steps, cfg.optim.batch_size = 2, 4
+    train(cfg)
+    return d
+
+
+@pytest.mark.slow
+def test_scripted_expert_succeeds_under_default_and_variant_cameras(expert_result):
+    d = expert_result.to_dict()
+    assert d["conditions"]["default"]["success_rate"] == 1.0
+    assert d["conditions"]["variant"]["success_rate"] == 1.0
+    assert d["drop"] == 0.0
+    default, variant = expert_result.records
+    assert default.perturbation == {} and set(variant.perturbation) == set(STATIC)  # eye-in-hand is not perturbed
+    assert 0 < default.steps < d["max_steps"]
+
+
+@pytest.mark.slow
+def test_variant_cameras_are_orbited_by_the_recorded_perturbation(expert_result):
+    obs_d, obs_v = expert_result.first_observation["default"], expert_result.first_observation["variant"]
+    variant = expert_result.records[1]
+    for cam in STATIC:
+        p = variant.perturbation[cam]
+        assert abs(p["azimuth_deg"]) <= 20 and abs(p["elevation_deg"]) <= 10 and abs(p["distance_scale"] - 1) <= 0.1
+        look_at = np.asarray(variant.look_at[cam])
+        # The robot base is only translated/yawed from MuJoCo's world, so azimuth about z and elevation
+        # differences are the same in the stored frame.
+        az0, el0, r0 = azimuth_elevation_distance(camera_center(obs_d.cam_from_world[cam]) - look_at)
+        az1, el1, r1 = azimuth_elevation_distance(camera_center(obs_v.cam_from_world[cam]) - look_at)
+        assert (az1 - az0 + 180) % 360 - 180 == pytest.approx(p["azimuth_deg"], abs=1e-6)
+        assert el1 - el0 == pytest.approx(p["elevation_deg"], abs=1e-6)
+        assert r1 / r0 == pytest.approx(p["distance_scale"], rel=1e-9)
+        K = obs_v.intrinsics[cam]
+        for obs in (obs_d, obs_v):  # the look-at point is on the optical axis before and after
+            uv, depth = project_points(obs.intrinsics[cam], obs.cam_from_world[cam], look_at[None])
+            np.testing.assert_allclose(uv[0], K[:2, 2], atol=1e-6)
+            assert depth[0] > 0
+        np.testing.assert_array_equal(obs_d.intrinsics[cam], K)
+        assert np.abs(obs_d.images[cam].astype(int) - obs_v.images[cam]).mean() > 5  # the picture changed
+    # Episode 0 of both conditions starts from the same placement: the eye-in-hand view is identical.
+    hand = "robot0_eye_in_hand"
+    np.testing.assert_allclose(obs_d.cam_from_world[hand], obs_v.cam_from_world[hand], atol=1e-12)
+    np.testing.assert_array_equal(obs_d.images[hand], obs_v.images[hand])
+
+
+@pytest.mark.slow
+def test_trained_checkpoint_end_to_end_sees_perturbed_rays(run_dir, tmp_path, monkeypatch):
+    seen: list[tuple[dict, dict, np.ndarray]] = []
+    original = Policy.rays
+
+    def spy(self, intrinsics, cam_from_world):  # records what the model is given; computes as usual
+        rays = original(self, intrinsics, cam_from_world)
+        seen.append(({c: np.copy(k) for c, k in intrinsics.items()}, {c: np.copy(t) for c, t in cam_from_world.items()}, rays))
+        return rays
+
+    monkeypatch.setattr(Policy, "rays", spy)
+    res = CliRunner().invoke(main, ["eval", "--checkpoint", str(run_dir / "run"), "--episodes", "1", "--max-steps", "10",
+                                    "--seed", "1", "--json", "--out", str(tmp_path / "ev"), "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output[res.output.index("{"):])
+    assert {"task", "conditions", "drop", "records", "ranges", "world_frame", "figure"} <= set(report)
+    assert report["world_frame"] == "robot0_base"
+    assert set(report["conditions"]) == {"default", "variant"}
+    for c in report["conditions"].values():
+        assert {"success_rate", "successes", "episodes", "mean_steps"} <= set(c) and c["episodes"] == 1
+    assert [r["condition"] for r in report["records"]] == ["default", "variant"]
+    assert all(r["steps"] == 10 and r["replans"] == 1 for r in report["records"])  # one 10-action chunk, open loop
+    assert (tmp_path / "ev" / "eval_cameras.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "ev" / "eval.json").read_text())["drop"] == report["drop"]
+
+    (K_d, T_d, rays_d), (K_v, T_v, rays_v) = seen  # one re-plan per episode; cameras sorted as trained
+    cams = ["agentview", "robot0_eye_in_hand"]
+    # Rays come from the cameras the policy saw; under Default, the static camera's equal the training store's.
+    for rays, K, T in ((rays_d, K_d, T_d), (rays_v, K_v, T_v)):
+        for i, cam in enumerate(cams):
+            np.testing.assert_allclose(rays[i], patch_rays(K[cam], T[cam], 32, 32, 16), atol=1e-6)
+    store_rays = StoreReader(run_dir / "lift.zarr").rays("agentview", 0, 1)[0]
+    np.testing.assert_allclose(rays_d[0], store_rays, atol=1e-5)
+    assert np.abs(rays_v[0] - rays_d[0]).max() > 0.05  # the perturbed camera's rays differ
+    np.testing.assert_allclose(rays_v[1], rays_d[1], atol=1e-6)  # eye-in-hand: same placement, same pose
+    np.testing.assert_allclose(np.asarray(report["records"][1]["cam_from_world"]["agentview"]), T_v["agentview"])
+
+
+def test_unknown_task_is_one_clear_error():
+    res = CliRunner().invoke(main, ["eval", "--expert", "--task", "Juggle"])
+    assert res.exit_code == 1
+    assert "unknown task 'Juggle'" in res.output and "Lift" in res.output
+
+
+def test_missing_checkpoint_is_one_clear_error(tmp_path):
+    res = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path / "nope")])
+    assert res.exit_code == 1
+    assert "checkpoint" in res.output and "not found" in res.output and "Traceback" not in res.output
+
+
+def test_checkpoint_and_expert_are_exclusive(tmp_path):
+    res = CliRunner().invoke(main, ["eval", "--expert", "--checkpoint", str(tmp_path)])
+    assert res.exit_code == 2 and "exactly one" in res.output
+
+
+@pytest.mark.slow
+def test_checkpoint_camera_the_env_lacks_is_one_clear_error(run_dir, tmp_path):
+    ckpt = torch.load(run_dir / "run" / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+    meta = ckpt["meta"]
+    meta["cameras"] = ["agentview", "wrist_cam"]
+    meta["camera_info"]["wrist_cam"] = meta["camera_info"].pop("robot0_eye_in_hand")
+    meta["anchor"] = "wrist_cam" if meta["anchor"] else None
+    torch.save(ckpt, tmp_path / "renamed.pt")
+    res = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path / "renamed.pt"), "--episodes", "1",
+                                    "--device", "cpu"])
+    assert res.exit_code == 1
+    assert "unknown camera 'wrist_cam'" in res.output and "robot0_eye_in_hand" in res.output
+    assert "renamed.pt" in res.output and "Traceback" not in res.output
+
+
+def test_unknown_condition_is_one_clear_error():
+    from raydata.evaluate import EvalError
+
+    with pytest.raises(EvalError, match=r"unknown condition\(s\) \['sideways'\]; choose from default, variant"):
+        evaluate(ExpertPolicy(CAMS, (32, 32)), "Lift", conditions=["sideways"])
+
+
+@pytest.mark.slow
+def test_world_frame_the_env_lacks_is_one_clear_error():
+    from raydata.evaluate import EvalError
+
+    with pytest.raises(EvalError, match=r"world frame 'ground_station', which Lift lacks"):
+        evaluate(ExpertPolicy(["agentview"], (32, 32), world_frame="ground_station"), "Lift", episodes=1, conditions=["default"])
