@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -20,8 +19,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import zarr
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
 def write_bag(path: Path, frames: int, hw: tuple[int, int], cams: int = 3) -> list[bytes]:

@@ -1,8 +1,9 @@
 """Rendered-and-stored frames/s of scripted Lift collection (3 cameras, 128x128), and where time goes.
 
-Baseline (same run): rendering alone, the same 3 cameras and size, on a static scene. The ratio
-pipeline / baseline says how much the rest (physics, expert, geometry, rays, zarr writes) costs.
-Prints JSON lines. ``--episodes`` and ``--size`` make it bigger.
+Episode time is every attempt's rollout plus, for kept demos, writing them (rays, zarr), as
+``raydata sim collect`` measures it. Baseline (same run): rendering alone, the same 3 cameras and
+size, on a static scene. The ratio pipeline / baseline says how much the rest (physics, expert,
+geometry, rays, zarr writes) costs. Prints JSON lines. ``--episodes`` and ``--size`` make it bigger.
 """
 
 from __future__ import annotations
@@ -52,8 +53,9 @@ def main() -> None:
     pipeline_fps = frames / episode_s
     print(json.dumps({"bench": "sim_collect", "cameras": len(DEFAULT_CAMERAS), "size": args.size, "frames": frames,
                       "pipeline_frames_per_s": round(pipeline_fps, 2),
-                      "pipeline_frames_per_s_incl_setup_and_store": round(frames / wall, 2),
+                      "pipeline_frames_per_s_incl_env_setup": round(frames / wall, 2),
                       "render_share": round(d["render_seconds"] / episode_s, 3),
+                      "store_share": round(d["store_seconds"] / episode_s, 3),
                       "rest_share": round(1 - d["render_seconds"] / episode_s, 3),
                       "baseline_render_only_frames_per_s": round(render_only_fps, 2),
                       "ratio_pipeline_vs_render_only": round(pipeline_fps / render_only_fps, 3),

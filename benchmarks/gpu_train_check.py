@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from raydata.train.config import preset
-from raydata.train.loop import train
+from raydata.train.loop import train, use_bf16
 from raydata.train.synthetic import make_store
 
 
@@ -70,7 +70,7 @@ def main() -> None:
         step_times = [args.batch_size / r for r in rates]
         report = {
             "check": "train", "preset": cfg.preset, "encoder": args.encoder, "steps": result.step,
-            "batch_size": args.batch_size, "size": args.size, "bf16": cuda and cfg.run.bf16,
+            "batch_size": args.batch_size, "size": args.size, "bf16": use_bf16(cfg, torch.device("cuda" if cuda else "cpu")),
             "samples_per_s": round(statistics.median(rates), 1),
             "step_time_s": round(statistics.median(step_times), 4),
             "wall_s": round(total, 1),

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Iterable, Iterator, Protocol, runtime_checkable
 
-from raydata.store import Episode
+from raydata.store import Episode, Frames
 
 
 @dataclass
@@ -14,7 +14,9 @@ class ConvertOptions:
     """Options of ``raydata convert``; each converter uses those that apply to its format.
 
     ``size`` is ``(height, width)`` of stored images (centre crop + resize, K updated); ``None`` keeps
-    the source size. ``extra`` holds format-specific options (e.g. ``{"executor": "ray"}``).
+    the source size. ``extra`` holds format- or engine-specific options (``ray_address``,
+    ``staging_dir``, ``decode_threads``, ``perturb``); it travels to worker processes, so it holds
+    plain picklable values, never callbacks.
     """
 
     size: tuple[int, int] | None = None
@@ -38,6 +40,25 @@ class Source:
     path: Path
     converter: str
     key: str | None = None
+
+
+@dataclass
+class FrameStream:
+    """An episode's frame batches with the number of frames they hold, known before they are read.
+
+    A converter that knows its frame count up front (after planning, before decoding) returns one
+    as ``Episode.frames``, so the runner can show a progress bar with a total.
+    """
+
+    batches: Iterable[Frames]
+    num_frames: int
+
+    def __iter__(self) -> Iterator[Frames]:
+        return iter(self.batches)
+
+    def __len__(self) -> int:
+        """Frames, as ``len(Frames)`` counts them (not batches)."""
+        return self.num_frames
 
 
 @runtime_checkable

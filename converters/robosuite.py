@@ -39,11 +39,10 @@ DEFAULT_FPS = 20.0
 
 
 def _world_body(world_frame: str | None) -> str | None:
-    from raydata.sim.frames import ROBOT_BASE
+    """The MuJoCo body poses are stored in: the robot base unless another frame is named."""
+    from raydata.sim.frames import ROBOT_BASE, frame_body
 
-    if world_frame in (None, "", "world", "base", ROBOT_BASE):
-        return ROBOT_BASE
-    return None if world_frame == "mujoco_world" else world_frame
+    return ROBOT_BASE if world_frame in (None, "", "world", "base") else frame_body(world_frame)
 
 
 def _demo_number(key: str) -> int:
@@ -133,6 +132,7 @@ class RobosuiteConverter:
 
     def convert(self, source: Source, options: ConvertOptions) -> Episode:
         from raydata.sim.cameras import CameraRig, camera_names
+        from raydata.sim.frames import frame_name
         from raydata.sim.modelxml import compile_model
         from raydata.sim.record import EpisodeRecorder
         from raydata.sim.state import Proprio, set_flat_state, state_size
@@ -185,7 +185,7 @@ class RobosuiteConverter:
         finally:
             rig.close()
         report = {"calibration": {n: "simulator (exact)" for n in rig.names}, "model": model_source,
-                  "world_frame": frame or "mujoco_world", "world_from_frame": rec.world_from_frame.tolist()}
+                  "world_frame": frame_name(frame), "world_from_frame": rec.world_from_frame.tolist()}
         if provenance:
             report["perturbation"] = {n: p["perturbation"] for n, p in provenance.items()}
         if len(states) != len(actions):
@@ -194,7 +194,7 @@ class RobosuiteConverter:
             source_id=source.id, frames=frames,
             cameras=rec.camera_infos(options.patch_size, provenance),
             task=options.task or instruction_for(meta["env_name"]), report=report,
-            world_frame=frame or "mujoco_world",
+            world_frame=frame_name(frame),
         )
 
     @staticmethod

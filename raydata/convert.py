@@ -12,11 +12,11 @@ from __future__ import annotations
 import concurrent.futures as cf
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
-from converters import ConvertOptions, Source, converter_for
+from converters import ConvertOptions, FrameStream, Source, converter_for
 from converters.registry import available_converters
 from raydata.errors import ConversionError, RaydataError
 from raydata.store import CameraFrames, Episode, Frames, StoreReader, StoreWriter
@@ -126,20 +126,20 @@ def _staged(source: Source, options: ConvertOptions, staging: str, index: int) -
         with StoreWriter(url, fps=options.fps, world_frame=options.world_frame) as writer:
             writer.append_episode(ep)
     except BaseException:
-        shutil.rmtree(url, ignore_errors=True)
-        Path(_lock_path(url)).unlink(missing_ok=True)
+        _remove_store(url)
         raise
     return StagedEpisode(ep.source_id, url, dict(ep.cameras), ep.task, ep.report, ep.world_frame)
 
 
-def _lock_path(url: str) -> str:
+def _remove_store(url: str) -> None:
+    """Delete a staging store and the writer's lock file beside it."""
     p = Path(url)
-    return str(p.parent / f".{p.name}.raydata-lock")
+    shutil.rmtree(p, ignore_errors=True)
+    (p.parent / f".{p.name}.raydata-lock").unlink(missing_ok=True)
 
 
-def _staged_frames(url: str, block: int = STAGE_BLOCK) -> Iterator[Frames]:
+def _staged_frames(r: StoreReader, block: int = STAGE_BLOCK) -> Iterator[Frames]:
     """The one episode of a staging store, in blocks of ``block`` frames."""
-    r = StoreReader(url)
     for start in range(0, r.num_frames, block):
         stop = min(start + block, r.num_frames)
         cams = {cam: CameraFrames(
@@ -152,13 +152,29 @@ def _staged_frames(url: str, block: int = STAGE_BLOCK) -> Iterator[Frames]:
 
 
 def _unstage(staged: StagedEpisode) -> Episode:
-    return Episode(staged.source_id, _staged_frames(staged.url), staged.cameras, staged.task, staged.report,
-                   staged.world_frame)
+    reader = StoreReader(staged.url)
+    return Episode(staged.source_id, FrameStream(_staged_frames(reader), reader.num_frames), staged.cameras,
+                   staged.task, staged.report, staged.world_frame)
 
 
-def _remove_staged(staged: StagedEpisode) -> None:
-    shutil.rmtree(staged.url, ignore_errors=True)
-    Path(_lock_path(staged.url)).unlink(missing_ok=True)
+def _frame_count(frames: Frames | Iterable[Frames]) -> int | None:
+    """Frames in an episode when known before reading them (a single batch or a :class:`FrameStream`)."""
+    return len(frames) if isinstance(frames, (Frames, FrameStream)) else None
+
+
+def _reporting(episode: Episode, report: Callable[[int, int | None], None]) -> Episode:
+    """``episode`` whose batches call ``report(frames so far, total or None)`` as the store takes them."""
+    total = _frame_count(episode.frames)
+
+    def batches() -> Iterator[Frames]:
+        done = 0
+        report(done, total)
+        for batch in [episode.frames] if isinstance(episode.frames, Frames) else episode.frames:
+            yield batch
+            done += len(batch)
+            report(done, total)
+
+    return replace(episode, frames=batches())
 
 
 def staging_dir(out: str, options: ConvertOptions) -> str:
@@ -205,20 +221,33 @@ def convert(
     workers: int = 1,
     executor: str = "process",
     on_source: Callable[[SourceResult], None] | None = None,
+    on_frames: Callable[[Source, int, int | None], None] | None = None,
 ) -> ConvertSummary:
+    """Convert every source in ``paths`` into the store ``out``; one failing source fails alone.
+
+    ``on_source`` gets each source's result as it is decided (failed to list, skipped, converted,
+    failed). ``on_frames(source, frames, total)`` reports a source's frames as they are appended,
+    from 0 up to the episode's frames; ``total`` is ``None`` when the converter cannot tell in
+    advance. Serially that follows decoding; with workers it follows the parent's copy of a
+    finished staged episode, so it marks per-source completion.
+    """
     summary = ConvertSummary(store=out)
     sources, failures = plan_sources(paths, options)
-    summary.results.extend(failures)
-    for f in failures:
+
+    def record(result: SourceResult) -> None:
+        summary.results.append(result)
         if on_source:
-            on_source(f)
+            on_source(result)
+
+    for f in failures:
+        record(f)
     with StoreWriter(out, fps=options.fps, world_frame=options.world_frame) as writer:
-        todo = [s for s in sources if not writer.has_source(s.id)]
+        todo = []
         for s in sources:
             if writer.has_source(s.id):
-                summary.results.append(SourceResult(s, "skipped"))
-                if on_source:
-                    on_source(summary.results[-1])
+                record(SourceResult(s, "skipped"))
+            else:
+                todo.append(s)
         staging = staging_dir(out, options) if todo and (workers > 1 or executor != "process") else None
         try:
             for source, get_episode in _episodes(todo, options, workers, executor, staging or ""):
@@ -227,6 +256,8 @@ def convert(
                     got = get_episode()
                     staged = got if isinstance(got, StagedEpisode) else None
                     episode = _unstage(got) if staged else got
+                    if on_frames:
+                        episode = _reporting(episode, lambda done, total, s=source: on_frames(s, done, total))
                     before = writer.num_frames
                     writer.append_episode(episode)
                     result = SourceResult(source, "converted", frames=writer.num_frames - before, report=episode.report)
@@ -236,10 +267,8 @@ def convert(
                     result = SourceResult(source, "failed", error=f"{source.id}: {type(exc).__name__}: {exc}")
                 finally:
                     if staged is not None:
-                        _remove_staged(staged)
-                summary.results.append(result)
-                if on_source:
-                    on_source(result)
+                        _remove_store(staged.url)
+                record(result)
         finally:
             if staging:
                 shutil.rmtree(staging, ignore_errors=True)

@@ -13,8 +13,7 @@ from typing import Any, Callable, Iterator, Sequence
 from raydata.errors import RaydataError
 
 
-def ray_map(func: Callable[..., Any], calls: Sequence[tuple[Any, ...]], *, address: str | None = None,
-            num_cpus: int | None = None) -> Iterator[Callable[[], Any]]:
+def ray_map(func: Callable[..., Any], calls: Sequence[tuple[Any, ...]], *, address: str | None = None) -> Iterator[Callable[[], Any]]:
     """One Ray task per argument tuple; yields, in order, a thunk returning ``func(*args)`` or raising its error.
 
     Connects to ``address`` (a running cluster, e.g. ``ray://head:10001`` or ``auto``); without one,
@@ -27,7 +26,7 @@ def ray_map(func: Callable[..., Any], calls: Sequence[tuple[Any, ...]], *, addre
                            "(or pip install ray), or use the default --executor process") from None
     if not ray.is_initialized():
         try:
-            ray.init(address=address, num_cpus=num_cpus, ignore_reinit_error=True, log_to_driver=False)
+            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
         except Exception as exc:  # Ray raises ConnectionError, RuntimeError, ... for bad addresses
             raise RaydataError(f"cannot start or reach Ray at {address or 'a local instance'}: {exc}") from None
     remote = ray.remote(func)

@@ -24,16 +24,14 @@ import mujoco
 import numpy as np
 
 from raydata.errors import RaydataError
-from raydata.sim.cameras import CameraRig, camera_intrinsics
-from raydata.sim.cameras import cam_from_world as mujoco_cam_from_world
+from raydata.sim.cameras import CameraRig
 from raydata.sim.env import DEFAULT_CAMERAS, SimEnv
 from raydata.sim.errors import SimError
-from raydata.sim.frames import ROBOT_BASE, frame_from_world
+from raydata.sim.frames import MUJOCO_WORLD, ROBOT_BASE, frame_body, frame_from_world
 from raydata.sim.perturb import PerturbRanges
 from raydata.sim.tasks import TASKS, SimTask
 
 CONDITIONS = ("default", "variant")
-MUJOCO_WORLD = "mujoco_world"  # the world_frame name of stores expressed in MuJoCo's world
 
 
 class EvalError(RaydataError):
@@ -211,10 +209,6 @@ def get_eval_task(name: str) -> SimTask:
     return task
 
 
-def _rig_frame(world_frame: str) -> str | None:
-    return None if world_frame == MUJOCO_WORLD else world_frame
-
-
 class _Session:
     """One condition's environment and camera rig, built for a policy."""
 
@@ -224,7 +218,7 @@ class _Session:
                               perturb=ranges if condition == "variant" else None)
         except SimError as exc:
             raise EvalError(f"{policy.name} cannot observe {task.name}: {exc}") from None
-        frame = _rig_frame(policy.world_frame)
+        frame = frame_body(policy.world_frame)
         try:
             frame_from_world(self.sim.model, self.sim.data, frame)
         except SimError:
@@ -238,17 +232,10 @@ class _Session:
     def observe(self, env_obs: dict[str, Any], step: int, render: bool) -> Observation:
         model, data = self.sim.model, self.sim.data
         mujoco.mj_forward(model, data)  # robosuite leaves positions one integration step stale
-        if render:
-            views = self.rig.capture(data)
-            images = {n: v.rgb for n, v in views.items()}
-            K = {n: v.intrinsics for n, v in views.items()}
-            poses = {n: v.cam_from_world for n, v in views.items()}
-        else:  # the same geometry as CameraRig.capture, without the render
-            world_from_frame = np.linalg.inv(frame_from_world(model, data, self.frame))
-            images = {}
-            K = {n: camera_intrinsics(model, c, self.rig.height, self.rig.width) for n, c in zip(self.rig.names, self.rig.ids)}
-            poses = {n: mujoco_cam_from_world(data, c) @ world_from_frame for n, c in zip(self.rig.names, self.rig.ids)}
-        return Observation(images=images, intrinsics=K, cam_from_world=poses,
+        geometry = self.rig.geometry(data)
+        images = {n: self.rig.render(data, n) for n in self.rig.names} if render else {}
+        return Observation(images=images, intrinsics={n: g[0] for n, g in geometry.items()},
+                           cam_from_world={n: g[1] for n, g in geometry.items()},
                            task=self.sim.task.instruction, env_obs=env_obs, step=step)
 
     def look_at(self) -> dict[str, list[float]]:
@@ -337,43 +324,37 @@ def evaluate(policy: ChunkPolicy, task_name: str, episodes: int = 10, conditions
 
 def eval_figure(result: EvalResult, out: str | Path, patch_size: int = 16) -> Path:
     """A PNG: per camera, the first frame of episode 0 under each condition with its ray-direction
-    map, and every camera's frustum per condition in the world frame. Returns ``out``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    map, and every camera's frustum per condition in the world frame (one colour per camera, the
+    Variant dashed). Returns ``out``."""
     from raydata.geometry import patch_rays
-    from raydata.viz import plot_frustums, ray_map_rgb
+    from raydata.viz import CAMERA_COLORS, image_panel, new_figure, plot_frustums, ray_map_rgb, save_figure
 
     conds = [c for c in result.conditions if c in result.first_observation]
     cams = list(result.first_observation[conds[0]].images)
-    cols = 2 * len(conds)
-    fig = plt.figure(figsize=(2.0 * cols + 4.0, 2.1 * max(len(cams), 2)))
-    grid = fig.add_gridspec(len(cams), cols + 2)
+    cols, rows = 2 * len(conds), max(len(cams), 2)
+    fig = new_figure((2.0 * cols + 2.3 * rows, 2.1 * rows))
+    grid = fig.add_gridspec(rows, cols + rows)
     frustums: dict[str, tuple[np.ndarray, np.ndarray, int, int]] = {}
+    styles: dict[str, dict[str, str]] = {}
     for row, cam in enumerate(cams):
+        distinct: dict[str, tuple[np.ndarray, np.ndarray, int, int]] = {}  # condition -> a pose not seen before
         for i, cond in enumerate(conds):
             obs = result.first_observation[cond]
             rgb, K, pose = obs.images[cam], obs.intrinsics[cam], obs.cam_from_world[cam]
             h, w = rgb.shape[:2]
             p = patch_size if h % patch_size == 0 and w % patch_size == 0 else 1
-            panels = [(rgb, f"{cam}\n{cond}"), (ray_map_rgb(patch_rays(K, pose, h, w, p), (h, w)), f"{cond} rays")]
-            for j, (img, title) in enumerate(panels):
-                ax = fig.add_subplot(grid[row, 2 * i + j])
-                ax.imshow(img)
-                ax.set_xticks([])
-                ax.set_yticks([])
-                ax.set_title(title, fontsize=7)
-            frustums[f"{cam} ({cond})"] = (K, pose, h, w)
+            image_panel(fig, grid[row, 2 * i], rgb, f"{cam}\n{cond}")
+            image_panel(fig, grid[row, 2 * i + 1], ray_map_rgb(patch_rays(K, pose, h, w, p), (h, w)), f"{cond} rays")
+            if not any(np.allclose(pose, g[1]) for g in distinct.values()):
+                distinct[cond] = (K, pose, h, w)
+        # A camera no condition moved (eye-in-hand, same placement) is drawn once, under its own name.
+        for cond, geometry in distinct.items():
+            label = cam if len(distinct) == 1 else f"{cam} ({cond})"
+            frustums[label] = geometry
+            styles[label] = {"color": CAMERA_COLORS[row % len(CAMERA_COLORS)], "ls": "--" if cond == "variant" else "-"}
     ax3 = fig.add_subplot(grid[:, cols:], projection="3d")
-    plot_frustums(ax3, frustums)
-    ax3.set_title(f"cameras, world frame ({result.world_frame})", fontsize=8)
+    plot_frustums(ax3, frustums, styles=styles, world_name=result.world_frame)
+    ax3.set_title(f"cameras at episode 0, world frame {result.world_frame}", fontsize=8)
     rates = ", ".join(f"{c} {result.success_rate(c):.0%}" for c in result.conditions)
     fig.suptitle(f"{result.task}: {result.policy} — {rates}", fontsize=9)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

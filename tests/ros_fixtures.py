@@ -9,7 +9,6 @@ exact and the wrist's cam_from_world at any time is known in closed form. A lead
 
 from __future__ import annotations
 
-import base64
 import json
 from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
@@ -276,20 +275,25 @@ def write_ros1_mcap(path: Path, events: list[Event]) -> Path:
     return path
 
 
+def _write_with_rosbags(writer: Any, ts: Any, events: list[Event], ros1: bool) -> None:
+    """``events`` through an open rosbags bag writer (ROS 1 or ROS 2: the same interface)."""
+    serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    conns: dict[str, Any] = {}
+    for e in events:
+        msgtype, msg = ros_message(ts, e, ros1=ros1)
+        if e.topic not in conns:
+            conns[e.topic] = writer.add_connection(e.topic, msgtype, typestore=ts)
+        writer.write(conns[e.topic], e.t_ns, serialize(msg, msgtype))
+
+
 def write_ros1_bag(path: Path, events: list[Event], compression: str | None = "lz4") -> Path:
     from rosbags.rosbag1 import Writer
 
-    ts = ros1_typestore()
     w = Writer(path)
     if compression:
         w.set_compression(Writer.CompressionFormat[compression.upper()])
-    conns: dict[str, Any] = {}
     with w:
-        for e in events:
-            msgtype, msg = ros_message(ts, e, ros1=True)
-            if e.topic not in conns:
-                conns[e.topic] = w.add_connection(e.topic, msgtype, typestore=ts)
-            w.write(conns[e.topic], e.t_ns, ts.serialize_ros1(msg, msgtype))
+        _write_with_rosbags(w, ros1_typestore(), events, ros1=True)
     return path
 
 
@@ -297,14 +301,8 @@ def write_ros2_bag(path: Path, events: list[Event], storage: str = "sqlite3") ->
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    conns: dict[str, Any] = {}
     with Writer(path, version=9, storage_plugin=StoragePlugin[storage.upper()]) as w:
-        for e in events:
-            msgtype, msg = ros_message(ts, e, ros1=False)
-            if e.topic not in conns:
-                conns[e.topic] = w.add_connection(e.topic, msgtype, typestore=ts)
-            w.write(conns[e.topic], e.t_ns, ts.serialize_cdr(msg, msgtype))
+        _write_with_rosbags(w, get_typestore(Stores.ROS2_HUMBLE), events, ros1=False)
     return path
 
 
@@ -352,7 +350,7 @@ def write_foxglove_protobuf_mcap(path: Path, events: list[Event]) -> Path:
         for e in events:
             msg = foxglove_message(e)
             if msg is not None:
-                w.write_message(e.topic.replace("/tf_static", "/tf_static"), msg, log_time=e.t_ns, publish_time=e.t_ns)
+                w.write_message(e.topic, msg, log_time=e.t_ns, publish_time=e.t_ns)
     return path
 
 
@@ -380,13 +378,14 @@ def write_foxglove_json_mcap(path: Path, events: list[Event]) -> Path:
 
 
 def _json_timestamps(msg: Any, body: dict[str, Any]) -> None:
-    """Foxglove JSON spells time ``{sec, nsec}`` (protobuf's JSON mapping uses RFC 3339 strings)."""
+    """Foxglove JSON spells time ``{sec, nsec}`` (protobuf's JSON mapping uses RFC 3339 strings).
+
+    Bytes need no change: ``MessageToDict`` already writes them as base64, as Foxglove JSON does.
+    """
     if "timestamp" in body:
         body["timestamp"] = {"sec": msg.timestamp.seconds, "nsec": msg.timestamp.nanos}
     for sub, item in zip(body.get("transforms", []), getattr(msg, "transforms", [])):
         _json_timestamps(item, sub)
-    if "data" in body and isinstance(body["data"], str):
-        base64.b64decode(body["data"])  # MessageToDict already base64-encodes bytes
 
 
 WRITERS: dict[str, Callable[[Path, list[Event]], Path]] = {

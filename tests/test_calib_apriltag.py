@@ -12,37 +12,29 @@ import yaml
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
+from calib_fixtures import CAM_FROM_WORLD, LAYOUT, SIZE, K, intrinsics_file, layout_file, pose_errors
+from conftest import corpus_path
 from raydata.calib import CalibrationError, CalibrationFileError, DetectionError
 from raydata.calib.apriltag import Tag, TagLayout, detect_tags, load_tag_layout, tag_corners, tag_pose_candidates
 from raydata.calib.static import calibrate_static_camera
-from raydata.calib.synthetic import look_at, render_planar, tag_texture
+from raydata.calib.synthetic import look_at, render_planar, render_tags, tag_texture
 from raydata.cli import main
-from raydata.geometry import camera_center, invert_transform, make_transform, project_points
-from tests.conftest import corpus_path
-
-K = np.array([[600.0, 0, 319.5], [0, 600, 239.5], [0, 0, 1]])
-TAGS = {i: Tag(i, 0.08, make_transform(np.eye(3), [x, y, 0.0])) for i, (x, y) in enumerate([(0, 0), (0.2, 0), (0, 0.2), (0.2, 0.2)])}
-LAYOUT = TagLayout("tag36h11", TAGS)
-
-
-CAM_FROM_WORLD = look_at([0.1, -0.35, 0.45], [0.1, 0.1, 0.0])
+from raydata.geometry import invert_transform, make_transform, project_points
 
 
 def _frames(n: int, noise: float = 0.0, blur: float = 0.0, seed: int = 0):
     rng = np.random.default_rng(seed)
-    planes = [(tag_texture("tag36h11", i)[0], CAM_FROM_WORLD @ t.world_from_tag, t.size) for i, t in TAGS.items()]
-    return [(f"f{k}.png", render_planar(K, (480, 640), planes, noise_std=noise, blur_sigma=blur, rng=rng)) for k in range(n)]
+    return [(f"f{k}.png", render_tags(K, SIZE, LAYOUT, CAM_FROM_WORLD, noise_std=noise, blur_sigma=blur, rng=rng))
+            for k in range(n)]
 
 
 def _errors(T: np.ndarray) -> tuple[float, float]:
-    dR = T[:3, :3] @ CAM_FROM_WORLD[:3, :3].T
-    deg = float(np.degrees(np.linalg.norm(Rotation.from_matrix(dR).as_rotvec())))
-    return float(np.linalg.norm(camera_center(T) - camera_center(CAM_FROM_WORLD)) * 1000), deg
+    return pose_errors(T, CAM_FROM_WORLD)
 
 
 def test_detected_corners_match_projection_subpixel() -> None:
     cam_from_tag = make_transform(Rotation.from_rotvec([0.3, -0.2, 0.4]).as_matrix() @ np.diag([1, -1, -1.0]), [0.01, -0.02, 0.45])
-    image = render_planar(K, (480, 640), [(tag_texture("tag36h11", 7)[0], cam_from_tag, 0.1)])
+    image = render_planar(K, SIZE, [(tag_texture("tag36h11", 7)[0], cam_from_tag, 0.1)])
     (det,) = detect_tags(image)
     truth, _ = project_points(K, cam_from_tag, tag_corners(0.1))
     assert det.id == 7
@@ -71,25 +63,20 @@ def test_static_pose_with_noise_and_blur(noise: float, blur: float) -> None:
 
 def test_static_rejects_a_frame_where_the_camera_moved() -> None:
     frames = _frames(4)
-    moved = look_at([0.15, -0.3, 0.5], [0.1, 0.1, 0.0])
-    planes = [(tag_texture("tag36h11", i)[0], moved @ t.world_from_tag, t.size) for i, t in TAGS.items()]
-    frames.append(("moved.png", render_planar(K, (480, 640), planes)))
+    frames.append(("moved.png", render_tags(K, SIZE, LAYOUT, look_at([0.15, -0.3, 0.5], [0.1, 0.1, 0.0]))))
     result = calibrate_static_camera(frames, LAYOUT, K, None)
     assert "moved.png" in result.frames_rejected and len(result.frames_used) == 4
     assert _errors(result.cam_from_world)[0] < 1.0
 
 
-def _write_inputs(tmp_path, frames, layout_tags=TAGS):
+def _write_inputs(tmp_path, frames):
+    """The images, ``layout.yaml`` and ``camera_info.yaml`` of the simplest call."""
     folder = tmp_path / "images"
     folder.mkdir()
     for name, image in frames:
         cv2.imwrite(str(folder / name), image)
-    layout = {"family": "tag36h11", "tags": {i: {"size": t.size, "world_from_tag": t.world_from_tag.tolist()} for i, t in layout_tags.items()}}
-    (tmp_path / "layout.yaml").write_text(yaml.safe_dump(layout))
-    (tmp_path / "camera_info.yaml").write_text(
-        "image_width: 640\nimage_height: 480\ncamera_name: front\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
-        f"  data: {K.ravel().tolist()}\ndistortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n"
-        "  data: [0, 0, 0, 0, 0]\n")
+    layout_file(tmp_path)
+    intrinsics_file(tmp_path)
     return folder
 
 
@@ -105,6 +92,23 @@ def test_cli_simplest_call_as_written(tmp_path) -> None:
         assert key in cam
     assert cam["frames_used"] == 2 and cam["frames_rejected"] == 0 and cam["distortion_model"] == "none"
     assert _errors(np.asarray(cam["cam_from_world"]))[0] < 1.0
+
+
+def test_report_png_shows_the_calibrations_own_residuals(tmp_path) -> None:
+    frames = _frames(3)
+    frames[2] = ("shifted.png", np.roll(frames[2][1], 2, axis=1))  # 2 px off: its residuals must show in the report
+    folder = _write_inputs(tmp_path, frames)
+    res = CliRunner().invoke(main, ["calibrate", "--apriltag", "--images", str(folder), "--tags", str(tmp_path / "layout.yaml"),
+                                    "--intrinsics", str(tmp_path / "camera_info.yaml"), "--report", str(tmp_path / "rep")])
+    assert res.exit_code == 0, res.output
+    png = cv2.imread(str(tmp_path / "rep" / "images_calibration.png"))
+    assert png is not None and png.shape[0] > 600 and png.shape[1] > 900
+    # Residual arrows (yellow, 20x) appear only where the calibration leaves residuals: in the
+    # shifted frame's panel (the worst, drawn second = right) far more than in the best one (left).
+    yellow = (png[..., 2] > 200) & (png[..., 1] > 200) & (png[..., 0] < 80)
+    top = yellow[png.shape[0] // 10: png.shape[0] * 2 // 5]  # the first row of panels, below the legend
+    left, right = top[:, : png.shape[1] // 2].sum(), top[:, png.shape[1] // 2:].sum()
+    assert right > 5 * max(left, 1), (left, right)
 
 
 def test_cli_no_tag_detected_names_the_frames(tmp_path) -> None:

@@ -7,10 +7,10 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
+from conftest import corpus_path
 from raydata.calib import CalibrationFileError, CameraCalibration, detect_format, load_calibration_file, save_calibration_file
 from raydata.calib.files import FORMATS
 from raydata.geometry import Distortion, make_transform
-from tests.conftest import corpus_path
 
 KALIBR = "calib_yaml/ethz-asl_kalibr_PR-merge/working_directory"
 

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import corpus_path
 from raydata.calib import HandEyeError
 from raydata.calib.boards import BoardSpec, calibrate_intrinsics
 from raydata.calib.handeye import calibrate_eye_in_hand, calibrate_eye_to_hand, check_motion, load_robot_poses
 from raydata.calib.images import load_image_folder
 from raydata.calib.result import FrameObservation
 from raydata.geometry import Distortion, invert_transform, make_transform, project_points
-from tests.conftest import corpus_path
 
 K = np.array([[550.0, 0, 320], [0, 552, 240], [0, 0, 1]])
 DIST = Distortion("plumb_bob", (0.02, -0.05, 0.001, -0.001, 0.0))
@@ -82,7 +82,7 @@ def test_ros_industrial_wrist_camera_set() -> None:
     # Measured here: 540.5, 541.9, 322.4, 225.5 with rms 0.20 px over 15 views.
     np.testing.assert_allclose(intr.K[[0, 1, 0, 1], [0, 1, 2, 2]], [542.324, 543.515, 320.474, 226.039], atol=3.0)
     assert intr.reprojection_rms_px < 0.3 and len(intr.frames_used) == 15
-    result = calibrate_eye_in_hand(intr.extra["observations"], load_robot_poses(root / "poses"), intr.K,
+    result = calibrate_eye_in_hand(intr.observations, load_robot_poses(root / "poses"), intr.K,
                                    intr.distortion, (480, 640))
     # Measured: rms 4.0 px from calibrateHandEye, 1.05 px after bundle adjustment.
     assert result.reprojection_rms_px < 1.5 < result.rms_before_refinement_px

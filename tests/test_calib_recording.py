@@ -16,27 +16,37 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation, Slerp
 
-from raydata.calib.synthetic import board_texture, look_at, render_planar, render_tags, tag_texture
+from calib_fixtures import (
+    BOARDS,
+    CAM_FROM_EE,
+    CAM_FROM_WORLD,
+    EE_FROM_TARGET,
+    K_TRUE,
+    LAYOUT,
+    SIZE,
+    K,
+    board_args,
+    board_views,
+    gripper_tag_views,
+    intrinsics_file,
+    layout_file,
+    pose_errors,
+    rgb,
+)
+from raydata.calib.synthetic import look_at, render_tags
 from raydata.cli import main
 from raydata.geometry import invert_transform, make_transform
-from tests.ros_fixtures import WRITERS, Event
-from tests.test_calib_cli import BOARDS, K_TRUE, _board_args
-from tests.test_calib_store import CAM_FROM_WORLD, K, LAYOUT, SIZE, _intrinsics_file, _layout_file, _pose_errors
+from ros_fixtures import WRITERS, Event
 
 T0 = 1_700_000_000_000_000_000
 SUFFIX = {"ros2_mcap": ".mcap", "ros1_bag": ".bag", "ros2_bag_sqlite3": "", "ros2_bag_mcap": ""}
 FRONT, WRIST = "/front/image/compressed", "/wrist/image_raw/compressed"
-CAM_FROM_EE = make_transform(Rotation.from_rotvec([0.05, -0.1, -1.5]).as_matrix(), [0.02, -0.06, 0.09])
 FLANGE_FROM_TOOL = make_transform(Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix(), [0.0, 0.0, 0.05])
 SEGMENT_NS, TF_STEP_NS, IMAGE_DELAY_NS = 500_000_000, 50_000_000, 125_000_000
 
 
-def _rgb(gray: np.ndarray) -> np.ndarray:
-    return np.repeat(gray[..., None], 3, axis=-1)
-
-
 def _image(topic: str, t: int, gray: np.ndarray) -> Event:
-    return Event(topic, "png", t, {"frame_id": topic.split("/")[1] + "_optical", "stamp": t, "rgb": _rgb(gray)})
+    return Event(topic, "png", t, {"frame_id": topic.split("/")[1] + "_optical", "stamp": t, "rgb": rgb(gray)})
 
 
 def _info(topic: str, t: int, K_info: np.ndarray = K, hw: tuple[int, int] = SIZE) -> Event:
@@ -70,7 +80,7 @@ def _json(stdout: str) -> dict:
 def test_static_camera_from_a_recording_topic_with_its_camera_info(tmp_path: Path, fmt: str) -> None:
     rec = _write(tmp_path, fmt, _static_events(4))
     code, out, err = _invoke("--apriltag", "--recording", rec, "--topic", FRONT, "--stride", "2",
-                             "--tags", str(_layout_file(tmp_path)), "--json")
+                             "--tags", str(layout_file(tmp_path)), "--json")
     assert code == 0, err
     assert "intrinsics: camera_info /front/camera_info" in err
     cam = _json(out)
@@ -78,7 +88,7 @@ def test_static_camera_from_a_recording_topic_with_its_camera_info(tmp_path: Pat
     assert cam["frames_used"] == 2 and sorted(cam["per_frame_rms_px"]) == ["image 0", "image 2"]  # --stride 2
     assert cam["intrinsics_source"].startswith("camera_info /front/camera_info")
     np.testing.assert_allclose(cam["K"], K)
-    mm, deg = _pose_errors(np.asarray(cam["cam_from_world"]), CAM_FROM_WORLD)
+    mm, deg = pose_errors(np.asarray(cam["cam_from_world"]), CAM_FROM_WORLD)
     assert mm < 1.0 and deg < 0.1, (mm, deg)  # the issue's bound; the store test measures 0.29 mm, 0.026 deg
 
 
@@ -86,15 +96,15 @@ def test_intrinsics_file_overrides_the_recordings_camera_info(tmp_path: Path) ->
     wrong = K.copy()
     wrong[0, 0] = wrong[1, 1] = 650.0
     rec = _write(tmp_path, "ros2_mcap", _static_events(1, K_info=wrong))
-    intr = _intrinsics_file(tmp_path)
-    code, out, err = _invoke("--apriltag", "--recording", rec, "--topic", FRONT, "--tags", str(_layout_file(tmp_path)),
+    intr = intrinsics_file(tmp_path)
+    code, out, err = _invoke("--apriltag", "--recording", rec, "--topic", FRONT, "--tags", str(layout_file(tmp_path)),
                              "--intrinsics", str(intr), "--json")
     assert code == 0, err
     assert f"intrinsics: {intr} (--intrinsics" in err
     cam = _json(out)
     assert cam["intrinsics_source"] == str(intr)
     np.testing.assert_allclose(cam["K"], K)
-    assert _pose_errors(np.asarray(cam["cam_from_world"]), CAM_FROM_WORLD)[0] < 1.0
+    assert pose_errors(np.asarray(cam["cam_from_world"]), CAM_FROM_WORLD)[0] < 1.0
 
 
 def _wrist_scene(n_views: int = 12) -> tuple[list[Event], dict[str, np.ndarray]]:
@@ -140,7 +150,7 @@ def _wrist_scene(n_views: int = 12) -> tuple[list[Event], dict[str, np.ndarray]]
 def test_eye_in_hand_with_robot_poses_from_recorded_tf(tmp_path: Path) -> None:
     events, _ = _wrist_scene()
     rec = _write(tmp_path, "ros1_bag", events)  # ROS 1: /tf as tf/tfMessage
-    code, out, err = _invoke("--apriltag", "--recording", rec, "--topic", WRIST, "--tags", str(_layout_file(tmp_path)),
+    code, out, err = _invoke("--apriltag", "--recording", rec, "--topic", WRIST, "--tags", str(layout_file(tmp_path)),
                              "--base-frame", "base_link", "--ee-frame", "tool0", "--json")
     assert code == 0, err
     cam = _json(out)
@@ -150,24 +160,19 @@ def test_eye_in_hand_with_robot_poses_from_recorded_tf(tmp_path: Path) -> None:
                                                                         f"t = {T0 + 11 * SEGMENT_NS + IMAGE_DELAY_NS} ns"}
     got = np.asarray(cam["cam_from_ee"])
     mm = np.linalg.norm(got[:3, 3] - CAM_FROM_EE[:3, 3]) * 1000
-    deg = _pose_errors(invert_transform(got), invert_transform(CAM_FROM_EE))[1]
+    deg = pose_errors(invert_transform(got), invert_transform(CAM_FROM_EE))[1]
     assert mm < 1.0 and deg < 0.1, (mm, deg)  # the issue's bound (noise-free renders)
     assert cam["reprojection_rms_px"] < 0.1
 
 
 def test_eye_to_hand_with_a_tag_on_the_gripper_and_tf_poses(tmp_path: Path) -> None:
     """The arm stops for each view (two equal TF samples around the image), as in a scripted calibration."""
-    rng = np.random.default_rng(3)
-    ee_from_target = make_transform(Rotation.from_rotvec([0.0, 0.2, 0.1]).as_matrix(), [0.0, 0.01, 0.08])
+    images, base_from_ee = gripper_tag_views(12, np.random.default_rng(3), noise_std=3.0)
     events = [_info("/front/camera_info", T0)]
-    for i in range(12):
-        cam_from_target = make_transform(Rotation.from_rotvec(rng.normal(scale=0.3, size=3)).as_matrix() @ np.diag([1, -1, -1.0]),
-                                         [rng.normal(scale=0.04), rng.normal(scale=0.03), 0.4 + rng.normal(scale=0.04)])
-        base_from_ee = invert_transform(CAM_FROM_WORLD) @ cam_from_target @ invert_transform(ee_from_target)
+    for i, (gray, T) in enumerate(zip(images, base_from_ee)):
         t = T0 + i * SEGMENT_NS
-        events += [Event("/tf", "tf", t + dt, {"transforms": [("base_link", "tool0", t + dt, base_from_ee)]})
+        events += [Event("/tf", "tf", t + dt, {"transforms": [("base_link", "tool0", t + dt, T)]})
                    for dt in (-20_000_000, 20_000_000)]
-        gray = render_planar(K, SIZE, [(tag_texture("tag36h11", 3)[0], cam_from_target, 0.06)], noise_std=3.0, rng=rng)
         events.append(_image(FRONT, t, gray))
     rec = _write(tmp_path, "ros2_bag_sqlite3", events)
     (tmp_path / "tag.yaml").write_text("family: tag36h11\ntags: {3: {size: 0.06}}\n")
@@ -176,23 +181,16 @@ def test_eye_to_hand_with_a_tag_on_the_gripper_and_tf_poses(tmp_path: Path) -> N
     assert code == 0, err
     cam = _json(out)
     assert cam["method"] == "handeye-eye-to-hand" and cam["frames_used"] == 12 and cam["frames_rejected"] == 0
-    mm, deg = _pose_errors(np.asarray(cam["cam_from_world"]), CAM_FROM_WORLD)
+    mm, deg = pose_errors(np.asarray(cam["cam_from_world"]), CAM_FROM_WORLD)
     assert mm < 1.0 and deg < 0.1, (mm, deg)
-    np.testing.assert_allclose(np.asarray(cam["ee_from_target"])[:3, 3], ee_from_target[:3, 3], atol=3e-3)
+    np.testing.assert_allclose(np.asarray(cam["ee_from_target"])[:3, 3], EE_FROM_TARGET[:3, 3], atol=3e-3)
 
 
 def test_board_intrinsics_from_a_recording_topic(tmp_path: Path) -> None:
     spec, extra = BOARDS["checkerboard"]
-    texture, size = board_texture(spec)
-    rng = np.random.default_rng(1)
-    events = []
-    for i in range(10):
-        R = Rotation.from_rotvec(np.r_[rng.uniform(-0.6, 0.6, 2), rng.uniform(-0.3, 0.3)]).as_matrix() @ np.diag([1, -1, -1.0])
-        cam_from_board = make_transform(R, [rng.uniform(-0.04, 0.04), rng.uniform(-0.03, 0.03), rng.uniform(0.5, 0.65)])
-        gray = render_planar(K_TRUE, SIZE, [(texture, cam_from_board, size)], noise_std=2.0, rng=rng)
-        events.append(_image(FRONT, T0 + i * 100_000_000, gray))
+    events = [_image(FRONT, T0 + i * 100_000_000, gray) for i, gray in enumerate(board_views(spec, 10, np.random.default_rng(1)))]
     rec = _write(tmp_path, "ros2_bag_mcap", events)
-    code, out, err = _invoke(*_board_args(spec, extra), "--recording", rec, "--topic", FRONT, "--json")
+    code, out, err = _invoke(*board_args(spec, extra), "--recording", rec, "--topic", FRONT, "--json")
     assert code == 0, err
     cam = _json(out)
     Kc = np.asarray(cam["K"])
@@ -205,7 +203,7 @@ def test_board_intrinsics_from_a_recording_topic(tmp_path: Path) -> None:
 @pytest.mark.parametrize("case", ["topic missing", "not an image topic", "no camera_info", "camera_info size",
                                   "no TF path", "no TF frame", "no TF at all"])
 def test_bad_recording_input_gives_one_clear_error(tmp_path: Path, case: str) -> None:
-    layout = str(_layout_file(tmp_path))
+    layout = str(layout_file(tmp_path))
     static = ["--apriltag", "--tags", layout, "--topic", FRONT]
     if case in ("topic missing", "not an image topic", "no camera_info", "camera_info size"):
         events = _static_events(1, camera_info=case != "no camera_info")

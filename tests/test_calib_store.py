@@ -16,30 +16,30 @@ import numpy as np
 import pytest
 import yaml
 from click.testing import CliRunner
-from scipy.spatial.transform import Rotation
 
-from raydata.calib.apriltag import Tag, TagLayout
-from raydata.calib.synthetic import look_at, render_planar, render_tags, tag_texture
+from calib_fixtures import (
+    CAM_FROM_EE,
+    CAM_FROM_WORLD,
+    LAYOUT,
+    SIZE,
+    K,
+    gripper_tag_views,
+    intrinsics_file,
+    layout_file,
+    pose_errors,
+    rgb,
+)
+from raydata.calib.synthetic import look_at, render_tags
 from raydata.cli import main
-from raydata.geometry import camera_center, invert_transform, make_transform, xyz_quat_from_transform
+from raydata.geometry import invert_transform, xyz_quat_from_transform
 from raydata.store import CameraFrames, CameraInfo, Episode, Frames, StoreReader, StoreWriter, validate_store
 from raydata.store import format as fmt
-
-K = np.array([[600.0, 0, 319.5], [0, 600, 239.5], [0, 0, 1]])
-SIZE = (480, 640)
-LAYOUT = TagLayout("tag36h11", {i: Tag(i, 0.08, make_transform(np.eye(3), [x, y, 0.0]))
-                                for i, (x, y) in enumerate([(0, 0), (0.2, 0), (0, 0.2), (0.2, 0.2)])})
-CAM_FROM_WORLD = look_at([0.1, -0.35, 0.45], [0.1, 0.1, 0.0])
-
-
-def _rgb(gray: np.ndarray) -> np.ndarray:
-    return np.repeat(gray[..., None], 3, axis=-1)
 
 
 def _make_store(url: str, images: list[np.ndarray], state: dict[str, np.ndarray] | None = None) -> str:
     n = len(images)
     frames = Frames(timestamp=np.arange(n, dtype=np.int64) * 100_000_000, action=np.zeros((n, 2), np.float32),
-                    state=state or {}, cameras={"front": CameraFrames(rgb=np.stack([_rgb(i) for i in images]))})
+                    state=state or {}, cameras={"front": CameraFrames(rgb=np.stack([rgb(i) for i in images]))})
     with StoreWriter(url, fps=10.0) as writer:
         writer.append_episode(Episode("synthetic", frames, {"front": CameraInfo(*SIZE, patch_size=16)}, task="calibrate"))
     return url
@@ -51,32 +51,6 @@ def _snapshot(url: str) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def _layout_file(tmp_path: Path, layout: TagLayout = LAYOUT) -> Path:
-    data = {"family": layout.family, "tags": {
-        i: {"size": t.size, **({"world_from_tag": t.world_from_tag.tolist()} if t.world_from_tag is not None else {})}
-        for i, t in layout.tags.items()}}
-    path = tmp_path / "layout.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
-def _intrinsics_file(tmp_path: Path) -> Path:
-    path = tmp_path / "camera_info.yaml"
-    path.write_text(yaml.safe_dump({"image_width": SIZE[1], "image_height": SIZE[0], "camera_name": "front",
-                                    "camera_matrix": {"rows": 3, "cols": 3, "data": K.ravel().tolist()},
-                                    "distortion_model": "plumb_bob",
-                                    "distortion_coefficients": {"rows": 1, "cols": 5, "data": [0.0] * 5}}))
-    return path
-
-
-def _pose_errors(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(camera centre error in mm, rotation error in degrees) of ``cam_from_world`` poses ``(..., 4, 4)``."""
-    mm = np.linalg.norm(camera_center(T) - camera_center(truth), axis=-1) * 1000
-    dR = T[..., :3, :3] @ np.swapaxes(truth[..., :3, :3], -1, -2)
-    deg = np.degrees(np.linalg.norm(Rotation.from_matrix(dR.reshape(-1, 3, 3)).as_rotvec(), axis=-1))
-    return float(np.max(mm)), float(np.max(deg))
-
-
 def _calibrate(url: str, *args: str) -> tuple[int, str]:
     res = CliRunner().invoke(main, ["calibrate", "--store", url, "--camera", "front", *args])
     return res.exit_code, res.output
@@ -86,7 +60,7 @@ def test_static_apriltag_into_store(tmp_path: Path) -> None:
     images = [render_tags(K, SIZE, LAYOUT, CAM_FROM_WORLD) for _ in range(3)]
     url = _make_store(str(tmp_path / "s.zarr"), images)
     assert StoreReader(url).cameras["front"]["calibrated"] is False
-    layout, intr = _layout_file(tmp_path), _intrinsics_file(tmp_path)
+    layout, intr = layout_file(tmp_path), intrinsics_file(tmp_path)
     code, out = _calibrate(url, "--apriltag", "--tags", str(layout), "--intrinsics", str(intr), "--json")
     assert code == 0, out
     cam = json.loads(out[out.index("{"):])["cameras"]["front"]
@@ -98,7 +72,7 @@ def test_static_apriltag_into_store(tmp_path: Path) -> None:
     np.testing.assert_allclose(reader.lowdim(fmt.camera_array("front", "intrinsics")), np.broadcast_to(K, (3, 3, 3)), atol=1e-4)
     poses = reader.lowdim(fmt.camera_array("front", "cam_from_world"))
     assert poses.shape == (3, 4, 4)
-    mm, deg = _pose_errors(poses, CAM_FROM_WORLD)
+    mm, deg = pose_errors(poses, CAM_FROM_WORLD)
     assert mm < 1.0 and deg < 0.1, (mm, deg)  # measured 0.29 mm, 0.026 deg
     assert validate_store(url) == []  # rays agree with the new K and poses
     prov = info["calibration"]
@@ -114,7 +88,7 @@ def _blank() -> np.ndarray:
 def test_bad_input_leaves_the_store_unchanged(tmp_path: Path, case: str) -> None:
     images = [_blank(), _blank()] if case == "no tag detected" else [render_tags(K, SIZE, LAYOUT, CAM_FROM_WORLD)]
     url = _make_store(str(tmp_path / "s.zarr"), images)
-    layout = _layout_file(tmp_path)
+    layout = layout_file(tmp_path)
     if case == "unknown tag id":
         layout.write_text("family: tag36h11\ntags: {600: {size: 0.08, world_from_tag: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n")
     elif case == "tag size missing":
@@ -122,7 +96,7 @@ def test_bad_input_leaves_the_store_unchanged(tmp_path: Path, case: str) -> None
     elif case == "no frames show the layout":
         layout.write_text("family: tag36h11\ntags: {42: {size: 0.08, world_from_tag: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n")
     before = _snapshot(url)
-    code, out = _calibrate(url, "--apriltag", "--tags", str(layout), "--intrinsics", str(_intrinsics_file(tmp_path)))
+    code, out = _calibrate(url, "--apriltag", "--tags", str(layout), "--intrinsics", str(intrinsics_file(tmp_path)))
     assert code == 1
     expected = {"no tag detected": r"frame 0, frame 1", "unknown tag id": "unknown tag id 600",
                 "tag size missing": "tag 0: size missing", "no frames show the layout": r"detected only ids \[0, 1, 2, 3\]"}[case]
@@ -156,27 +130,26 @@ def _wrist_views(n: int, rng: np.random.Generator, cam_from_ee: np.ndarray) -> t
 @pytest.mark.parametrize("layout", [7, 16])
 def test_eye_in_hand_from_store_state_writes_every_frames_pose(tmp_path: Path, layout: int) -> None:
     rng = np.random.default_rng(layout)
-    cam_from_ee = make_transform(Rotation.from_rotvec([0.05, -0.1, -1.5]).as_matrix(), [0.02, -0.06, 0.09])
-    images, world_from_ee, truth = _wrist_views(12, rng, cam_from_ee)
+    images, world_from_ee, truth = _wrist_views(12, rng, CAM_FROM_EE)
     # One extra frame where the wrist looks away from the tags: still gets cam_from_world from its ee pose.
     away = look_at([1.0, 1.0, 0.5], [2.0, 2.0, 0.5])
     images.append(_blank())
-    world_from_ee = np.concatenate([world_from_ee, (invert_transform(away) @ cam_from_ee)[None]])
+    world_from_ee = np.concatenate([world_from_ee, (invert_transform(away) @ CAM_FROM_EE)[None]])
     truth = np.concatenate([truth, away[None]])
     url = _make_store(str(tmp_path / "s.zarr"), images, {"ee_pose": _state(world_from_ee, layout)})
-    code, out = _calibrate(url, "--apriltag", "--tags", str(_layout_file(tmp_path)), "--intrinsics",
-                           str(_intrinsics_file(tmp_path)), "--ee-pose-key", "ee_pose", "--json")
+    code, out = _calibrate(url, "--apriltag", "--tags", str(layout_file(tmp_path)), "--intrinsics",
+                           str(intrinsics_file(tmp_path)), "--ee-pose-key", "ee_pose", "--json")
     assert code == 0, out
     cam = json.loads(out[out.index("{"):])["cameras"]["front"]
     assert cam["method"] == "handeye-eye-in-hand" and cam["frames_used"] == 12 and cam["frames_rejected"] == 1
     got = np.asarray(cam["cam_from_ee"])
     # float32 state (as a store keeps it) limits the poses to ~1e-7 relative: far below the bound.
-    assert np.linalg.norm(got[:3, 3] - cam_from_ee[:3, 3]) < 1e-3
-    assert _pose_errors(invert_transform(got), invert_transform(cam_from_ee))[1] < 0.1
+    assert np.linalg.norm(got[:3, 3] - CAM_FROM_EE[:3, 3]) < 1e-3
+    assert pose_errors(invert_transform(got), invert_transform(CAM_FROM_EE))[1] < 0.1
     reader = StoreReader(url)
     poses = reader.lowdim(fmt.camera_array("front", "cam_from_world"))
     assert poses.shape == (13, 4, 4)
-    mm, deg = _pose_errors(poses, truth)
+    mm, deg = pose_errors(poses, truth)
     assert mm < 1.0 and deg < 0.1, (mm, deg)  # measured 0.01 mm, 0.002 deg
     assert validate_store(url) == []
     prov = reader.cameras["front"]["calibration"]
@@ -185,35 +158,25 @@ def test_eye_in_hand_from_store_state_writes_every_frames_pose(tmp_path: Path, l
 
 
 def test_eye_to_hand_from_store_state(tmp_path: Path) -> None:
-    rng = np.random.default_rng(5)
-    ee_from_target = make_transform(Rotation.from_rotvec([0.0, 0.2, 0.1]).as_matrix(), [0.0, 0.01, 0.08])
-    images, world_from_ee = [], []
-    for _ in range(12):
-        # The tag on the gripper faces the camera, tilted by up to ~30 degrees.
-        cam_from_target = make_transform(Rotation.from_rotvec(rng.normal(scale=0.3, size=3)).as_matrix() @ np.diag([1, -1, -1.0]),
-                                         [rng.normal(scale=0.04), rng.normal(scale=0.03), 0.4 + rng.normal(scale=0.04)])
-        images.append(render_planar(K, SIZE, [(tag_texture("tag36h11", 0)[0], cam_from_target, 0.06)]))
-        world_from_ee.append(invert_transform(CAM_FROM_WORLD) @ cam_from_target @ invert_transform(ee_from_target))
-    url = _make_store(str(tmp_path / "s.zarr"), images, {"ee_pose": _state(np.stack(world_from_ee), 16)})
+    images, world_from_ee = gripper_tag_views(12, np.random.default_rng(5), tag_id=0)
+    url = _make_store(str(tmp_path / "s.zarr"), images, {"ee_pose": _state(world_from_ee, 16)})
     tags = tmp_path / "tag.yaml"
     tags.write_text("family: tag36h11\ntags: {0: {size: 0.06}}\n")
     code, out = _calibrate(url, "--apriltag", "--mount", "eye-to-hand", "--tags", str(tags), "--intrinsics",
-                           str(_intrinsics_file(tmp_path)), "--ee-pose-key", "ee_pose", "--json")
+                           str(intrinsics_file(tmp_path)), "--ee-pose-key", "ee_pose", "--json")
     assert code == 0, out
     poses = StoreReader(url).lowdim(fmt.camera_array("front", "cam_from_world"))
-    mm, deg = _pose_errors(poses, CAM_FROM_WORLD)
+    mm, deg = pose_errors(poses, CAM_FROM_WORLD)
     assert mm < 1.0 and deg < 0.1, (mm, deg)  # measured 0.003 mm, 0.001 deg
     assert validate_store(url) == []
 
 
 @pytest.mark.parametrize("case", ["bad state layout", "unknown state key", "eye-in-hand without store poses"])
 def test_hand_eye_store_errors_leave_it_unchanged(tmp_path: Path, case: str) -> None:
-    rng = np.random.default_rng(0)
-    cam_from_ee = make_transform(Rotation.from_rotvec([0.05, -0.1, -1.5]).as_matrix(), [0.02, -0.06, 0.09])
-    images, world_from_ee, _ = _wrist_views(10, rng, cam_from_ee)
+    images, world_from_ee, _ = _wrist_views(10, np.random.default_rng(0), CAM_FROM_EE)
     state = _state(world_from_ee, 7)[:, :5] if case == "bad state layout" else _state(world_from_ee, 7)
     url = _make_store(str(tmp_path / "s.zarr"), images, {"ee_pose": state})
-    args = ["--apriltag", "--tags", str(_layout_file(tmp_path)), "--intrinsics", str(_intrinsics_file(tmp_path))]
+    args = ["--apriltag", "--tags", str(layout_file(tmp_path)), "--intrinsics", str(intrinsics_file(tmp_path))]
     if case == "eye-in-hand without store poses":
         poses = tmp_path / "poses.yaml"
         poses.write_text(yaml.safe_dump({f"frame {i}": T.tolist() for i, T in enumerate(world_from_ee)}))

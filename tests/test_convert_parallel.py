@@ -53,8 +53,12 @@ def serial(recordings: list[Path], tmp_path_factory: pytest.TempPathFactory) -> 
 
 def test_two_workers_equal_serial_and_leave_no_staging(recordings: list[Path], serial: str, tmp_path: Path) -> None:
     out = str(tmp_path / "p.zarr")
-    summary = convert(recordings, out, ConvertOptions(size=SIZE), workers=2)
+    progress: dict[str, list[tuple[int, int | None]]] = {}
+    summary = convert(recordings, out, ConvertOptions(size=SIZE), workers=2,
+                      on_frames=lambda source, frames, total: progress.setdefault(source.id, []).append((frames, total)))
     assert [r.status for r in summary.results] == ["converted", "converted", "failed", "converted"]
+    # Each converted source is reported, from 0 to its stored frames, as the parent appends it.
+    assert {r.source.id: [(0, r.frames), (r.frames, r.frames)] for r in summary.results if r.status == "converted"} == progress
     assert "c.mcap" in (summary.failed[0].error or "")
     assert validate_store(out) == []
     assert_stores_equal(serial, out)

@@ -155,6 +155,42 @@ def test_static_extrinsics_from_recipe(tmp_path: Path) -> None:
     np.testing.assert_allclose(StoreReader(out).lowdim(fmt.camera_array("front", "cam_from_world"))[0], F.front_cam_from_world(), atol=1e-9)
 
 
+def test_progress_reports_each_recordings_frames(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("converters.ros.converter.BATCH_FRAMES", 5)  # several batches from a 12-frame recording
+    recs = [F.write_recording("ros1_bag", tmp_path, "a"), F.write_recording("ros2_mcap", tmp_path, "b")]
+    out = str(tmp_path / "o.zarr")
+    calls: list[tuple[str, int, int | None]] = []
+    summary = convert(recs, out, ConvertOptions(size=SIZE),
+                      on_frames=lambda source, frames, total: calls.append((Path(source.id).name, frames, total)))
+    assert not summary.failed, summary.failed[0].error
+    assert [c[0] for c in calls] == sorted(c[0] for c in calls)  # serial: one recording after the other
+    for result in summary.results:
+        mine = [(frames, total) for name, frames, total in calls if name == Path(result.source.id).name]
+        n = result.frames
+        assert [f for f, _ in mine] == [*range(0, n, 5), n]  # from 0, batch by batch, to the stored frames
+        assert {t for _, t in mine} == {n}  # the total is known before decoding starts
+    assert sum(r.frames for r in summary.results) == StoreReader(out).num_frames == 2 * F.N_IMAGES
+
+
+def test_recipe_mistakes_name_file_and_key(tmp_path: Path) -> None:
+    rec = F.write_recording("ros2_mcap", tmp_path)
+    recipe = tmp_path / "r.yaml"
+    for text, want in (
+        ("fps: fast\n", "recipe key fps: expected a positive number, got 'fast'"),
+        ("sync_tolerance_ms: -5\n", "recipe key sync_tolerance_ms"),
+        ("episodes: {split_gap: 2}\n", "recipe key episodes: unknown keys ['split_gap']"),
+        ("cameras:\n  front: {topic: /front/image/compressed, camera_inf: /front/camera_info}\n",
+         "recipe key cameras.front: unknown keys ['camera_inf']"),
+        ("cameras: [/front/image/compressed]\n", "recipe key cameras: expected a mapping"),
+        ("action: [{topic: /leader/gripper, field: position}]\n",
+         "topic /leader/gripper: recipe field 'position' does not exist in std_msgs/msg/Float64 (fields: data)"),
+    ):
+        recipe.write_text(text)
+        err = _one_error(tmp_path, rec, recipe=recipe)
+        assert want in err, err
+        assert err.startswith(str(recipe) if "recipe key" in want else str(rec)), err
+
+
 # -- bad input -----------------------------------------------------------------------------------------
 
 
@@ -285,8 +321,10 @@ def test_corpus_rosbag2_dir_and_failures(tmp_path: Path) -> None:
     assert "no image topics" in err and "/tf" in err
     err = _one_error(tmp_path, corpus_path("mcap/ros2_rosbag2/rosbag2_tests/resources/mcap/cdr_test/cdr_test_0.mcap"))
     assert "no image topics" in err
-    lfs = corpus_path("mcap/foxglove_mcap_conformance/tests/conformance/data/TenMessages/TenMessages.mcap")
-    assert "no image topics" in _one_error(tmp_path, lfs) or "Git LFS" in _one_error(tmp_path, lfs)
+    ten = corpus_path("mcap/foxglove_mcap_conformance/tests/conformance/data/TenMessages/TenMessages.mcap")
+    # The corpus may hold the real file or its Git LFS pointer: each has its own message.
+    is_pointer = ten.read_bytes().startswith(b"version https://git-lfs")
+    assert ("Git LFS pointer" if is_pointer else "no image topics") in _one_error(tmp_path, ten)
 
 
 def test_ray_executor_says_how_to_install(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

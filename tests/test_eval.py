@@ -142,6 +142,13 @@ def test_missing_checkpoint_is_one_clear_error(tmp_path):
     assert "checkpoint" in res.output and "not found" in res.output and "Traceback" not in res.output
 
 
+@pytest.mark.parametrize("option", [["--cameras", "agentview"], ["--size", "64x64"]])
+def test_expert_only_options_with_a_checkpoint_are_one_clear_error(tmp_path, option):
+    (tmp_path / "last.pt").write_bytes(b"")  # never loaded: the option is refused first
+    res = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path), *option])
+    assert res.exit_code == 1 and "apply to --expert only" in res.output and "Traceback" not in res.output
+
+
 def test_checkpoint_and_expert_are_exclusive(tmp_path):
     res = CliRunner().invoke(main, ["eval", "--expert", "--checkpoint", str(tmp_path)])
     assert res.exit_code == 2 and "exactly one" in res.output

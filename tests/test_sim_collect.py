@@ -86,6 +86,8 @@ def test_replaying_the_hdf5_reproduces_the_store(collected):
         args = json.loads(f["data"].attrs["env_args"])
         assert args["env_name"] == "Lift" and f["data"].attrs["total"] == f["data/demo_0/states"].shape[0]
         assert f["data/demo_0/obs/agentview_image"].shape[1:] == (64, 64, 3)
+        rewards = f["data/demo_0/rewards"][:]  # sparse: 1 while solved, and the demo ends solved
+        assert set(np.unique(rewards)) <= {0.0, 1.0} and rewards[0] == 0.0 and (rewards[-5:] == 1.0).all()
     summary = convert([d / "lift.hdf5"], str(d / "replay.zarr"), ConvertOptions(size=(64, 64), cameras=CAMS))
     assert not summary.failed, summary.to_dict()
     a, b = StoreReader(d / "lift.zarr"), StoreReader(d / "replay.zarr")

@@ -41,6 +41,14 @@ def _demo_file(path, states=True, model_file=None):
     return path
 
 
+def _assert_convert_fails(path, match, **options):
+    """Converting the file's one demo raises one ConversionError matching ``match``."""
+    conv = RobosuiteConverter()
+    (source,) = conv.sources(path, ConvertOptions())
+    with pytest.raises(ConversionError, match=match):
+        conv.convert(source, ConvertOptions(**options))
+
+
 @pytest.mark.corpus
 @pytest.mark.slow
 def test_robosuite_v10_lift_demo_converts(tmp_path):
@@ -66,27 +74,17 @@ def test_robosuite_v10_lift_demo_converts(tmp_path):
 
 def test_unknown_camera_lists_the_models_cameras(tmp_path):
     path = _demo_file(tmp_path / "d.hdf5", model_file=default_model_xml("Lift"))
-    conv = RobosuiteConverter()
-    (source,) = conv.sources(path, ConvertOptions())
-    with pytest.raises(ConversionError, match=r"unknown camera 'nope'.*agentview.*robot0_eye_in_hand"):
-        conv.convert(source, ConvertOptions(cameras=["nope"], size=(32, 32)))
+    _assert_convert_fails(path, r"unknown camera 'nope'.*agentview.*robot0_eye_in_hand", cameras=["nope"], size=(32, 32))
 
 
 def test_file_without_states(tmp_path):
-    path = _demo_file(tmp_path / "d.hdf5", states=False)
-    conv = RobosuiteConverter()
-    (source,) = conv.sources(path, ConvertOptions())
-    with pytest.raises(ConversionError, match=r"d\.hdf5#demo_0: no 'states' dataset"):
-        conv.convert(source, ConvertOptions())
+    _assert_convert_fails(_demo_file(tmp_path / "d.hdf5", states=False), r"d\.hdf5#demo_0: no 'states' dataset")
 
 
 def test_unrepairable_model_xml(tmp_path):
     xml = default_model_xml("Lift").replace("robosuite/models/assets/robots/panda", "elsewhere/panda_meshes", 1)
-    path = _demo_file(tmp_path / "d.hdf5", model_file=xml)
-    conv = RobosuiteConverter()
-    (source,) = conv.sources(path, ConvertOptions())
-    with pytest.raises(ConversionError, match=r"model XML cannot be repaired.*elsewhere/panda_meshes"):
-        conv.convert(source, ConvertOptions())
+    _assert_convert_fails(_demo_file(tmp_path / "d.hdf5", model_file=xml),
+                          r"model XML cannot be repaired.*elsewhere/panda_meshes")
 
 
 def test_state_size_mismatch(tmp_path):
@@ -95,10 +93,7 @@ def test_state_size_mismatch(tmp_path):
     with h5py.File(path, "a") as f:
         del f["data/demo_0/states"]
         f["data/demo_0/states"] = np.zeros((3, 30))
-    conv = RobosuiteConverter()
-    (source,) = conv.sources(path, ConvertOptions())
-    with pytest.raises(ConversionError, match=r"states have shape \(3, 30\).*\(T, 32\)"):
-        conv.convert(source, ConvertOptions())
+    _assert_convert_fails(path, r"states have shape \(3, 30\).*\(T, 32\)")
 
 
 def test_unknown_task():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
@@ -14,45 +13,16 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from torch.utils.data import DataLoader
 
 from raydata.cli import main
 from raydata.store import StoreReader
 from raydata.store import format as fmt
-from raydata.train.config import preset
-from raydata.train.data import BatchIndexSampler, DecodedCache, StoreDataset, load_arrays
+from raydata.train.data import BatchIndexSampler, DecodedCache, StoreDataset, gather_views, load_arrays
 from raydata.train.loop import train
 from raydata.train.rollout import Policy
-from raydata.train.synthetic import HAND_CAMERA, make_store
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small CPU ops on a shared 2-core machine are far faster without OpenMP thread contention."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def store(tmp_path_factory) -> str:
-    return make_store(tmp_path_factory.mktemp("train") / "synthetic.zarr", episodes=2, frames=24, size=32)
-
-
-def tiny_cfg(store: str, out: Path, steps: int, **optim):
-    cfg = preset("tiny")
-    cfg.data.store = store
-    cfg.run.out = str(out)
-    cfg.run.log_every = 1
-    cfg.optim.steps = steps
-    for k, v in optim.items():
-        setattr(cfg.optim, k, v)
-    return cfg
-
-
-def read_metrics(path: Path) -> list[dict[str, float]]:
-    with open(path, newline="") as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+from raydata.train.synthetic import HAND_CAMERA
+from train_fixtures import one_thread, read_metrics, store, tiny_cfg  # noqa: F401  (fixtures)
 
 
 def test_batches_come_from_the_store(store: str, tmp_path: Path) -> None:
@@ -71,6 +41,12 @@ def test_batches_come_from_the_store(store: str, tmp_path: Path) -> None:
     actions = reader.lowdim(fmt.ACTION)
     np.testing.assert_array_equal(batch["actions"][1, :3].numpy(), actions[last - 2 : last + 1])
     np.testing.assert_array_equal(batch["actions"][1, 3:].numpy(), np.repeat(actions[last : last + 1], 7, 0))  # end padding
+    # a DataLoader worker gathers into shared memory: same batch, and no copy on the way to this process
+    shared = gather_views(arrays.rgb, np.array([0, last - 2, 30]), shared=True)
+    assert shared.is_shared() and torch.equal(shared, batch["images"])
+    loader = DataLoader(StoreDataset(arrays), batch_size=None, sampler=[[0, last - 2, 30]], num_workers=1)
+    from_worker = next(iter(loader))
+    assert from_worker.keys() == batch.keys() and all(torch.equal(from_worker[k], batch[k]) for k in batch)
     # the cache is reused, not rebuilt, and keyed by the store contents
     cache = DecodedCache(reader, tmp_path / "cache")
     stamp = cache.path(fmt.camera_array(cams[0], "rgb")).stat().st_mtime_ns

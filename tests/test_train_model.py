@@ -14,15 +14,7 @@ from raydata.train.diffusion import (ddim_sample, edm_loss, edm_scalings, expone
 from raydata.train.encoder import ViewEncoder, cross_view_cosine_loss
 from raydata.train.gated_attention import GatedCrossAttention, RayClassToken, RayPatchMLP
 from raydata.train.policy import RayViTPolicy
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small CPU ops on a shared 2-core machine are far faster without OpenMP thread contention."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+from train_fixtures import one_thread  # noqa: F401  (autouse fixture)
 
 
 def tiny_encoder(name: str, **kw) -> ViewEncoder:
@@ -198,3 +190,20 @@ def test_exponential_schedule_and_ddim() -> None:
     # For data that is a single point and the exact denoiser, any schedule ends on the point.
     x = torch.randn(2, 10, 2) * 80
     np.testing.assert_allclose(ddim_sample(lambda xt, s: torch.zeros_like(xt), x, sig).numpy(), 0.0)
+
+
+def test_weight_decay_only_on_weight_matrices() -> None:
+    from raydata.train.loop import make_optimizer
+
+    cfg = preset("tiny")
+    model = RayViTPolicy(cfg, (32, 32), ["agentview", "robot0_eye_in_hand"], 4, "robot0_eye_in_hand")
+    decay, rest = make_optimizer(model, cfg).param_groups
+    assert decay["weight_decay"] == cfg.optim.weight_decay and rest["weight_decay"] == 0
+    names = {id(p): n for n, p in model.named_parameters()}
+    no_decay = {names[id(p)] for p in rest["params"]}
+    bb = "encoder.backbones.0."
+    assert {bb + "cls_token", bb + "reg_token", "encoder.ray_cls.query", "denoiser.pos_emb"} <= no_decay
+    assert all(model.get_parameter(n).dim() == 1 or not n.endswith("weight") for n in no_decay)
+    decayed = {names[id(p)] for p in decay["params"]}
+    assert {bb + "patch_embed.proj.weight", "encoder.ray_mlp.fc1.weight", "denoiser.head.weight"} <= decayed
+    assert len(decayed) + len(no_decay) == len(names)

@@ -54,3 +54,12 @@ def detect_cameras(topics: list[TopicInfo]) -> list[DetectedCamera]:
         info = infos.get(namespace(t.topic), single_info)
         out.append(DetectedCamera(name, t.topic, M.kind_of(t.msgtype) or M.IMAGE, info))
     return out
+
+
+def image_topic_problem(topics: list[TopicInfo], topic: str) -> str | None:
+    """Why ``topic`` cannot be read as a camera, listing the image topics there are; ``None`` if it can."""
+    info = next((t for t in topics if t.topic == topic), None)
+    if info is not None and M.kind_of(info.msgtype) in (M.IMAGE, M.COMPRESSED):
+        return None
+    what = "is not in the recording" if info is None else f"has type {info.msgtype}, not an image"
+    return f"topic {topic} {what}; image topics: {', '.join(M.topics_of(topics, M.IMAGE, M.COMPRESSED)) or 'none'}"

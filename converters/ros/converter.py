@@ -16,18 +16,19 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from converters.base import ConvertOptions, Source
+from converters.base import ConvertOptions, FrameStream, Source
 from converters.ros import messages as M
-from converters.ros.cameras import detect_cameras
+from converters.ros.cameras import detect_cameras, image_topic_problem
 from converters.ros.recipe import CameraRecipe, Recipe, Signal, load_recipe
 from converters.ros.sources import Recording, is_recording, open_recording
 from raydata.errors import ConversionError
 from raydata.imageops import crop_resize, stored_intrinsics
 from raydata.store import CameraFrames, CameraInfo, Episode, Frames
+from raydata.store.format import StoreLayout
 from raydata.sync import check_monotonic, fixed_rate_clock, interpolate, nearest
 from raydata.tf_tree import TFBuffer, TFError
 
-BATCH_FRAMES = 64  # the store's frames_per_shard: whole shards per write
+BATCH_FRAMES = StoreLayout().frames_per_shard  # whole shards per store write
 DEFAULT_TOLERANCE_NS = 50_000_000
 
 
@@ -59,6 +60,10 @@ class _Signal:
     times: list[int] = field(default_factory=list)
     values: list[np.ndarray] = field(default_factory=list)
     names: tuple[str, ...] | None = None
+
+
+# The fields a recipe signal may name per message kind; the first is the default.
+_SIGNAL_FIELDS = {M.JOINTS: ("position", "velocity", "effort"), M.SCALAR: ("data",), M.POSE: ("pose",)}
 
 
 def _signal_key(topic: str) -> str:
@@ -103,7 +108,8 @@ class RosConverter:
             raise
         # The store records the frame poses map from; poses from calibration files have their own.
         from_tf = any(c.pose_source.startswith("TF") for c in job.cameras)
-        return Episode(source.id, job.batches(), job.camera_infos(), task=options.task or recipe.task or "",
+        return Episode(source.id, FrameStream(job.batches(), int(job.keep.sum())), job.camera_infos(),
+                       task=options.task or recipe.task or "",
                        report=job.report(), world_frame=job.world if from_tf else None)
 
     def inspect(self, path: Path) -> dict[str, Any]:
@@ -133,24 +139,21 @@ class _Conversion:
 
     def _cameras(self) -> list[_Camera]:
         topics = self.rec.topics
-        image_topics = [t.topic for t in topics if M.kind_of(t.msgtype) in (M.IMAGE, M.COMPRESSED)]
+        detected = {d.topic: d for d in detect_cameras(topics)}
         if self.recipe.cameras:
             cams = []
             for c in self.recipe.cameras:
-                info = self.rec.topic(c.topic)
-                if info is None or M.kind_of(info.msgtype) not in (M.IMAGE, M.COMPRESSED):
-                    what = "is not in the recording" if info is None else f"has type {info.msgtype}, not an image"
-                    raise ConversionError(f"{self.path}: recipe camera {c.name}: topic {c.topic} {what}; "
-                                          f"image topics: {', '.join(image_topics) or 'none'}")
+                problem = image_topic_problem(topics, c.topic)
+                if problem:
+                    raise ConversionError(f"{self.path}: recipe camera {c.name}: {problem}")
                 if c.camera_info and self.rec.topic(c.camera_info) is None:
-                    infos = [t.topic for t in topics if M.kind_of(t.msgtype) == M.CAMERA_INFO]
+                    infos = M.topics_of(topics, M.CAMERA_INFO)
                     raise ConversionError(f"{self.path}: recipe camera {c.name}: camera_info topic {c.camera_info} "
                                           f"is not in the recording; camera_info topics: {', '.join(infos) or 'none'}")
-                detected = next((d for d in detect_cameras(topics) if d.topic == c.topic), None)
-                cams.append(_Camera(c.name, c.topic, M.kind_of(info.msgtype) or M.IMAGE,
-                                    c.camera_info or (detected.camera_info if detected else None), c.frame_id, c))
+                d = detected[c.topic]
+                cams.append(_Camera(c.name, c.topic, d.kind, c.camera_info or d.camera_info, c.frame_id, c))
         else:
-            cams = [_Camera(d.name, d.topic, d.kind, d.camera_info) for d in detect_cameras(topics)]
+            cams = [_Camera(d.name, d.topic, d.kind, d.camera_info) for d in detected.values()]
         if not cams:
             listed = ", ".join(f"{t.topic} ({t.msgtype})" for t in topics) or "none"
             raise ConversionError(f"{self.path}: no image topics (sensor_msgs Image/CompressedImage or Foxglove "
@@ -170,7 +173,7 @@ class _Conversion:
                                       f"topics: {', '.join(t.topic for t in self.rec.topics)}")
         if recipe.action or recipe.state:
             return [_Signal(s) for s in recipe.action], {k: [_Signal(s) for s in v] for k, v in recipe.state.items()}
-        joints = [t.topic for t in self.rec.topics if M.kind_of(t.msgtype) == M.JOINTS]
+        joints = M.topics_of(self.rec.topics, M.JOINTS)
         leader = [t for t in joints if any(w in t.lower() for w in ("leader", "action", "command"))]
         state = {_signal_key(t): [_Signal(Signal(t))] for t in joints if t not in leader}
         return [_Signal(Signal(t)) for t in leader[:1]], state
@@ -213,7 +216,7 @@ class _Conversion:
         signals: dict[str, list[_Signal]] = {}
         for s in [*self.action, *(s for v in self.state.values() for s in v)]:
             signals.setdefault(s.spec.topic, []).append(s)
-        tf_topics = {t.topic for t in self.rec.topics if M.kind_of(t.msgtype) == M.TF}
+        tf_topics = set(M.topics_of(self.rec.topics, M.TF))
         wanted = set(by_image) | set(by_info) | set(signals) | tf_topics
         for m in self.rec.messages(wanted):
             kind = M.kind_of(m.msgtype)
@@ -228,10 +231,8 @@ class _Conversion:
                 for cam in by_info[m.topic]:
                     if cam.info is None:
                         cam.info = M.camera_info(m.msg, self._where(m.topic))
-            if kind == M.TF and m.topic in tf_topics:
-                static = m.topic.rstrip("/").endswith("tf_static")
-                for tr in M.transforms(m.msg, self._where(m.topic)):
-                    self.tf.add(tr.parent, tr.child, tr.stamp or m.log_time, tr.parent_from_child, static=static)
+            if m.topic in tf_topics:
+                M.add_transforms(self.tf, m, self._where(m.topic))
             for sig in signals.get(m.topic, ()):
                 self._sample(sig, kind, m)
         for cam in self.cameras:
@@ -244,27 +245,30 @@ class _Conversion:
 
     def _sample(self, sig: _Signal, kind: str | None, m: Any) -> None:
         where = self._where(m.topic)
+        fields = _SIGNAL_FIELDS.get(kind or "")
+        if fields is None:
+            raise ConversionError(f"{where}: type {m.msgtype} cannot be used as an action/state signal "
+                                  "(use JointState, PoseStamped, Float32/Float64)")
+        field = sig.spec.field or fields[0]
+        if field not in fields:
+            raise ConversionError(f"{where}: recipe field {field!r} does not exist in {m.msgtype} "
+                                  f"(fields: {', '.join(fields)})")
         if kind == M.JOINTS:
             js = M.joint_state(m.msg)
-            if sig.spec.field not in ("position", "velocity", "effort"):
-                raise ConversionError(f"{where}: JointState has no field {sig.spec.field!r}")
-            vec = getattr(js, sig.spec.field)
+            vec = getattr(js, field)
             names = sig.spec.joints or js.names
             if sig.names is None:
                 sig.names = tuple(names)
             index = {n: i for i, n in enumerate(js.names)}
             missing = [n for n in sig.names if n not in index]
             if missing or len(vec) < len(js.names):
-                raise ConversionError(f"{where}: joint state lacks {sig.spec.field} of joints {missing or list(sig.names)}")
+                raise ConversionError(f"{where}: joint state lacks {field} of joints {missing or list(sig.names)}")
             value = vec[[index[n] for n in sig.names]]
         elif kind == M.SCALAR:
             value, sig.names = np.array([M.scalar(m.msg)]), sig.names or (_signal_key(m.topic),)
-        elif kind == M.POSE:
+        else:
             value = M.pose_vector(m.msg)
             sig.names = sig.names or tuple(f"{_signal_key(m.topic)}.{k}" for k in ("x", "y", "z", "qx", "qy", "qz", "qw"))
-        else:
-            raise ConversionError(f"{where}: type {m.msgtype} cannot be used as an action/state signal "
-                                  "(use JointState, PoseStamped, Float32/Float64)")
         sig.times.append(self._stamp(m.msg, m.log_time))
         sig.values.append(np.asarray(value, dtype=np.float64))
 

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from converters.ros import messages as M
-from converters.ros.cameras import detect_cameras
+from converters.ros.cameras import detect_cameras, image_topic_problem
 from converters.ros.sources import Recording
 from raydata.errors import ConversionError
 from raydata.tf_tree import TFBuffer
 
-__all__ = ["TopicImages", "image_topics", "read_image_topic"]
+__all__ = ["TopicImages", "read_image_topic"]
 
 
 @dataclass
@@ -42,11 +42,6 @@ class TopicImages:
     tf: TFBuffer
 
 
-def image_topics(recording: Recording) -> list[str]:
-    """Topics of ``sensor_msgs`` Image/CompressedImage or Foxglove RawImage/CompressedImage."""
-    return [t.topic for t in recording.topics if M.kind_of(t.msgtype) in (M.IMAGE, M.COMPRESSED)]
-
-
 def read_image_topic(recording: Recording, topic: str, *, stride: int = 1) -> TopicImages:
     """Decode every ``stride``-th image of ``topic`` in one pass that also reads camera_info and TF.
 
@@ -56,13 +51,12 @@ def read_image_topic(recording: Recording, topic: str, *, stride: int = 1) -> To
     if stride < 1:
         raise ConversionError(f"stride must be >= 1, got {stride}")
     path = recording.path
-    info = recording.topic(topic)
-    kind = M.kind_of(info.msgtype) if info is not None else None
-    if kind not in (M.IMAGE, M.COMPRESSED):
-        what = "is not in the recording" if info is None else f"has type {info.msgtype}, not an image"
-        raise ConversionError(f"{path}: topic {topic} {what}; image topics: {', '.join(image_topics(recording)) or 'none'}")
+    problem = image_topic_problem(recording.topics, topic)
+    if problem:
+        raise ConversionError(f"{path}: {problem}")
     camera = next(c for c in detect_cameras(recording.topics) if c.topic == topic)
-    tf_topics = {t.topic for t in recording.topics if M.kind_of(t.msgtype) == M.TF}
+    kind = camera.kind
+    tf_topics = set(M.topics_of(recording.topics, M.TF))
     wanted = {topic, *tf_topics, *([camera.camera_info] if camera.camera_info else [])}
     out = TopicImages(path, topic, camera.name, np.zeros(0, np.int64), [], [], camera.camera_info, None, TFBuffer())
     stamps: list[int] = []
@@ -79,9 +73,7 @@ def read_image_topic(recording: Recording, topic: str, *, stride: int = 1) -> To
             if out.info is None:
                 out.info = M.camera_info(m.msg, where)
         if m.topic in tf_topics:
-            static = m.topic.rstrip("/").endswith("tf_static")
-            for tr in M.transforms(m.msg, where):
-                out.tf.add(tr.parent, tr.child, tr.stamp or m.log_time, tr.parent_from_child, static=static)
+            M.add_transforms(out.tf, m, where)
     if not out.images:
         raise ConversionError(f"{path}: topic {topic}: no image messages")
     out.stamps_ns = np.asarray(stamps, dtype=np.int64)

@@ -21,15 +21,13 @@ def describe(path: Path) -> dict[str, Any]:
                    "rate_hz": round((t.count - 1) / span_s, 3) if span_s > 0 and t.count > 1 else None,
                    "kind": M.kind_of(t.msgtype)} for t in rec.topics]
         cams = detect_cameras(rec.topics)
-        tf_topics = [t.topic for t in rec.topics if M.kind_of(t.msgtype) == M.TF]
-        want = set(tf_topics) | {c.topic for c in cams} | {c.camera_info for c in cams if c.camera_info}
+        tf_topics = set(M.topics_of(rec.topics, M.TF))
+        want = tf_topics | {c.topic for c in cams} | {c.camera_info for c in cams if c.camera_info}
         tf = TFBuffer()
         first: dict[str, Any] = {}
         for m in rec.messages(want):
             if m.topic in tf_topics:
-                for tr in M.transforms(m.msg, f"{path}: topic {m.topic}"):
-                    tf.add(tr.parent, tr.child, tr.stamp or m.log_time, tr.parent_from_child,
-                           static=m.topic.endswith("tf_static"))
+                M.add_transforms(tf, m, f"{path}: topic {m.topic}")
             elif m.topic not in first:
                 first[m.topic] = m.msg
         cameras = []
@@ -45,7 +43,7 @@ def describe(path: Path) -> dict[str, Any]:
             frame = entry["frame_id"]
             entry["tf_root"] = tf.root_of(frame) if frame and frame in tf else None
             cameras.append(entry)
-        joints = [t.topic for t in rec.topics if M.kind_of(t.msgtype) == M.JOINTS]
+        joints = M.topics_of(rec.topics, M.JOINTS)
         roots = tf.roots()
         recipe: dict[str, Any] = {
             "world_frame": roots[0] if len(roots) == 1 else None,

@@ -15,8 +15,10 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
+from converters.ros.sources import Message, TopicInfo
 from raydata.errors import ConversionError
 from raydata.geometry import Distortion, GeometryError, transform_from_xyz_quat
+from raydata.tf_tree import TFBuffer
 
 IMAGE, COMPRESSED, CAMERA_INFO, TF, JOINTS, POSE, SCALAR = (
     "image", "compressed_image", "camera_info", "tf", "joint_state", "pose", "scalar")
@@ -42,6 +44,11 @@ def normalise_type(msgtype: str) -> str:
 def kind_of(msgtype: str) -> str | None:
     """What raydata does with a message type, or ``None`` for types it ignores."""
     return _KINDS.get(normalise_type(msgtype))
+
+
+def topics_of(topics: list[TopicInfo], *kinds: str) -> list[str]:
+    """The names of the topics whose messages are of one of ``kinds``, in the recording's order."""
+    return [t.topic for t in topics if kind_of(t.msgtype) in kinds]
 
 
 def _field(msg: Any, *names: str, default: Any = None) -> Any:
@@ -216,6 +223,16 @@ def transforms(msg: Any, where: str) -> list[TransformRecord]:
             raise ConversionError(f"{where}: transform {_field(item, 'child_frame_id')}: {exc}") from None
         out.append(TransformRecord(strip_frame(str(parent)), strip_frame(str(child)), stamp, T))
     return out
+
+
+def add_transforms(tf: TFBuffer, m: Message, where: str) -> None:
+    """Every transform of the TF message ``m`` into ``tf``; those on ``/tf_static`` hold for all time.
+
+    A transform without a stamp takes the message's log time.
+    """
+    static = m.topic.rstrip("/").endswith("tf_static")
+    for tr in transforms(m.msg, where):
+        tf.add(tr.parent, tr.child, tr.stamp or m.log_time, tr.parent_from_child, static=static)
 
 
 @dataclass(frozen=True)

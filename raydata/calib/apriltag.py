@@ -26,6 +26,8 @@ import yaml
 
 from raydata.calib.errors import CalibrationFileError, DetectionError
 from raydata.calib.images import to_gray
+from raydata.calib.pnp import pinhole_view
+from raydata.calib.result import FrameObservation
 from raydata.geometry import Distortion, invert_transform, make_transform, validate_transform
 
 __all__ = [
@@ -37,6 +39,7 @@ __all__ = [
     "load_tag_layout",
     "tag_corners",
     "tag_pose_candidates",
+    "target_observations",
 ]
 
 _FAMILIES = {
@@ -236,12 +239,7 @@ def tag_pose_candidates(
     corners_px: np.ndarray, size: float, K: np.ndarray, distortion: Distortion | None
 ) -> list[np.ndarray]:
     """``cam_from_tag`` solutions of IPPE_SQUARE (usually two: the planar ambiguity), best first."""
-    dist = np.zeros(5) if distortion is None else distortion.array
-    pixels = np.asarray(corners_px, dtype=np.float64).reshape(4, 1, 2)
-    if distortion is not None and distortion.model == "equidistant":
-        # solvePnP has no fisheye model: undistort to a pinhole view with the same K first.
-        pixels = cv2.fisheye.undistortPoints(pixels, K, dist, P=K)
-        dist = np.zeros(5)
+    pixels, dist = pinhole_view(corners_px, K, distortion)
     n, rvecs, tvecs, _ = cv2.solvePnPGeneric(tag_corners(size), pixels, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
     return [make_transform(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvecs[:n], tvecs[:n])]
 
@@ -279,6 +277,23 @@ def world_from_tag_points(layout: TagLayout, detections: list[TagDetection]) -> 
     xyz = np.concatenate([layout.tags[d.id].corners_world() for d in detections])
     ids = np.concatenate([d.id * 4 + np.arange(4) for d in detections])
     return uv, xyz, ids
+
+
+def target_observations(
+    frames: list[tuple[str, np.ndarray]], layout: TagLayout, refine: str = "apriltag"
+) -> tuple[list[FrameObservation], dict[str, str]]:
+    """Tag corners per frame in the hand-eye *target's* frame, and the frames without a layout tag.
+
+    One tag: its own frame (``world_from_tag`` may be omitted). Several tags: a rigid multi-tag
+    target, each tag's ``world_from_tag`` read as its pose in the target frame.
+    """
+    if len(layout.tags) == 1:
+        (tag,) = layout.tags.values()
+        if tag.world_from_tag is None:
+            layout = TagLayout(layout.family, {tag.id: Tag(tag.id, tag.size, np.eye(4))}, layout.source)
+    layout.require_poses("a hand-eye target of several tags (world_from_tag: each tag's pose in the target)")
+    found, missing = detections_by_frame(frames, layout, refine)
+    return [FrameObservation(name, *world_from_tag_points(layout, dets)) for name, dets in found.items()], missing
 
 
 def cam_from_world_candidates(layout: TagLayout, detections: list[TagDetection], K: np.ndarray,

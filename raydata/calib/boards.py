@@ -14,6 +14,7 @@ import numpy as np
 from raydata.calib.apriltag import aruco_dictionary
 from raydata.calib.errors import CalibrationError, DetectionError
 from raydata.calib.images import check_image_sizes, to_gray
+from raydata.calib.pnp import rms_px
 from raydata.calib.result import CalibrationResult, FrameObservation
 from raydata.geometry import Distortion
 
@@ -144,36 +145,31 @@ def calibrate_intrinsics(
     if len(obs) < 3:
         raise CalibrationError(f"intrinsics need at least 3 board views, found {len(obs)} ({[o.name for o in obs]}); "
                                f"frames without a board: {list(rejected)}")
-    K = dist = None
-    per_frame: dict[str, float] = {}
-    for _ in range(2):
+    n_coeffs = {"equidistant": 4, "rational_polynomial": 8}.get(model, 5)
+    for attempt in range(2):
         objp = [o.object_points.astype(np.float32).reshape(-1, 1, 3) for o in obs]
         imgp = [o.image_points.astype(np.float32).reshape(-1, 1, 2) for o in obs]
         if model == "equidistant":
             flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
-            _, K, dist, rvecs, tvecs = cv2.fisheye.calibrate(objp, imgp, (width, height), None, None, flags=flags)
+            rms, K, dist, rvecs, tvecs = cv2.fisheye.calibrate(objp, imgp, (width, height), None, None, flags=flags)
+            project = cv2.fisheye.projectPoints
         else:
             flags = cv2.CALIB_RATIONAL_MODEL if model == "rational_polynomial" else (cv2.CALIB_FIX_K3 if fix_k3 else 0)
-            _, K, dist, rvecs, tvecs = cv2.calibrateCamera(objp, imgp, (width, height), None, None, flags=flags)
-        distortion = Distortion(model, np.asarray(dist).ravel()[: {"equidistant": 4, "rational_polynomial": 8}.get(model, 5)])
-        per_frame = {}
-        for o, r, t in zip(obs, rvecs, tvecs):
-            if model == "equidistant":
-                proj, _ = cv2.fisheye.projectPoints(o.object_points.reshape(-1, 1, 3), r, t, K, dist)
-            else:
-                proj, _ = cv2.projectPoints(o.object_points, r, t, K, dist)
-            per_frame[o.name] = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - o.image_points) ** 2, axis=1))))
-        bad = [o for o in obs if per_frame[o.name] > max_rms_px]
-        if not bad or len(obs) - len(bad) < 3:
+            rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(objp, imgp, (width, height), None, None, flags=flags)
+            project = cv2.projectPoints
+        reprojected = {o.name: project(p, r, t, K, dist)[0].reshape(-1, 2).astype(np.float64)
+                       for o, p, r, t in zip(obs, objp, rvecs, tvecs)}
+        bad = [o for o in obs if rms_px(reprojected[o.name], o.image_points) > max_rms_px]
+        # The last pass keeps its frames: rejecting one there would report K that it still shaped.
+        if not bad or len(obs) - len(bad) < 3 or attempt == 1:
             break
         for o in bad:
-            rejected[o.name] = f"rms {per_frame[o.name]:.2f} px > {max_rms_px} px"
+            rejected[o.name] = f"rms {rms_px(reprojected[o.name], o.image_points):.2f} px > {max_rms_px} px"
         obs = [o for o in obs if o not in bad]
-    all_err = np.concatenate([[per_frame[o.name]] * len(o.image_points) for o in obs])
-    rms = float(np.sqrt(np.mean(all_err**2)))
     return CalibrationResult(
         camera=camera, method=f"board-{spec.kind}", height=height, width=width, K=np.asarray(K, np.float64),
-        distortion=distortion, reprojection_rms_px=rms, frames_used=[o.name for o in obs], frames_rejected=rejected,
-        per_frame_rms_px={o.name: per_frame[o.name] for o in obs}, refinement="cv2.calibrateCamera (LM over all views)",
-        extra={"observations": obs, "board": f"{spec.cols}x{spec.rows} {spec.kind} @ {spec.spacing} m"},
+        distortion=Distortion(model, np.asarray(dist).ravel()[:n_coeffs]), reprojection_rms_px=float(rms),
+        observations=obs, reprojected_px=reprojected, frames_rejected=rejected,
+        refinement="cv2.calibrateCamera (LM over all views)",
+        extra={"board": f"{spec.cols}x{spec.rows} {spec.kind} @ {spec.spacing} m"},
     )

@@ -24,8 +24,8 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from raydata.calib.errors import CalibrationError, CalibrationFileError, HandEyeError
-from raydata.calib.pnp import solve_pose
-from raydata.calib.refine import Observations, bundle_adjust, reprojection_residuals
+from raydata.calib.pnp import rms_px, solve_pose
+from raydata.calib.refine import bundle_adjust, reproject, stack_observations
 from raydata.calib.result import CalibrationResult, FrameObservation
 from raydata.geometry import (
     Distortion,
@@ -147,31 +147,19 @@ def _mean_transform(Ts: np.ndarray) -> np.ndarray:
     return make_transform(Rotation.from_matrix(Ts[:, :3, :3]).mean().as_matrix(), Ts[:, :3, 3].mean(axis=0))
 
 
-def _observations(obs: list[FrameObservation]) -> tuple[Observations, np.ndarray]:
-    """Observations indexed by target point, and the points in the target frame."""
-    ids = np.concatenate([o.ids for o in obs])
-    uniq, index = np.unique(ids, return_inverse=True)
-    points = np.zeros((len(uniq), 3))
-    for o in obs:
-        points[np.searchsorted(uniq, o.ids)] = o.object_points
-    frames = np.concatenate([np.full(len(o.ids), i) for i, o in enumerate(obs)])
-    return Observations(np.concatenate([o.image_points for o in obs]), index, frames), points
-
-
 def _refine(
     K: np.ndarray, distortion: Distortion | None, image_size: tuple[int, int], obs: list[FrameObservation],
     points: np.ndarray, rig_from_world: np.ndarray, cam_from_rig: np.ndarray, refine: bool,
-) -> tuple[np.ndarray, float, float, dict[str, float]]:
-    """``cam_from_rig`` after bundle adjustment (or as given), rms before/after (px) and rms per frame."""
-    o, _ = _observations(obs)
+) -> tuple[np.ndarray, float, float, dict[str, np.ndarray]]:
+    """``cam_from_rig`` after bundle adjustment (or as given), rms before/after (px) and each frame's reprojection."""
+    o, _ = stack_observations(obs)
     if refine:
         res = bundle_adjust(K, distortion, image_size, o, points, rig_from_world, cam_from_rig, refine_points=True)
-        cam_from_rig, before, after, residuals = res.cam_from_rig, res.rms_before_px, res.rms_after_px, res.residuals_px
+        cam_from_rig, before, after, uv = res.cam_from_rig, res.rms_before_px, res.rms_after_px, res.reprojected_px
     else:
-        residuals = reprojection_residuals(K, distortion, cam_from_rig, rig_from_world, points, o)
-        before = after = float(np.sqrt(np.mean(residuals**2)))
-    per_frame = {x.name: float(np.sqrt(np.mean(residuals[o.frame_index == i] ** 2))) for i, x in enumerate(obs)}
-    return cam_from_rig, before, after, per_frame
+        uv = reproject(K, distortion, cam_from_rig, rig_from_world, points, o)
+        before = after = rms_px(uv, o.uv)
+    return cam_from_rig, before, after, {x.name: uv[o.frame_index == i] for i, x in enumerate(obs)}
 
 
 def _target_poses(obs: list[FrameObservation], K: np.ndarray, distortion: Distortion | None) -> np.ndarray:
@@ -190,16 +178,16 @@ def calibrate_eye_in_hand(
                                 cam_from_target[:, :3, 3], method=method)
     cam_from_ee = invert_transform(make_transform(R, t.ravel()))
     base_from_target = _mean_transform(base_from_ee @ invert_transform(cam_from_ee) @ cam_from_target)
-    _, target_points = _observations(obs)
+    _, target_points = stack_observations(obs)
     points_base = target_points @ base_from_target[:3, :3].T + base_from_target[:3, 3]
-    cam_from_ee, before, after, per_frame = _refine(K, distortion, image_size, obs, points_base,
+    cam_from_ee, before, after, reprojected = _refine(K, distortion, image_size, obs, points_base,
                                                     invert_transform(base_from_ee), cam_from_ee, refine)
     return CalibrationResult(
         camera=camera, method="handeye-eye-in-hand", height=image_size[0], width=image_size[1], K=K,
-        distortion=distortion, reprojection_rms_px=after, frames_used=[x.name for x in obs], frames_rejected=rejected,
-        per_frame_rms_px=per_frame, cam_from_ee=cam_from_ee, rms_before_refinement_px=before,
+        distortion=distortion, reprojection_rms_px=after, observations=obs, reprojected_px=reprojected,
+        frames_rejected=rejected, cam_from_ee=cam_from_ee, rms_before_refinement_px=before,
         refinement="pycolmap bundle adjustment (cam_from_ee + target points)" if refine else "none",
-        extra={"observations": obs, "base_from_target": base_from_target.tolist(), "motion": spread},
+        extra={"base_from_target": base_from_target.tolist(), "motion": spread},
     )
 
 
@@ -216,14 +204,14 @@ def calibrate_eye_to_hand(
         list(target_from_cam[:, :3, :3]), list(target_from_cam[:, :3, 3:4]),
         list(ee_from_base[:, :3, :3]), list(ee_from_base[:, :3, 3:4]))
     ee_from_target = invert_transform(make_transform(R_te, t_te.ravel()))
-    _, target_points = _observations(obs)
+    _, target_points = stack_observations(obs)
     points_ee = target_points @ ee_from_target[:3, :3].T + ee_from_target[:3, 3]
-    cam_from_base, before, after, per_frame = _refine(K, distortion, image_size, obs, points_ee, base_from_ee,
+    cam_from_base, before, after, reprojected = _refine(K, distortion, image_size, obs, points_ee, base_from_ee,
                                                       make_transform(R_cb, t_cb.ravel()), refine)
     return CalibrationResult(
         camera=camera, method="handeye-eye-to-hand", height=image_size[0], width=image_size[1], K=K,
-        distortion=distortion, reprojection_rms_px=after, frames_used=[x.name for x in obs], frames_rejected=rejected,
-        per_frame_rms_px=per_frame, cam_from_world=cam_from_base, rms_before_refinement_px=before,
+        distortion=distortion, reprojection_rms_px=after, observations=obs, reprojected_px=reprojected,
+        frames_rejected=rejected, cam_from_world=cam_from_base, rms_before_refinement_px=before,
         refinement="pycolmap bundle adjustment (cam_from_base + target points on the gripper)" if refine else "none",
-        extra={"observations": obs, "ee_from_target": ee_from_target.tolist(), "motion": spread, "world_frame": "base"},
+        extra={"ee_from_target": ee_from_target.tolist(), "motion": spread, "world_frame": "base"},
     )

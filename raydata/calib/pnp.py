@@ -7,7 +7,7 @@ import numpy as np
 
 from raydata.geometry import Distortion, make_transform, project_points
 
-__all__ = ["frame_rms", "pinhole_view", "refine_pose", "solve_pose"]
+__all__ = ["frame_rms", "pinhole_view", "refine_pose", "rms_px", "solve_pose"]
 
 
 def pinhole_view(uv: np.ndarray, K: np.ndarray, distortion: Distortion | None) -> tuple[np.ndarray, np.ndarray]:
@@ -20,13 +20,20 @@ def pinhole_view(uv: np.ndarray, K: np.ndarray, distortion: Distortion | None) -
     return uv, distortion.array
 
 
+def rms_px(predicted: np.ndarray, observed: np.ndarray) -> float:
+    """RMS of the point-to-point distances (pixels) between two ``(N, 2)`` pixel arrays; nan if empty."""
+    if not len(observed):
+        return float("nan")
+    return float(np.sqrt(np.mean(np.sum((np.asarray(predicted) - np.asarray(observed)) ** 2, axis=-1))))
+
+
 def frame_rms(K: np.ndarray, distortion: Distortion | None, cam_from_world: np.ndarray,
               points: np.ndarray, uv: np.ndarray) -> float:
     """RMS reprojection error (pixels) of ``points (N, 3)`` against ``uv (N, 2)``; inf if any is behind."""
     proj, depth = project_points(K, cam_from_world, points, distortion)
     if np.any(depth <= 0):
         return float("inf")
-    return float(np.sqrt(np.mean(np.sum((proj - uv) ** 2, axis=1))))
+    return rms_px(proj, uv)
 
 
 def refine_pose(K: np.ndarray, distortion: Distortion | None, cam_from_world: np.ndarray,

@@ -25,9 +25,11 @@ import numpy as np
 import pycolmap
 
 from raydata.calib.errors import CalibrationError
+from raydata.calib.pnp import rms_px
+from raydata.calib.result import FrameObservation
 from raydata.geometry import Distortion, invert_transform, make_transform, project_points
 
-__all__ = ["Observations", "RefineResult", "bundle_adjust", "reprojection_residuals"]
+__all__ = ["Observations", "RefineResult", "bundle_adjust", "reproject", "stack_observations"]
 
 
 @dataclass
@@ -44,6 +46,18 @@ class Observations:
         self.frame_index = np.asarray(self.frame_index, dtype=np.int64).ravel()
 
 
+def stack_observations(frames: list[FrameObservation]) -> tuple[Observations, np.ndarray]:
+    """The frames' observations as one :class:`Observations` indexed by distinct point id, and the
+    points ``(P, 3)`` (each frame's ``object_points``, in the frame the mode solves in)."""
+    ids = np.concatenate([o.ids for o in frames])
+    uniq, index = np.unique(ids, return_inverse=True)
+    points = np.zeros((len(uniq), 3))
+    for o in frames:
+        points[np.searchsorted(uniq, o.ids)] = o.object_points
+    frame_index = np.concatenate([np.full(len(o.ids), i) for i, o in enumerate(frames)])
+    return Observations(np.concatenate([o.image_points for o in frames]), index, frame_index), points
+
+
 @dataclass
 class RefineResult:
     """Refined unknowns and the rms reprojection error (pixels) before and after."""
@@ -54,25 +68,20 @@ class RefineResult:
     points_world: np.ndarray  # (P, 3)
     rms_before_px: float
     rms_after_px: float
-    residuals_px: np.ndarray  # (M,) per-observation error norm after refinement, in the input order
+    reprojected_px: np.ndarray  # (M, 2) every observation's point projected after refinement, in the input order
     backend: str = "pycolmap"
 
 
-def reprojection_residuals(
+def reproject(
     K: np.ndarray, distortion: Distortion | None, cam_from_rig: np.ndarray, rig_from_world: np.ndarray,
     points_world: np.ndarray, obs: Observations,
 ) -> np.ndarray:
-    """Per-observation reprojection error norms (pixels)."""
-    err = np.empty(len(obs.uv))
+    """Pixels ``(M, 2)`` where the model puts each observation's point (compare with ``obs.uv``)."""
+    uv = np.empty_like(obs.uv)
     for f in np.unique(obs.frame_index):
         sel = obs.frame_index == f
-        uv, _ = project_points(K, cam_from_rig @ rig_from_world[f], points_world[obs.point_index[sel]], distortion)
-        err[sel] = np.linalg.norm(uv - obs.uv[sel], axis=1)
-    return err
-
-
-def _rms(err: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(err**2))) if err.size else float("nan")
+        uv[sel] = project_points(K, cam_from_rig @ rig_from_world[f], points_world[obs.point_index[sel]], distortion)[0]
+    return uv
 
 
 def _colmap_camera(K: np.ndarray, distortion: Distortion | None, width: int, height: int) -> pycolmap.Camera:
@@ -130,7 +139,7 @@ def bundle_adjust(
     points_world = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
     rig_from_world = np.asarray(rig_from_world, dtype=np.float64).reshape(-1, 4, 4)
     cam_from_rig = np.asarray(cam_from_rig, dtype=np.float64)
-    before = reprojection_residuals(K, distortion, cam_from_rig, rig_from_world, points_world, obs)
+    before = rms_px(reproject(K, distortion, cam_from_rig, rig_from_world, points_world, obs), obs.uv)
     n_frames = len(rig_from_world)
     # COLMAP needs every point observed at least twice. A free point seen once can always absorb its
     # residual, so those observations carry no information and are left out; with constant points
@@ -218,5 +227,5 @@ def bundle_adjust(
     pts_out = points_world.copy()
     for p, pid in point_ids.items():
         pts_out[p] = rec.point3D(pid).xyz
-    after = reprojection_residuals(K_out, dist_out, cam_from_rig_out, rig_from_world, pts_out, all_obs)
-    return RefineResult(K_out, dist_out, cam_from_rig_out, pts_out, _rms(before), _rms(after), after)
+    after = reproject(K_out, dist_out, cam_from_rig_out, rig_from_world, pts_out, all_obs)
+    return RefineResult(K_out, dist_out, cam_from_rig_out, pts_out, before, rms_px(after, all_obs.uv), after)

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from raydata.calib.files import CameraCalibration
+from raydata.calib.pnp import rms_px
 from raydata.geometry import Distortion
 
 
@@ -25,8 +26,11 @@ class FrameObservation:
 class CalibrationResult:
     """One camera's calibration with its residuals.
 
-    ``cam_from_world`` for static cameras, ``cam_from_ee`` for wrist cameras. ``frames_rejected``
-    maps a frame name to why it was left out. ``per_frame_rms_px`` is after refinement.
+    ``cam_from_world`` for static cameras, ``cam_from_ee`` for wrist cameras. ``observations`` are
+    the frames used; ``reprojected_px[name]`` is where the final calibration puts that frame's
+    ``object_points`` (pixels, same order as its ``image_points``), so the residuals, the per-frame
+    rms and the report all come from one place. ``frames_rejected`` maps a frame name to why it
+    was left out. ``extra`` holds plain-YAML, mode-specific outputs (printed with ``--json``).
     """
 
     camera: str
@@ -36,18 +40,23 @@ class CalibrationResult:
     K: np.ndarray
     distortion: Distortion | None
     reprojection_rms_px: float
-    frames_used: list[str]
+    observations: list[FrameObservation]
+    reprojected_px: dict[str, np.ndarray]
     frames_rejected: dict[str, str]
-    per_frame_rms_px: dict[str, float]
     cam_from_world: np.ndarray | None = None
     cam_from_ee: np.ndarray | None = None
     rms_before_refinement_px: float | None = None
     refinement: str = "none"
     extra: dict[str, Any] = field(default_factory=dict)
 
-    def public_extra(self) -> dict[str, Any]:
-        """``extra`` without the raw observations (kept in memory for the report only)."""
-        return {k: v for k, v in self.extra.items() if k != "observations"}
+    @property
+    def frames_used(self) -> list[str]:
+        return [o.name for o in self.observations]
+
+    @property
+    def per_frame_rms_px(self) -> dict[str, float]:
+        """RMS reprojection error (pixels) of each used frame under the final calibration."""
+        return {o.name: rms_px(self.reprojected_px[o.name], o.image_points) for o in self.observations}
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -71,7 +80,7 @@ class CalibrationResult:
             frames_rejected=len(self.frames_rejected),
             rejected=self.frames_rejected,
             per_frame_rms_px=self.per_frame_rms_px,
-            **self.public_extra(),
+            **self.extra,
         )
         return out
 
@@ -80,5 +89,5 @@ class CalibrationResult:
             name=self.camera, height=self.height, width=self.width, K=self.K, distortion=self.distortion,
             cam_from_world=self.cam_from_world, cam_from_ee=self.cam_from_ee,
             extra={"method": self.method, "reprojection_rms_px": self.reprojection_rms_px,
-                   "frames_used": len(self.frames_used), **self.public_extra()},
+                   "frames_used": len(self.frames_used), **self.extra},
         )

@@ -19,8 +19,8 @@ from raydata.calib.apriltag import (
 )
 from raydata.calib.errors import DetectionError
 from raydata.calib.images import check_image_sizes
-from raydata.calib.pnp import frame_rms, refine_pose
-from raydata.calib.refine import Observations, bundle_adjust
+from raydata.calib.pnp import frame_rms, refine_pose, rms_px
+from raydata.calib.refine import bundle_adjust, stack_observations
 from raydata.calib.result import CalibrationResult, FrameObservation
 from raydata.geometry import Distortion
 
@@ -68,34 +68,25 @@ def calibrate_static_camera(
             used.append(o)
         else:
             rejected[o.name] = f"rms {r:.2f} px under the consensus pose > {max_rms_px} px (camera or tag moved?)"
-    result = None
-    for _ in range(2):  # refine, drop frames the refined pose no longer explains, refine again
-        obs = Observations(
-            np.concatenate([o.image_points for o in used]),
-            np.concatenate([o.ids for o in used]),
-            np.concatenate([np.full(len(o.image_points), i) for i, o in enumerate(used)]),
-        )
-        points = np.zeros((int(obs.point_index.max()) + 1, 3))
-        for o in used:
-            points[o.ids] = o.object_points
+    for attempt in range(2):  # refine, drop frames the refined pose no longer explains, refine again
+        obs, points = stack_observations(used)
         result = bundle_adjust(K, distortion, (height, width), obs, points, np.broadcast_to(np.eye(4), (len(used), 4, 4)),
                                consensus, refine_points=False, refine_intrinsics=refine_intrinsics)
-        per_frame = {o.name: float(np.sqrt(np.mean(result.residuals_px[obs.frame_index == i] ** 2)))
-                     for i, o in enumerate(used)}
+        reprojected = {o.name: result.reprojected_px[obs.frame_index == i] for i, o in enumerate(used)}
+        per_frame = {o.name: rms_px(reprojected[o.name], o.image_points) for o in used}
         keep = [o for o in used if per_frame[o.name] <= max_rms_px]
-        if len(keep) == len(used) or not keep:
+        # The last pass keeps its frames: rejecting one there would report a pose it still shaped.
+        if len(keep) == len(used) or not keep or attempt == 1:
             break
         for o in used:
             if per_frame[o.name] > max_rms_px:
                 rejected[o.name] = f"rms {per_frame[o.name]:.2f} px after refinement > {max_rms_px} px"
         used = keep
-    assert result is not None
     return CalibrationResult(
         camera=camera, method="apriltag-static", height=height, width=width, K=result.K,
-        distortion=result.distortion, reprojection_rms_px=result.rms_after_px,
-        frames_used=[o.name for o in used], frames_rejected=rejected, per_frame_rms_px=per_frame,
-        cam_from_world=result.cam_from_rig, rms_before_refinement_px=result.rms_before_px,
+        distortion=result.distortion, reprojection_rms_px=result.rms_after_px, observations=used,
+        reprojected_px=reprojected, frames_rejected=rejected, cam_from_world=result.cam_from_rig,
+        rms_before_refinement_px=result.rms_before_px,
         refinement="pycolmap bundle adjustment (pose" + (", focal lengths, principal point)" if refine_intrinsics else ")"),
-        extra={"observations": used, "tag_family": layout.family, "tags_seen": sorted(
-            {int(i) // 4 for o in used for i in o.ids})},
+        extra={"tag_family": layout.family, "tags_seen": sorted({int(i) // 4 for o in used for i in o.ids})},
     )

@@ -13,10 +13,11 @@ from raydata.calib.files import FORMATS, load_calibration_file, save_calibration
 from raydata.calib.recording import RecordingCamera, load_recording_camera
 from raydata.calib.result import CalibrationResult
 from raydata.cli.common import console_err, print_json
-from raydata.geometry import invert_transform
+from raydata.geometry import Distortion, invert_transform
 
 
-def _intrinsics(path: str | None, camera: str | None, rec: RecordingCamera | None = None) -> tuple[np.ndarray, object, str]:
+def _intrinsics(path: str | None, camera: str | None,
+                rec: RecordingCamera | None = None) -> tuple[np.ndarray, Distortion | None, str]:
     """K, distortion and their source: ``--intrinsics``, else the recording's camera_info (said on stderr)."""
     if path is None and rec is not None:
         K, dist, source = rec.intrinsics()
@@ -26,38 +27,14 @@ def _intrinsics(path: str | None, camera: str | None, rec: RecordingCamera | Non
         raise CalibrationError("--apriltag and hand-eye need --intrinsics FILE (ROS camera_info, Kalibr, OpenCV or raydata "
                                "YAML); get one with `raydata calibrate --board ...`")
     cams = [c for c in load_calibration_file(path) if c.K is not None]
-    if camera and len(cams) > 1:
-        cams = [c for c in cams if c.name == camera] or cams
     if not cams:
         raise CalibrationError(f"{path}: holds no intrinsics")
+    if len(cams) > 1:
+        cams = [c for c in cams if c.name == camera] or cams
+        console_err.print(f"intrinsics: camera {cams[0].name} of {path}")
     if rec is not None:
         console_err.print(f"intrinsics: {path} (--intrinsics; the recording's camera_info is not used)")
     return cams[0].K, cams[0].distortion, str(path)
-
-
-def _target_observations(frames, tags, board):
-    """Target points (in the target's own frame) per frame, for hand-eye modes."""
-    from raydata.calib.apriltag import detections_by_frame, load_tag_layout, tag_corners
-    from raydata.calib.boards import board_observations
-    from raydata.calib.result import FrameObservation
-
-    if board is not None:
-        return board_observations(frames, board)
-    layout = load_tag_layout(tags)
-    found, missing = detections_by_frame(frames, layout)
-    obs = []
-    for name, dets in found.items():
-        pts, uvs, ids = [], [], []
-        for d in dets:
-            tag = layout.tags[d.id]
-            c = tag_corners(tag.size)
-            if tag.world_from_tag is not None:  # tags of a multi-tag target: poses in the target frame
-                c = c @ tag.world_from_tag[:3, :3].T + tag.world_from_tag[:3, 3]
-            elif len(layout.tags) > 1:
-                raise CalibrationError(f"{tags}: with several tags, give each one's world_from_tag (pose in the target frame)")
-            pts.append(c), uvs.append(d.corners), ids.append(d.id * 4 + np.arange(4))
-        obs.append(FrameObservation(name, np.concatenate(uvs), np.concatenate(pts), np.concatenate(ids)))
-    return obs, missing
 
 
 @click.command("calibrate")
@@ -89,8 +66,10 @@ def _target_observations(frames, tags, board):
 @click.option("--dictionary", default="DICT_5X5_100", show_default=True, help="ChArUco marker dictionary.")
 @click.option("--model", type=click.Choice(["plumb_bob", "rational_polynomial", "equidistant"]), default="plumb_bob",
               show_default=True, help="Distortion model for --board.")
-@click.option("--refine-intrinsics", is_flag=True, help="Static mode: also refine focal lengths and principal point in BA.")
-@click.option("--max-rms", type=float, default=3.0, show_default=True, help="Reject frames above this rms (px).")
+@click.option("--refine-intrinsics", is_flag=True,
+              help="--apriltag static mode: also refine focal lengths and principal point in BA.")
+@click.option("--max-rms", type=float, default=3.0, show_default=True,
+              help="--board intrinsics and --apriltag static mode: reject frames above this rms (px).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), help="Write the calibration to this file.")
 @click.option("--format", "out_format", type=click.Choice(FORMATS), default="raydata", show_default=True)
 @click.option("--report", type=click.Path(file_okay=False), help="Write a PNG report per camera into this folder.")
@@ -107,12 +86,17 @@ def calibrate(use_apriltag, board, images, store, camera, recording, topic, stri
     raydata calibrate --apriltag --recording run.mcap --topic /wrist/image_raw --tags board.yaml \\
         --base-frame base_link --ee-frame tool0 --json
     """
-    from raydata.calib.boards import BoardSpec, calibrate_intrinsics
+    from raydata.calib.apriltag import load_tag_layout, target_observations
+    from raydata.calib.boards import BoardSpec, board_observations, calibrate_intrinsics
     from raydata.calib.handeye import calibrate_eye_in_hand, calibrate_eye_to_hand, load_robot_poses
     from raydata.calib.images import check_image_sizes, load_image_folder, load_store_camera
 
-    if not use_apriltag and board is None:
-        raise click.UsageError("choose --apriltag or --board")
+    if use_apriltag == (board is not None):
+        raise click.UsageError("choose one target: --apriltag (with --tags) or --board")
+    if use_apriltag and tags is None:
+        raise click.UsageError("--apriltag needs --tags LAYOUT.yaml")
+    if board is not None and None in (cols, rows, spacing):
+        raise click.UsageError("--board needs --cols, --rows and --spacing")
     if sum(x is not None for x in (images, store, recording)) != 1:
         raise click.UsageError("give exactly one of --images DIR, --store S --camera C or --recording PATH --topic T")
     if (recording is None) != (topic is None):
@@ -127,6 +111,16 @@ def calibrate(use_apriltag, board, images, store, camera, recording, topic, stri
         raise click.UsageError("--ee-pose-key reads robot poses from --store; with --images use --poses")
     if ee_pose_key and poses:
         raise click.UsageError("give robot poses by --poses or --ee-pose-key, not both")
+    robot_poses = bool(poses or ee_pose_key or ee_frame)
+    mode = mount or ("eye-in-hand" if robot_poses else "static")
+    if mode == "static" and robot_poses:
+        raise click.UsageError("--mount static takes no robot poses (--poses, --ee-pose-key, --ee-frame); "
+                               "with a tag on the gripper use --mount eye-to-hand")
+    if mode != "static" and not robot_poses:
+        raise click.UsageError(f"--mount {mode} needs --poses (robot base_from_ee per frame), --ee-pose-key with --store, "
+                               "or --base-frame/--ee-frame with --recording")
+    if refine_intrinsics and not (use_apriltag and mode == "static"):
+        raise click.UsageError("--refine-intrinsics applies to --apriltag static mode only")
     rec = None
     if recording:
         rec = load_recording_camera(recording, topic, stride)
@@ -135,31 +129,18 @@ def calibrate(use_apriltag, board, images, store, camera, recording, topic, stri
         frames = load_image_folder(images) if images else load_store_camera(store, camera, stride)
     world_from_ee = _store_ee_poses(store, ee_pose_key) if ee_pose_key else None
     name = camera or (Path(images).name if images else rec.camera if rec else "camera")
-    spec = None
-    if board is not None:
-        if None in (cols, rows, spacing):
-            raise click.UsageError("--board needs --cols, --rows and --spacing")
-        spec = BoardSpec(board, cols, rows, spacing, marker, dictionary)
+    spec = BoardSpec(board, cols, rows, spacing, marker, dictionary) if board is not None else None
     k_source = None
-    mode = mount or ("eye-in-hand" if poses or ee_pose_key or ee_frame else "static")
 
     if use_apriltag and mode == "static":
-        from raydata.calib.apriltag import load_tag_layout
         from raydata.calib.static import calibrate_static_camera
 
-        if tags is None:
-            raise click.UsageError("--apriltag needs --tags LAYOUT.yaml")
         K, dist, k_source = _intrinsics(intrinsics, camera, rec)
         result = calibrate_static_camera(frames, load_tag_layout(tags), K, dist, camera=name,
                                          refine_intrinsics=refine_intrinsics, max_rms_px=max_rms)
-    elif poses is None and world_from_ee is None and ee_frame is None and spec is not None:
+    elif mode == "static":
         result = calibrate_intrinsics(frames, spec, model=model, camera=name, max_rms_px=max_rms)
     else:
-        if poses is None and world_from_ee is None and ee_frame is None:
-            raise click.UsageError(f"--mount {mode} needs --poses (robot base_from_ee per frame), --ee-pose-key with --store, "
-                                   "or --base-frame/--ee-frame with --recording")
-        if use_apriltag and tags is None:
-            raise click.UsageError("--apriltag needs --tags LAYOUT.yaml")
         size = check_image_sizes(frames)
         if ee_frame:
             robot, no_tf = rec.base_from_ee(base_frame, ee_frame)
@@ -167,10 +148,14 @@ def calibrate(use_apriltag, board, images, store, camera, recording, topic, stri
             robot = load_robot_poses(poses) if poses else {f"frame {i}": T for i, T in enumerate(world_from_ee)}
             no_tf = {}
         K, dist, k_source = _intrinsics(intrinsics, camera, rec)
-        obs, missing = _target_observations(frames, tags, spec if not use_apriltag else None)
+        if use_apriltag:
+            obs, missing = target_observations(frames, load_tag_layout(tags))
+        else:
+            obs, missing = board_observations(frames, spec)
         solve = calibrate_eye_in_hand if mode == "eye-in-hand" else calibrate_eye_to_hand
         result = solve(obs, robot, K, dist, size, camera=name)
         result.frames_rejected.update(missing)
+        # A frame TF does not cover was rejected as "no robot pose": say why instead.
         result.frames_rejected.update({n: why for n, why in no_tf.items() if n in result.frames_rejected})
 
     inputs = {"images": images, "store": store, "recording": recording, "topic": topic, "tags": tags,
@@ -206,11 +191,12 @@ def _finish(result: CalibrationResult, frames, store, camera, world_from_ee, out
         save_calibration_file(output, result.to_calibration(), format=out_format)
         console_err.print(f"wrote {output} ({out_format})")
     if as_json:
-        print_json({"cameras": {result.camera: {k: v for k, v in result.to_json().items()}}})
+        print_json({"cameras": {result.camera: result.to_json()}})
     else:
-        console_err.print(f"[bold]{result.camera}[/]: {result.method}, rms {result.reprojection_rms_px:.3f} px "
-                          f"(before refinement {result.rms_before_refinement_px}), frames used {len(result.frames_used)}, "
-                          f"rejected {len(result.frames_rejected)}")
+        before = result.rms_before_refinement_px
+        console_err.print(f"[bold]{result.camera}[/]: {result.method}, rms {result.reprojection_rms_px:.3f} px"
+                          + (f" ({before:.3f} px before refinement)" if before is not None else "")
+                          + f", frames used {len(result.frames_used)}, rejected {len(result.frames_rejected)}")
 
 
 def _write_store(result: CalibrationResult, store: str, camera: str, world_from_ee: np.ndarray | None,

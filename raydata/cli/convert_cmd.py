@@ -6,9 +6,10 @@ import sys
 from pathlib import Path
 
 import click
+from rich.progress import TaskID
 from rich.table import Table
 
-from converters import ConvertOptions, converter_for
+from converters import ConvertOptions, Source, converter_for
 from raydata.cli.common import console, parse_size, print_json, progress_bar
 from raydata.convert import SourceResult, convert as run_convert
 
@@ -17,7 +18,7 @@ from raydata.convert import SourceResult, convert as run_convert
 @click.argument("paths", nargs=-1, required=True)
 @click.option("-o", "--out", required=True, help="Output store (path or zarr/fsspec URL).")
 @click.option("--recipe", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Recipe YAML (see docs/convert.md).")
-@click.option("--fps", type=float, help="Frame clock in Hz (default: the source's / reference camera's).")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), help="Frame clock in Hz (default: the source's / reference camera's).")
 @click.option("--size", help="Stored image size HxW, e.g. 256x256 (centre crop + resize, K updated).")
 @click.option("--patch-size", type=int, default=16, show_default=True, help="Ray-map patch size.")
 @click.option("--world-frame", help="World frame for extrinsics (default: the TF root / robot base).")
@@ -50,14 +51,24 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
                   if perturb else {})},
     )
     with progress_bar() as bar:
-        task_id = bar.add_task("sources", total=None)
+        sources_bar = bar.add_task("sources", total=None)
+        recording_bars: dict[str, TaskID] = {}  # the recordings being appended now: one bar each
+
+        def on_frames(source: Source, frames: int, total: int | None) -> None:
+            if source.id not in recording_bars:
+                # Ids are paths, "#episode_<k>" for a stretch of a split recording: the name shows both.
+                recording_bars[source.id] = bar.add_task(Path(source.id).name, total=total)
+            bar.update(recording_bars[source.id], completed=frames)
 
         def on_source(result: SourceResult) -> None:
-            bar.advance(task_id)
+            bar.advance(sources_bar)
+            if result.source.id in recording_bars:
+                bar.remove_task(recording_bars.pop(result.source.id))
             if result.status == "failed":
                 bar.console.print(f"[red]failed[/] {result.source.id}: {result.error}", highlight=False)
 
-        summary = run_convert(paths, out, options, workers=workers, executor=executor, on_source=on_source)
+        summary = run_convert(paths, out, options, workers=workers, executor=executor, on_source=on_source,
+                              on_frames=on_frames)
     d = summary.to_dict()
     if as_json:
         print_json(d)

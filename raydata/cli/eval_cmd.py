@@ -27,13 +27,13 @@ def _names(value: str | None) -> list[str]:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of placements, perturbations and policy noise.")
 @click.option("--max-steps", type=int, help="Control steps per episode [default: 2 x the task's expert limit].")
 @click.option("--cameras", help="--expert only: cameras to render [default: agentview,sideview,robot0_eye_in_hand].")
-@click.option("--size", default="128x128", show_default=True, help="--expert only: image size HxW.")
+@click.option("--size", help="--expert only: image size HxW [default: 128x128].")
 @click.option("--world-frame", help="Override the checkpoint's world frame (a body name, or mujoco_world).")
 @click.option("--device", help="cpu, cuda [default: cuda when available].")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="Write eval.json and eval_cameras.png here.")
 @click.option("--json", "as_json", is_flag=True, help="Print rates, the drop and per-episode records as JSON.")
 def eval_cmd(checkpoint: Path | None, expert: bool, task: str, episodes: int, conditions: str, azimuth: float,
-             elevation: float, distance: float, seed: int, max_steps: int | None, cameras: str | None, size: str,
+             elevation: float, distance: float, seed: int, max_steps: int | None, cameras: str | None, size: str | None,
              world_frame: str | None, device: str | None, out: Path | None, as_json: bool) -> None:
     """Success rate of a policy on --task under the training cameras (default) and under static cameras
     orbited by random azimuth/elevation and shifted in distance (variant); reports the drop."""
@@ -49,8 +49,9 @@ def eval_cmd(checkpoint: Path | None, expert: bool, task: str, episodes: int, co
         frame = {"world_frame": world_frame} if world_frame else {}
         policy = ExpertPolicy(_names(cameras) or DEFAULT_CAMERAS, parse_size(size) or (128, 128), **frame)
     else:
-        if cameras:
-            raise EvalError("--cameras applies to --expert only: a checkpoint observes the cameras it was trained on")
+        if cameras or size:
+            raise EvalError("--cameras and --size apply to --expert only: a checkpoint observes the cameras "
+                            "it was trained on, at its training size")
         policy = TrainedPolicy.load(checkpoint, device=device, world_frame=world_frame)
     conds = _names(conditions)
     with progress_bar() as bar:

@@ -35,6 +35,8 @@ def train_group() -> None:
 @click.option("--cache-dir", default=None, help="Decoded image cache [default: OUT/cache].")
 @click.option("--augment/--no-augment", default=None, help="Colour jitter.")
 @click.option("--compile/--no-compile", "compile_", default=None, help="torch.compile the model.")
+@click.option("--bf16/--no-bf16", default=None,
+              help="bfloat16 autocast [default: on CUDA only; --bf16 also on CPU].")
 @click.option("--device", default=None, help="cpu, cuda, cuda:1 [default: cuda when available].")
 @click.option("--seed", type=int, default=None)
 @click.option("--out", default=None, help="Run folder [default: runs/rayvit].")
@@ -47,7 +49,7 @@ def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | Non
                steps: int | None, epochs: float | None, batch_size: int | None, grad_accum: int | None,
                lr: float | None, cameras: str | None, anchor_camera: str | None, cos_weight: float | None,
                cos_layer: int | None, workers: int | None, cache_dir: str | None, augment: bool | None,
-               compile_: bool | None, device: str | None, seed: int | None, out: str | None,
+               compile_: bool | None, bf16: bool | None, device: str | None, seed: int | None, out: str | None,
                log_every: int | None, ckpt_every: int | None, resume: bool,
                dry_run: bool, as_json: bool) -> None:
     """Train a RayViT / RayViT-cls / RGB encoder with the xLSTM diffusion policy on STORE.
@@ -65,7 +67,7 @@ def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | Non
         (cfg.encoder, "cos_layer", cos_layer), (cfg.optim, "batch_size", batch_size),
         (cfg.optim, "grad_accum", grad_accum), (cfg.optim, "lr", lr), (cfg.optim, "seed", seed),
         (cfg.data, "num_workers", workers), (cfg.data, "cache_dir", cache_dir), (cfg.data, "augment", augment),
-        (cfg.run, "compile", compile_), (cfg.run, "device", device), (cfg.run, "out", out),
+        (cfg.run, "compile", compile_), (cfg.run, "bf16", bf16), (cfg.run, "device", device), (cfg.run, "out", out),
         (cfg.run, "log_every", log_every), (cfg.run, "ckpt_every", ckpt_every),
     ]
     for section, name, value in overrides:

@@ -105,21 +105,20 @@ class CameraRig:
         return {n: camera_mount(self.model, c) for n, c in zip(self.names, self.ids)}
 
     def render(self, data: mujoco.MjData, name: str) -> np.ndarray:
+        """Camera ``name``'s image (H, W, 3) uint8, row 0 at the top; a new array each call."""
         self._renderer.update_scene(data, camera=self.ids[self.names.index(name)], scene_option=self._options)
         return self._renderer.render()
 
+    def geometry(self, data: mujoco.MjData) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per camera ``(K, cam_from_<frame>)`` without rendering (``mj_forward`` must have run)."""
+        world_from_frame = np.linalg.inv(frame_from_world(self.model, data, self.frame))
+        return {name: (camera_intrinsics(self.model, cid, self.height, self.width),
+                       cam_from_world(data, cid) @ world_from_frame)
+                for name, cid in zip(self.names, self.ids)}
+
     def capture(self, data: mujoco.MjData) -> dict[str, CameraView]:
         """Render every camera of the rig from ``data`` (``mj_forward`` must have run on it)."""
-        out: dict[str, CameraView] = {}
-        world_from_frame = np.linalg.inv(frame_from_world(self.model, data, self.frame))
-        for name, cid in zip(self.names, self.ids):
-            self._renderer.update_scene(data, camera=cid, scene_option=self._options)
-            out[name] = CameraView(
-                rgb=self._renderer.render().copy(),
-                intrinsics=camera_intrinsics(self.model, cid, self.height, self.width),
-                cam_from_world=cam_from_world(data, cid) @ world_from_frame,
-            )
-        return out
+        return {name: CameraView(self.render(data, name), K, pose) for name, (K, pose) in self.geometry(data).items()}
 
     def close(self) -> None:
         self._renderer.close()

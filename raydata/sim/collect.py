@@ -24,10 +24,25 @@ SUCCESS_HOLD_STEPS = 5  # an attempt ends once the task has stayed solved this m
 
 @dataclass
 class Attempt:
+    """One expert attempt; ``seconds`` covers the rollout and, if kept, writing the store and HDF5."""
+
     index: int
     success: bool
     steps: int
     seconds: float
+    render_seconds: float  # of which rendering
+    store_seconds: float = 0.0  # of which writing the episode (rays, zarr, HDF5)
+
+
+@dataclass
+class Rollout:
+    """What one attempt recorded: per control step an instant, the expert's action and a sparse
+    reward (1.0 while the task's success check holds, robosuite's unshaped reward)."""
+
+    recorder: EpisodeRecorder
+    actions: np.ndarray  # (T, A)
+    rewards: np.ndarray  # (T,)
+    success: bool
     render_seconds: float
 
 
@@ -53,6 +68,7 @@ class CollectSummary:
             "attempts": len(self.attempts), "expert_success_rate": self.success_rate, "frames": self.frames,
             "seconds": sum(a.seconds for a in self.attempts),
             "render_seconds": sum(a.render_seconds for a in self.attempts),
+            "store_seconds": sum(a.store_seconds for a in self.attempts),
         }
 
 
@@ -74,23 +90,26 @@ class _TimedRig:
             self.seconds += time.perf_counter() - t0
 
 
-def run_attempt(sim: SimEnv, rng: np.random.Generator, max_steps: int | None = None) -> tuple[EpisodeRecorder, np.ndarray, bool, float]:
-    """Reset (perturbing cameras if configured) and let the expert act; returns recorder, actions, success."""
+def run_attempt(sim: SimEnv, rng: np.random.Generator, max_steps: int | None = None) -> Rollout:
+    """Reset (perturbing cameras if configured) and let the expert act until the task has stayed
+    solved for ``SUCCESS_HOLD_STEPS`` steps or ``max_steps`` (default: the task's limit) ran out."""
     obs = sim.reset(rng)
     expert = sim.task.expert(sim.env)
     rig = _TimedRig(sim.rig)
     rec = EpisodeRecorder(rig, sim.proprio)  # type: ignore[arg-type]
     actions: list[np.ndarray] = []
+    rewards: list[float] = []
     solved = 0
     for _ in range(max_steps or sim.task.max_steps):
         mujoco.mj_forward(sim.model, sim.data)  # robosuite leaves positions one integration step stale
         rec.add(sim.data)
         actions.append(expert(obs))
         obs = sim.step(actions[-1])
-        solved = solved + 1 if sim.success() else 0
+        rewards.append(float(sim.success()))
+        solved = solved + 1 if rewards[-1] else 0
         if solved >= SUCCESS_HOLD_STEPS:
             break
-    return rec, np.asarray(actions), solved >= SUCCESS_HOLD_STEPS, rig.seconds
+    return Rollout(rec, np.asarray(actions), np.asarray(rewards), solved >= SUCCESS_HOLD_STEPS, rig.seconds)
 
 
 def collect(
@@ -125,10 +144,10 @@ def collect(
             k = 0
             while summary.successes < episodes and k < (max_attempts or 3 * episodes):
                 t0 = time.perf_counter()
-                rec, actions, ok, render_s = run_attempt(sim, np.random.default_rng([seed, k]), max_steps)
-                attempt = Attempt(k, ok, len(actions), time.perf_counter() - t0, render_s)
-                summary.attempts.append(attempt)
-                if ok:
+                rollout = run_attempt(sim, np.random.default_rng([seed, k]), max_steps)
+                rec, actions = rollout.recorder, rollout.actions
+                t_store = time.perf_counter()
+                if rollout.success:
                     perturbation = {n: vars(p) for n, p in sim.last_perturbation.items()}
                     source_id = f"sim:{task.name}:seed{seed}:attempt{k}"
                     if perturbation:
@@ -147,7 +166,10 @@ def collect(
                     if h5 is not None:
                         obs = {k2: np.stack(v) for k2, v in rec.state.items()}
                         obs.update({f"{n}_image": np.stack(rec.rgb[n]) for n in rec.rig.names})
-                        h5.add_demo(np.stack(rec.states), actions, obs, sim.model_xml())
+                        h5.add_demo(np.stack(rec.states), actions, obs, sim.model_xml(), rollout.rewards)
+                done = time.perf_counter()
+                attempt = Attempt(k, rollout.success, len(actions), done - t0, rollout.render_seconds, done - t_store)
+                summary.attempts.append(attempt)
                 if on_attempt:
                     on_attempt(attempt)
                 k += 1

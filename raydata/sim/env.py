@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from raydata.sim.cameras import CameraRig, camera_id, camera_mount
+from raydata.sim.cameras import CameraRig
 from raydata.sim.errors import SimError
 from raydata.sim.frames import ROBOT_BASE, world_from_body
 from raydata.sim.modelxml import CameraSpec, add_cameras, set_camera_poses
@@ -101,9 +101,6 @@ class SimEnv:
         return {"env_name": self.task.name, "type": 1, "env_version": _robosuite().__version__,
                 "env_kwargs": {**self.env_kwargs, "camera_names": list(self.rig.names),
                                "camera_heights": self.rig.height, "camera_widths": self.rig.width}}
-
-    def mounts(self) -> dict[str, str]:
-        return {n: camera_mount(self.model, camera_id(self.model, n)) for n in self.rig.names}
 
     def close(self) -> None:
         self.rig.close()

@@ -17,6 +17,11 @@ from scipy.spatial.transform import Rotation
 OPEN, CLOSE = -1.0, 1.0
 
 
+def _gripper_rotation(obs: dict[str, Any]) -> Rotation:
+    """The gripper's orientation: ``robot0_eef_quat_site`` where robosuite provides it, else ``robot0_eef_quat``."""
+    return Rotation.from_quat(obs["robot0_eef_quat_site"] if "robot0_eef_quat_site" in obs else obs["robot0_eef_quat"])
+
+
 @dataclass(frozen=True)
 class PickPlacePlan:
     """Where to grasp and where to put down; ``place_key`` None means lift and hold (Lift)."""
@@ -48,7 +53,7 @@ class PickPlaceExpert:
         self.grasp_at: np.ndarray | None = None
 
     def _target_rotation(self, obs: dict[str, Any]) -> Rotation:
-        start = Rotation.from_quat(obs["robot0_eef_quat_site"] if "robot0_eef_quat_site" in obs else obs["robot0_eef_quat"])
+        start = _gripper_rotation(obs)
         if self.plan.quat_key is None:
             return start
         # The object's yaw modulo 90° (box-like objects), as a turn of the gripper about world z.
@@ -59,8 +64,7 @@ class PickPlaceExpert:
 
     def _move(self, obs: dict[str, Any], target: np.ndarray, grip: float) -> tuple[np.ndarray, float]:
         eef = np.asarray(obs["robot0_eef_pos"])
-        current = Rotation.from_quat(obs["robot0_eef_quat_site"] if "robot0_eef_quat_site" in obs else obs["robot0_eef_quat"])
-        rot_err = (self.target_rot * current.inv()).as_rotvec()
+        rot_err = (self.target_rot * _gripper_rotation(obs).inv()).as_rotvec()
         action = np.concatenate([np.clip(self.pos_gain * (target - eef), -1, 1),
                                  np.clip(self.rot_gain * rot_err, -1, 1), [grip]])
         return action, float(np.linalg.norm(target - eef))

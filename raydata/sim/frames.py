@@ -15,6 +15,17 @@ from raydata.geometry import invert_transform, make_transform
 from raydata.sim.errors import SimError
 
 ROBOT_BASE = "robot0_base"  # robosuite's body name of the first robot's base (1.0 to 1.5)
+MUJOCO_WORLD = "mujoco_world"  # the world_frame name of poses in MuJoCo's own world (no body)
+
+
+def frame_body(world_frame: str) -> str | None:
+    """The MuJoCo body a stored ``world_frame`` name refers to; ``None`` for :data:`MUJOCO_WORLD`."""
+    return None if world_frame == MUJOCO_WORLD else world_frame
+
+
+def frame_name(body: str | None) -> str:
+    """The stored ``world_frame`` name of poses in body ``body``'s frame (``None``: MuJoCo's world)."""
+    return body or MUJOCO_WORLD
 
 
 def world_from_body(model: mujoco.MjModel, data: mujoco.MjData, name: str) -> np.ndarray:

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from raydata.sim.cameras import CameraRig
-from raydata.sim.frames import frame_from_world
+from raydata.sim.frames import frame_from_world, frame_name
 from raydata.sim.state import Proprio, flat_state
 from raydata.store import CameraFrames, CameraInfo, Frames
 
@@ -58,7 +58,7 @@ class EpisodeRecorder:
     def camera_infos(self, patch_size: int, provenance: dict[str, dict[str, Any]] | None = None) -> dict[str, CameraInfo]:
         """Camera records; ``provenance`` adds per-camera calibration notes (e.g. the perturbation)."""
         provenance = provenance or {}
-        frame = {"world_frame": self.rig.frame or "mujoco_world"}
+        frame = {"world_frame": frame_name(self.rig.frame)}
         if self.world_from_frame is not None:
             frame["world_from_frame"] = self.world_from_frame.tolist()
         return {

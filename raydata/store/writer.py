@@ -368,26 +368,28 @@ class EpisodeWriter:
                 f"{(stored['has_intrinsics'], stored['has_extrinsics'])}; calibrate all episodes alike"
             )
         out = [(fmt.camera_array(cam, "rgb"), rgb, "image")]
-        K = pose = None
-        if data.intrinsics is not None:
-            K = np.broadcast_to(np.asarray(data.intrinsics, dtype=np.float64), (T, 3, 3))
-            try:
-                validate_intrinsics(K, what="K")
-            except GeometryError as exc:
-                raise StoreInputError(self._where(f"camera {cam} intrinsics") + f": {exc}") from None
+        K = self._checked(cam, "intrinsics", data.intrinsics, (T, 3, 3), validate_intrinsics)
+        pose = self._checked(cam, "cam_from_world", data.cam_from_world, (T, 4, 4), validate_transform)
+        if K is not None:
             out.append((fmt.camera_array(cam, "intrinsics"), K.astype(np.float32), "lowdim"))
-        if data.cam_from_world is not None:
-            pose = np.broadcast_to(np.asarray(data.cam_from_world, dtype=np.float64), (T, 4, 4))
-            try:
-                validate_transform(pose, what="cam_from_world")
-            except GeometryError as exc:
-                raise StoreInputError(self._where(f"camera {cam} cam_from_world") + f": {exc}") from None
+        if pose is not None:
             out.append((fmt.camera_array(cam, "cam_from_world"), np.ascontiguousarray(pose), "lowdim"))
         if K is not None and pose is not None:
             # Rays come from the K as stored (float32), so a reader recomputing them agrees exactly.
             rays = patch_rays(K.astype(np.float32), pose, info.height, info.width, info.patch_size, info.distortion)
             out.append((fmt.camera_array(cam, "rays"), rays, "image"))
         return out
+
+    def _checked(self, cam: str, field: str, value: np.ndarray | None, shape: tuple[int, ...], check: Any) -> np.ndarray | None:
+        """``value`` broadcast to ``shape`` and validated by ``check``, or None for an uncalibrated camera."""
+        if value is None:
+            return None
+        full = np.broadcast_to(np.asarray(value, dtype=np.float64), shape)
+        try:
+            check(full, field)
+        except GeometryError as exc:
+            raise StoreInputError(self._where(f"camera {cam} {field}") + f": {exc}") from None
+        return full
 
     def _commit(self) -> None:
         w = self.writer

@@ -81,7 +81,7 @@ class RunConfig:
     log_every: int = 10
     ckpt_every: int = 1000
     compile: bool = False
-    bf16: bool = True                               # autocast on CUDA only
+    bf16: bool | None = None                        # bfloat16 autocast; None: on CUDA only, True: on CPU too
     tensorboard: bool = True
     device: str | None = None                       # None: cuda when available
 
@@ -154,6 +154,6 @@ def preset(name: str) -> TrainConfig:
             policy=PolicyConfig(embed_dim=64, num_blocks=2, num_heads=2),
             data=DataConfig(num_workers=0),
             optim=OptimConfig(lr=3e-3, batch_size=16, steps=500, epochs=None, ema_decay=0.99, weight_decay=0.0),
-            run=RunConfig(log_every=10, ckpt_every=100, bf16=False, tensorboard=False),
+            run=RunConfig(log_every=10, ckpt_every=100, tensorboard=False),
         )
     raise ConfigError(f"unknown preset {name!r}: choose paper or tiny")

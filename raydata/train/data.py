@@ -4,8 +4,9 @@ Speed comes from three choices (see benchmarks/bench_loader.py):
 - images and rays are decoded once into ``.npy`` files and memory-mapped (:class:`DecodedCache`);
   a zarr ``a[i]`` costs ~400 µs of per-call overhead, a memmap gather a few µs, and DataLoader
   workers share the page cache instead of each holding a copy;
-- one ``__getitem__`` call returns a whole batch (fancy indexing with sorted frame indices), so the
-  Python overhead is paid per batch, not per sample;
+- one ``__getitem__`` call returns a whole batch, so the DataLoader overhead is paid per batch, not
+  per sample; frames are copied once, straight into the batch tensor (in a worker: into shared
+  memory, which then crosses to the main process without the copy torch makes of ordinary tensors);
 - action windows (``StoreReader.window_indices``, padded at episode ends) and z-scored actions are
   precomputed for every frame.
 Rays are the store's patch-pooled Plücker rays; nothing is recomputed per sample.
@@ -23,7 +24,7 @@ from typing import Iterator
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, Sampler
+from torch.utils.data import Dataset, Sampler, get_worker_info
 
 from raydata.errors import StoreError
 from raydata.store import StoreReader
@@ -169,15 +170,39 @@ class StoreDataset(Dataset):
     def __getitem__(self, index: list[int] | np.ndarray) -> dict[str, torch.Tensor]:
         a = self.arrays
         idx = np.asarray(index, dtype=np.int64)
+        shared = get_worker_info() is not None
         batch = {
-            "images": torch.from_numpy(np.stack([rgb[idx] for rgb in a.rgb], axis=1)),
+            "images": gather_views(a.rgb, idx, shared),
             "lang": torch.from_numpy(a.lang[a.task[idx]]),
             "actions": torch.from_numpy(a.actions[a.windows[idx]]),
             "frame": torch.from_numpy(idx),
         }
         if a.rays is not None:
-            batch["rays"] = torch.from_numpy(np.stack([r[idx] for r in a.rays], axis=1))
+            batch["rays"] = gather_views(a.rays, idx, shared)
         return batch
+
+
+def gather_views(views: list[np.ndarray], idx: np.ndarray, shared: bool = False) -> torch.Tensor:
+    """``(B, V, ...)`` frames ``idx`` of per-view ``(N, ...)`` arrays, each frame copied once.
+
+    A per-frame copy into the preallocated output beats ``np.stack([a[idx] for a in views])``
+    (a gather into a temporary, then a second copy) by ~2x on memmaps. ``shared=True`` allocates the
+    output in shared memory, as ``default_collate`` does in workers, so sending it to the main
+    process does not copy it again.
+    """
+    shape = (len(idx), len(views)) + views[0].shape[1:]
+    dtype = torch.from_numpy(np.empty(0, views[0].dtype)).dtype
+    if shared:
+        nbytes = int(np.prod(shape)) * views[0].dtype.itemsize
+        out = torch.empty(0, dtype=dtype).set_(torch.UntypedStorage._new_shared(nbytes), 0, shape)
+    else:
+        out = torch.empty(shape, dtype=dtype)
+    dst = out.numpy()
+    for v, src in enumerate(views):
+        src = src.view(np.ndarray)        # a plain view: np.memmap's per-slice __array_finalize__ is slow
+        for b, i in enumerate(idx):
+            dst[b, v] = src[i]
+    return out
 
 
 class BatchIndexSampler(Sampler[list[int]]):

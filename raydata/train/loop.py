@@ -95,11 +95,11 @@ def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, di
 
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW; weight decay on matrices only (not biases, norms, tokens or position embeddings)."""
-    params = [p for p in model.parameters() if p.requires_grad]
-    decay = [p for p in params if p.dim() >= 2 and p.shape[:2] != (1, 1)]
-    decay_ids = {id(p) for p in decay}
-    rest = [p for p in params if id(p) not in decay_ids]
+    """AdamW; weight decay on weight matrices / kernels only, not on biases, norms, class / register
+    tokens, the ray query or position embeddings (which are tensors too, but not named ``weight``)."""
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    decay = [p for n, p in named if n.endswith("weight") and p.dim() >= 2]
+    rest = [p for n, p in named if not (n.endswith("weight") and p.dim() >= 2)]
     o = cfg.optim
     return torch.optim.AdamW([{"params": decay, "weight_decay": o.weight_decay}, {"params": rest, "weight_decay": 0.0}],
                              lr=o.lr, betas=tuple(o.betas))
@@ -113,6 +113,11 @@ def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step:
         e.lerp_(p.detach(), 1 - decay)
     for e, b in zip(ema.buffers(), model.buffers()):
         e.copy_(b)
+
+
+def use_bf16(cfg: TrainConfig, device: torch.device) -> bool:
+    """``run.bf16``: True / False force bfloat16 autocast on or off; None (auto) means on CUDA only."""
+    return device.type == "cuda" if cfg.run.bf16 is None else cfg.run.bf16
 
 
 def step_noise(seed: int, step: int, micro: int, batch: int, horizon: int, action_dim: int, views: int,
@@ -162,7 +167,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
     if device.type == "cuda":
         device = torch.device("cuda", ddp.local_rank)
         torch.cuda.set_device(device)
-    torch.manual_seed(cfg.optim.seed + ddp.rank)
+    torch.manual_seed(cfg.optim.seed)  # same init on every rank, so each rank's EMA copy starts equal too
     out = Path(cfg.run.out)
     ckpt_dir = out / CHECKPOINT_DIR
     if ddp.main:
@@ -225,7 +230,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
         train_model = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
     if cfg.run.compile:
         train_model = torch.compile(train_model)
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda" and cfg.run.bf16)
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16(cfg, device))
 
     # -- logging -----------------------------------------------------------------------------------
     metrics_path = out / "metrics.csv"
@@ -248,7 +253,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
     model.train()
     t0, samples = time.perf_counter(), 0
     while step < total_steps:
-        sums = torch.zeros(3)
+        sums = torch.zeros(3, device=device)   # loss, L_IL, L_cos; on the device: no sync per micro-step
         for micro in range(o.grad_accum):
             batch = {k: v.to(device, non_blocking=True) for k, v in next(batches).items()}
             noise = step_noise(o.seed, step, micro, micro_global, p.horizon, model.action_mean.numel(),
@@ -260,7 +265,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
             with ctx, autocast:
                 loss = train_model(images, batch.get("rays"), batch["lang"], batch["actions"], noise["sigma"], noise["noise"])
             (loss.loss / o.grad_accum).backward()
-            sums += torch.stack([loss.loss.detach(), loss.il, loss.cos]).float().cpu() / o.grad_accum
+            sums += torch.stack([loss.loss.detach(), loss.il, loss.cos]).float() / o.grad_accum
             samples += local * ddp.world
         if o.grad_clip:
             torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
@@ -270,15 +275,16 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
         step += 1
 
         if ddp.world > 1:
-            dist.all_reduce(sums)
+            dist.all_reduce(sums)                # NCCL needs the tensor on the GPU, gloo takes either
             sums /= ddp.world
-        result.losses.append(float(sums[0]))
+        loss_, loss_il, loss_cos = sums.tolist()
+        result.losses.append(loss_)
         if bar is not None:
-            bar.update(task, completed=step, description=f"train {cfg.encoder.name} loss {float(sums[0]):.4f}")
+            bar.update(task, completed=step, description=f"train {cfg.encoder.name} loss {loss_:.4f}")
         if ddp.main and (step % cfg.run.log_every == 0 or step == total_steps):
             rate = samples / max(time.perf_counter() - t0, 1e-9)
-            row = {"step": step, "epoch": step / steps_per_epoch, "loss": float(sums[0]), "loss_il": float(sums[1]),
-                   "loss_cos": float(sums[2]), "lr": optimizer.param_groups[0]["lr"], "samples_per_s": rate}
+            row = {"step": step, "epoch": step / steps_per_epoch, "loss": loss_, "loss_il": loss_il,
+                   "loss_cos": loss_cos, "lr": optimizer.param_groups[0]["lr"], "samples_per_s": rate}
             _append_metrics(metrics_path, row)
             if tb is not None:
                 for k, v in row.items():
