@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Protocol, runtime_checkable
+from typing import Any, Callable, Iterable, Iterator, Protocol, runtime_checkable
 
 from raydata.store import Episode, Frames
 
@@ -47,11 +47,14 @@ class FrameStream:
     """An episode's frame batches with the number of frames they hold, known before they are read.
 
     A converter that knows its frame count up front (after planning, before decoding) returns one
-    as ``Episode.frames``, so the runner can show a progress bar with a total.
+    as ``Episode.frames``, so the runner can show a progress bar with a total. ``on_close`` releases
+    what the batches read from (an open recording); whoever takes the episode calls :meth:`close`
+    once done with it, read fully, partly or not at all (the runner does, also on errors).
     """
 
     batches: Iterable[Frames]
     num_frames: int
+    on_close: Callable[[], None] | None = None
 
     def __iter__(self) -> Iterator[Frames]:
         return iter(self.batches)
@@ -59,6 +62,22 @@ class FrameStream:
     def __len__(self) -> int:
         """Frames, as ``len(Frames)`` counts them (not batches)."""
         return self.num_frames
+
+    def close(self) -> None:
+        """Stop the batches (a suspended generator runs its cleanup) and release the source. Idempotent."""
+        stop = getattr(self.batches, "close", None)
+        try:
+            if stop is not None:
+                stop()
+        finally:
+            if self.on_close is not None:
+                self.on_close()
+
+
+def close_frames(frames: Frames | Iterable[Frames]) -> None:
+    """Release an episode's frames if they hold a source open (a :class:`FrameStream`)."""
+    if isinstance(frames, FrameStream):
+        frames.close()
 
 
 @runtime_checkable
@@ -73,7 +92,10 @@ class Converter(Protocol):
         """The episodes in ``path``. Raises :class:`raydata.errors.ConversionError` if unreadable."""
 
     def convert(self, source: Source, options: ConvertOptions) -> Episode:
-        """Read one source into an episode. Raises ``ConversionError`` naming the file and topic."""
+        """Read one source into an episode. Raises ``ConversionError`` naming the file and topic.
+
+        When ``Episode.frames`` is a :class:`FrameStream`, the caller owns it and closes it.
+        """
 
     def inspect(self, path: Path) -> dict[str, Any]:
         """A JSON-able description of ``path`` for ``raydata inspect``."""

@@ -16,8 +16,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
-from converters import ConvertOptions, FrameStream, Source, converter_for
-from converters.registry import available_converters
+from converters import ConvertOptions, FrameStream, Source, available_converters, close_frames, converter_for, converter_named
 from raydata.errors import ConversionError, RaydataError
 from raydata.store import CameraFrames, Episode, Frames, StoreReader, StoreWriter
 from raydata.store import format as fmt
@@ -80,7 +79,19 @@ def expand_inputs(paths: Iterable[str | Path]) -> list[Path]:
     return out
 
 
-def plan_sources(paths: Iterable[str | Path], options: ConvertOptions) -> tuple[list[Source], list[SourceResult]]:
+@dataclass
+class Plan:
+    """What a run will do: the sources to convert, in order, and the inputs that failed to list."""
+
+    sources: list[Source]
+    failures: list[SourceResult]
+
+    def __len__(self) -> int:
+        """Results the run will report: one per source, one per input that failed to list."""
+        return len(self.sources) + len(self.failures)
+
+
+def plan_sources(paths: Iterable[str | Path], options: ConvertOptions) -> Plan:
     """All sources in the inputs, and failures for inputs that cannot even be listed."""
     sources: list[Source] = []
     failures: list[SourceResult] = []
@@ -93,12 +104,11 @@ def plan_sources(paths: Iterable[str | Path], options: ConvertOptions) -> tuple[
             continue
         # The same recording named twice (e.g. by a glob and by hand) converts once.
         sources.extend(s for s in found if not (s.id in seen or seen.add(s.id)))
-    return sources, failures
+    return Plan(sources, failures)
 
 
 def _convert_one(source: Source, options: ConvertOptions) -> Episode:
-    conv = next(c for c in available_converters() if c.name == source.converter)
-    return conv.convert(source, options)
+    return converter_named(source.converter).convert(source, options)
 
 
 @dataclass
@@ -123,8 +133,11 @@ def _staged(source: Source, options: ConvertOptions, staging: str, index: int) -
     url = str(Path(staging) / f"{index:06d}.zarr")
     try:
         ep = _convert_one(source, options)
-        with StoreWriter(url, fps=options.fps, world_frame=options.world_frame) as writer:
-            writer.append_episode(ep)
+        try:
+            with StoreWriter(url, fps=options.fps, world_frame=options.world_frame) as writer:
+                writer.append_episode(ep)
+        finally:
+            close_frames(ep.frames)
     except BaseException:
         _remove_store(url)
         raise
@@ -214,7 +227,7 @@ def _episodes(sources: list[Source], options: ConvertOptions, workers: int, exec
 
 
 def convert(
-    paths: Iterable[str | Path],
+    inputs: Iterable[str | Path] | Plan,
     out: str,
     options: ConvertOptions,
     *,
@@ -223,8 +236,10 @@ def convert(
     on_source: Callable[[SourceResult], None] | None = None,
     on_frames: Callable[[Source, int, int | None], None] | None = None,
 ) -> ConvertSummary:
-    """Convert every source in ``paths`` into the store ``out``; one failing source fails alone.
+    """Convert every source in ``inputs`` into the store ``out``; one failing source fails alone.
 
+    ``inputs`` are paths (files, directories, globs) or their :func:`plan_sources` result, for a
+    caller that wants the number of sources before converting starts (a progress bar's total).
     ``on_source`` gets each source's result as it is decided (failed to list, skipped, converted,
     failed). ``on_frames(source, frames, total)`` reports a source's frames as they are appended,
     from 0 up to the episode's frames; ``total`` is ``None`` when the converter cannot tell in
@@ -232,18 +247,18 @@ def convert(
     finished staged episode, so it marks per-source completion.
     """
     summary = ConvertSummary(store=out)
-    sources, failures = plan_sources(paths, options)
+    plan = inputs if isinstance(inputs, Plan) else plan_sources(inputs, options)
 
     def record(result: SourceResult) -> None:
         summary.results.append(result)
         if on_source:
             on_source(result)
 
-    for f in failures:
+    for f in plan.failures:
         record(f)
     with StoreWriter(out, fps=options.fps, world_frame=options.world_frame) as writer:
         todo = []
-        for s in sources:
+        for s in plan.sources:
             if writer.has_source(s.id):
                 record(SourceResult(s, "skipped"))
             else:
@@ -251,21 +266,22 @@ def convert(
         staging = staging_dir(out, options) if todo and (workers > 1 or executor != "process") else None
         try:
             for source, get_episode in _episodes(todo, options, workers, executor, staging or ""):
-                staged = None
+                staged = episode = None
                 try:
                     got = get_episode()
                     staged = got if isinstance(got, StagedEpisode) else None
                     episode = _unstage(got) if staged else got
-                    if on_frames:
-                        episode = _reporting(episode, lambda done, total, s=source: on_frames(s, done, total))
+                    appended = _reporting(episode, lambda done, total, s=source: on_frames(s, done, total)) if on_frames else episode
                     before = writer.num_frames
-                    writer.append_episode(episode)
+                    writer.append_episode(appended)
                     result = SourceResult(source, "converted", frames=writer.num_frames - before, report=episode.report)
                 except RaydataError as exc:
                     result = SourceResult(source, "failed", error=str(exc))
                 except Exception as exc:  # a reader bug on odd input must not cost the other sources
                     result = SourceResult(source, "failed", error=f"{source.id}: {type(exc).__name__}: {exc}")
                 finally:
+                    if episode is not None:  # read fully, partly or not at all: its source closes now
+                        close_frames(episode.frames)
                     if staged is not None:
                         _remove_store(staged.url)
                 record(result)

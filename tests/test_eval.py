@@ -23,17 +23,10 @@ from raydata.store import StoreReader  # noqa: E402
 from raydata.train.config import preset  # noqa: E402
 from raydata.train.loop import train  # noqa: E402
 from raydata.train.rollout import Policy  # noqa: E402
+from train_fixtures import one_thread  # noqa: E402,F401  (autouse: one torch thread per test)
 
 CAMS = ["agentview", "sideview", "robot0_eye_in_hand"]
 STATIC = ["agentview", "sideview"]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny CPU models on a shared 2-core machine
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

@@ -5,12 +5,18 @@ the timestamps of images; from it the frame clock, the image chosen per camera p
 poses (TF interpolated at each frame) and low-dimensional signals are fixed, and frames that some
 stream cannot serve are dropped. Pass 2 streams the chosen images, decoding them on a small thread
 pool (OpenCV releases the GIL), and yields batches of frames, so memory stays bounded.
+
+A recording split into episodes (``episodes.split_gap_s``) is still read by pass 1 once: listing
+its sources keeps what pass 1 learnt (per file path and modification time, in this process) and
+each episode plans from that with its own time window. Recipes are parsed once per file version.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
-from dataclasses import dataclass, field
+import functools
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -70,6 +76,73 @@ def _signal_key(topic: str) -> str:
     return topic.strip("/").replace("/", "_") or "signal"
 
 
+@dataclass
+class _PassOne:
+    """What pass 1 learnt from a whole recording: the cameras' image times, sizes, frame ids and
+    camera_info, the TF buffer and the sampled signals. Planning an episode only reads it (each
+    conversion copies the camera records it fills in), so episodes of one recording share it."""
+
+    cameras: list[_Camera]
+    tf: TFBuffer
+    action: list[_Signal]
+    state: dict[str, list[_Signal]]
+
+
+def _file_stamp(path: Path) -> tuple[Any, ...] | None:
+    """Changes whenever ``path`` (a file, or a bag directory's files) is rewritten; ``None`` if unreadable."""
+    try:
+        if path.is_dir():
+            return tuple((f.name, f.stat().st_mtime_ns, f.stat().st_size) for f in sorted(path.iterdir()))
+        st = path.stat()
+        return (st.st_mtime_ns, st.st_size)
+    except OSError:
+        return None
+
+
+@functools.lru_cache(maxsize=8)
+def _parsed_recipe(path: Path, text: bytes | None) -> Recipe:
+    return load_recipe(path)
+
+
+def _recipe_key(options: ConvertOptions) -> tuple[Path, bytes | None] | None:
+    """The recipe file and its contents: a recipe is tiny, and file times are too coarse (ms) to
+    notice a quick rewrite. ``None`` contents (unreadable) let :func:`load_recipe` say why."""
+    if not options.recipe:
+        return None
+    path = Path(options.recipe)
+    try:
+        return path, path.read_bytes()
+    except OSError:
+        return path, None
+
+
+def _recipe(options: ConvertOptions) -> Recipe:
+    """The options' recipe, parsed once per file contents (callers only read it)."""
+    key = _recipe_key(options)
+    return _parsed_recipe(*key) if key else Recipe()
+
+
+# Pass 1 of split recordings, newest last. Sources of a recording are listed and converted one after
+# the other, so two entries serve a serial run and a worker's window; more would only hold memory.
+_PASS_ONE: OrderedDict[tuple[Any, ...], _PassOne] = OrderedDict()
+_PASS_ONE_SIZE = 2
+
+
+def _conversion(recording: Recording, recipe: Recipe, options: ConvertOptions) -> _Conversion:
+    """A conversion of ``recording``; a split recording reuses pass 1 from when its sources were listed."""
+    if not recipe.split_gap_ns:
+        return _Conversion(recording, recipe, options)  # one episode: pass 1 is needed once anyway
+    path = Path(recording.path)
+    key = (str(path.resolve()), _file_stamp(path), _recipe_key(options), tuple(options.cameras or ()))
+    index = _PASS_ONE.get(key)
+    job = _Conversion(recording, recipe, options, index)
+    _PASS_ONE[key] = job.index
+    _PASS_ONE.move_to_end(key)
+    while len(_PASS_ONE) > _PASS_ONE_SIZE:
+        _PASS_ONE.popitem(last=False)
+    return job
+
+
 class RosConverter:
     name = "ros"
     description = "MCAP (ROS 1/2, Foxglove), ROS 1 .bag, ROS 2 bag directories"
@@ -85,32 +158,37 @@ class RosConverter:
         """
         path = Path(path)
         source_id = str(path.resolve())
-        recipe = load_recipe(options.recipe) if options.recipe else Recipe()
+        recipe = _recipe(options)
         if not recipe.split_gap_ns:
             return [Source(source_id, path, self.name)]
         with open_recording(path) as recording:
-            windows = _Conversion(recording, recipe, options).segments(recipe.split_gap_ns)
+            windows = _conversion(recording, recipe, options).segments(recipe.split_gap_ns)
         if len(windows) == 1:
             return [Source(source_id, path, self.name)]
         return [Source(f"{source_id}#episode_{k}", path, self.name, key=f"{a}:{b}") for k, (a, b) in enumerate(windows, 1)]
 
     def convert(self, source: Source, options: ConvertOptions) -> Episode:
-        recipe = load_recipe(options.recipe) if options.recipe else Recipe()
+        """Plan ``source`` (pass 1) and return its episode with pass 2 still to stream.
+
+        The episode's :class:`FrameStream` owns the open recording: closing it (the runner does,
+        however the episode ends) closes the file; a failure while planning closes it here.
+        """
+        recipe = _recipe(options)
         recording = open_recording(source.path)
         try:
-            job = _Conversion(recording, recipe, options)
+            job = _conversion(recording, recipe, options)
             if source.key:
                 start, end = (int(x) for x in source.key.split(":"))
                 job.window = (start, end)
             job.plan()
+            # The store records the frame poses map from; poses from calibration files have their own.
+            from_tf = any(c.pose_source.startswith("TF") for c in job.cameras)
+            return Episode(source.id, FrameStream(job.batches(), int(job.keep.sum()), on_close=recording.close),
+                           job.camera_infos(), task=options.task or recipe.task or "",
+                           report=job.report(), world_frame=job.world if from_tf else None)
         except BaseException:
             recording.close()
             raise
-        # The store records the frame poses map from; poses from calibration files have their own.
-        from_tf = any(c.pose_source.startswith("TF") for c in job.cameras)
-        return Episode(source.id, FrameStream(job.batches(), int(job.keep.sum())), job.camera_infos(),
-                       task=options.task or recipe.task or "",
-                       report=job.report(), world_frame=job.world if from_tf else None)
 
     def inspect(self, path: Path) -> dict[str, Any]:
         from converters.ros.inspect import describe
@@ -119,13 +197,17 @@ class RosConverter:
 
 
 class _Conversion:
-    def __init__(self, recording: Recording, recipe: Recipe, options: ConvertOptions) -> None:
+    def __init__(self, recording: Recording, recipe: Recipe, options: ConvertOptions,
+                 index: _PassOne | None = None) -> None:
+        """Runs pass 1 over ``recording`` unless ``index`` holds its result already."""
         self.rec = recording
         self.recipe = recipe
         self.options = options
         self.path = recording.path
-        self.tf = TFBuffer()
-        self.cameras = self._cameras()
+        self.index = index or self._pass_one()
+        self.tf = self.index.tf
+        self.cameras = [replace(c) for c in self.index.cameras]  # planning fills these in per episode
+        self.action, self.state = self.index.action, self.index.state
         self.clock = np.zeros(0, dtype=np.int64)
         self.keep = np.zeros(0, dtype=bool)
         self.dropped: dict[str, int] = {}
@@ -189,12 +271,7 @@ class _Conversion:
         Images of all cameras count (in the recipe's time source), so a pause means no camera
         published; each stretch then becomes an episode with its own frame clock.
         """
-        times = []
-        for m in self.rec.messages({c.topic for c in self.cameras}):
-            times.append(self._stamp(m.msg, m.log_time))
-        if not times:
-            raise ConversionError(f"{self.path}: no image messages on {', '.join(c.topic for c in self.cameras)}")
-        t = np.sort(np.asarray(times, dtype=np.int64))
+        t = np.sort(np.concatenate([np.asarray(c.times, dtype=np.int64) for c in self.cameras]))
         cuts = np.flatnonzero(np.diff(t) > gap_ns)
         starts, ends = np.concatenate([[0], cuts + 1]), np.concatenate([cuts, [len(t) - 1]])
         return [(int(t[a]), int(t[b])) for a, b in zip(starts, ends)]
@@ -206,15 +283,17 @@ class _Conversion:
             return t
         return t[(t >= self.window[0]) & (t <= self.window[1])]
 
-    def plan(self) -> None:
-        self.action, self.state = self._signals()
-        by_image = {c.topic: c for c in self.cameras}
+    def _pass_one(self) -> _PassOne:
+        cameras = self._cameras()
+        action, state = self._signals()
+        tf = TFBuffer()
+        by_image = {c.topic: c for c in cameras}
         by_info: dict[str, list[_Camera]] = {}
-        for c in self.cameras:
+        for c in cameras:
             if c.info_topic:
                 by_info.setdefault(c.info_topic, []).append(c)
         signals: dict[str, list[_Signal]] = {}
-        for s in [*self.action, *(s for v in self.state.values() for s in v)]:
+        for s in [*action, *(s for v in state.values() for s in v)]:
             signals.setdefault(s.spec.topic, []).append(s)
         tf_topics = set(M.topics_of(self.rec.topics, M.TF))
         wanted = set(by_image) | set(by_info) | set(signals) | tf_topics
@@ -232,13 +311,17 @@ class _Conversion:
                     if cam.info is None:
                         cam.info = M.camera_info(m.msg, self._where(m.topic))
             if m.topic in tf_topics:
-                M.add_transforms(self.tf, m, self._where(m.topic))
+                M.add_transforms(tf, m, self._where(m.topic))
             for sig in signals.get(m.topic, ()):
                 self._sample(sig, kind, m)
-        for cam in self.cameras:
+        for cam in cameras:
             if not cam.times:
                 raise ConversionError(f"{self._where(cam.topic)}: no image messages")
             check_monotonic(np.asarray(cam.times), f"{self._where(cam.topic)} ({self.recipe.time_source} time)")
+        return _PassOne(cameras, tf, action, state)
+
+    def plan(self) -> None:
+        """Fix this episode's frames from pass 1: calibration, clock (within ``window``), sync."""
         self._calibrate()
         self._make_clock()
         self._sync()
@@ -430,7 +513,8 @@ class _Conversion:
                 "world_frame": self.world, "fps": self.fps, "action_names": self.action_names}
 
     def batches(self) -> Iterator[Frames]:
-        """Pass 2: decode the chosen images and yield frames in batches (closes the recording).
+        """Pass 2: decode the chosen images and yield frames in batches (the recording stays open:
+        the episode's :class:`FrameStream` closes it).
 
         Decoding runs one batch ahead of the batch handed out, so the thread pool keeps decoding
         while the caller writes the store; that overlap is what brings conversion near the
@@ -462,7 +546,6 @@ class _Conversion:
                     yield self._batch(frames, picks, Ks, decoded, start, stop)
         finally:
             messages.close()  # type: ignore[attr-defined]
-            self.rec.close()
 
     def _decode(self, cam: _Camera, msg: Any) -> np.ndarray:
         def prepare(image: np.ndarray) -> np.ndarray:

@@ -52,11 +52,10 @@ def topics_of(topics: list[TopicInfo], *kinds: str) -> list[str]:
 
 
 def _field(msg: Any, *names: str, default: Any = None) -> Any:
+    """The first of ``names`` that ``msg`` has as an attribute. Every decoder yields attribute
+    access (Foxglove JSON is parsed into namespaces by ``sources._json_decoder``), never dicts."""
     for name in names:
-        if isinstance(msg, dict):
-            if name in msg:
-                return msg[name]
-        elif hasattr(msg, name):
+        if hasattr(msg, name):
             return getattr(msg, name)
     return default
 

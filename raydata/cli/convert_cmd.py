@@ -11,7 +11,7 @@ from rich.table import Table
 
 from converters import ConvertOptions, Source, converter_for
 from raydata.cli.common import console, parse_size, print_json, progress_bar
-from raydata.convert import SourceResult, convert as run_convert
+from raydata.convert import SourceResult, convert as run_convert, plan_sources
 
 
 @click.command()
@@ -51,7 +51,10 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
                   if perturb else {})},
     )
     with progress_bar() as bar:
+        # Listing can take a pass over split recordings: the bar spins until the count is known.
         sources_bar = bar.add_task("sources", total=None)
+        plan = plan_sources(paths, options)
+        bar.update(sources_bar, total=len(plan))
         recording_bars: dict[str, TaskID] = {}  # the recordings being appended now: one bar each
 
         def on_frames(source: Source, frames: int, total: int | None) -> None:
@@ -67,7 +70,7 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
             if result.status == "failed":
                 bar.console.print(f"[red]failed[/] {result.source.id}: {result.error}", highlight=False)
 
-        summary = run_convert(paths, out, options, workers=workers, executor=executor, on_source=on_source,
+        summary = run_convert(plan, out, options, workers=workers, executor=executor, on_source=on_source,
                               on_frames=on_frames)
     d = summary.to_dict()
     if as_json:

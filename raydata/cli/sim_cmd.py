@@ -22,26 +22,30 @@ def sim() -> None:
 
 @sim.command()
 @click.argument("task")
-@click.option("--episodes", type=int, default=10, show_default=True, help="Successful demos to keep.")
+@click.option("--episodes", type=int, default=10, show_default=True,
+              help="Successful demos of this task and seed the store should hold (earlier runs' count).")
 @click.option("-o", "--out", required=True,
-              help="Output store (path or zarr URL); appended to if it exists (a demo already in it is an error: use another --seed).")
+              help="Output store (path or zarr URL); if it exists, collection resumes (attempts already done are skipped).")
 @click.option("--cameras", help="Comma-separated MuJoCo camera names [default: agentview,sideview,robot0_eye_in_hand].")
 @click.option("--size", default="128x128", show_default=True, help="Rendered image size HxW.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of placements and perturbations.")
-@click.option("--hdf5", type=click.Path(dir_okay=False, path_type=Path), help="Also write robomimic-compatible HDF5 here.")
+@click.option("--hdf5", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write robomimic-compatible HDF5 here (appended to; demos not in the store are dropped).")
 @click.option("--perturb", is_flag=True, help="Orbit the static cameras per episode within --azimuth, --elevation, --distance.")
 @click.option("--azimuth", type=float, default=20.0, show_default=True, help="--perturb azimuth half-range (degrees).")
 @click.option("--elevation", type=float, default=10.0, show_default=True, help="--perturb elevation half-range (degrees).")
 @click.option("--distance", type=float, default=0.10, show_default=True, help="--perturb distance half-range (fraction).")
 @click.option("--patch-size", type=int, default=16, show_default=True, help="Ray-map patch size.")
-@click.option("--max-attempts", type=int, help="Give up after this many attempts [default: 3 x episodes].")
+@click.option("--max-attempts", type=int, help="Give up after this many attempts, earlier runs' included [default: 3 x episodes].")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def collect(task: str, episodes: int, out: str, cameras: str | None, size: str, seed: int, hdf5: Path | None,
             perturb: bool, azimuth: float, elevation: float, distance: float, patch_size: int,
             max_attempts: int | None, as_json: bool) -> None:
     """Run TASK's scripted expert (Lift, Stack, PickPlaceCan) and keep the successful demos.
 
-    Prints the expert's success rate; exits 1 if fewer than --episodes demos succeeded.
+    Resumable: rerun the same command after a crash or kill, or with a larger --episodes, and it
+    collects only what is missing. Prints the expert's success rate over all attempts of this task
+    and seed (earlier runs included); exits 1 if the store holds fewer than --episodes of its demos.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
     from raydata.sim.collect import Attempt, collect as run_collect
@@ -53,6 +57,9 @@ def collect(task: str, episodes: int, out: str, cameras: str | None, size: str, 
     with progress_bar() as bar:
         tid = bar.add_task(f"{task} demos", total=episodes)
 
+        def on_start(already: int) -> None:
+            bar.advance(tid, min(already, episodes))
+
         def on_attempt(a: Attempt) -> None:
             if a.success:
                 bar.advance(tid)
@@ -62,15 +69,19 @@ def collect(task: str, episodes: int, out: str, cameras: str | None, size: str, 
         summary = run_collect(
             task, episodes, out, cameras=_cameras(cameras) or DEFAULT_CAMERAS, size=parse_size(size) or (128, 128),
             seed=seed, hdf5=hdf5, perturb=PerturbRanges(azimuth, elevation, distance) if perturb else None,
-            patch_size=patch_size, max_attempts=max_attempts, on_attempt=on_attempt,
+            patch_size=patch_size, max_attempts=max_attempts, on_attempt=on_attempt, on_start=on_start,
         )
     d = summary.to_dict()
     if as_json:
         print_json(d)
     else:
-        console.print(f"{out}: {d['episodes']} demos of {task} ({d['frames']} frames) from {d['attempts']} attempts; "
-                      f"expert success rate {d['expert_success_rate']:.0%}" + (f"; HDF5: {hdf5}" if hdf5 else ""))
-    sys.exit(0 if summary.successes >= episodes else 1)
+        console.print(f"{out}: {d['episodes']} demos of {task} seed {seed} ({d['already_stored']} already there, "
+                      f"{d['collected']} new, {d['frames']} new frames); expert success rate {d['expert_success_rate']:.0%} "
+                      f"over {d['attempts']} attempts (all runs)" + (f"; HDF5: {hdf5}" if hdf5 else ""))
+        if d["hdf5_missing"]:
+            console.print(f"[yellow]{hdf5} lacks {d['hdf5_missing']} of the store's demos "
+                          "(collected without --hdf5, or the file was replaced)[/]")
+    sys.exit(0 if summary.stored >= episodes else 1)
 
 
 @click.command()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +18,9 @@ from raydata.sim.modelxml import CameraSpec
 from raydata.sim.perturb import PerturbRanges
 from raydata.sim.record import EpisodeRecorder
 from raydata.sim.tasks import get_task
+from raydata.errors import StoreInputError
 from raydata.store import Episode, StoreWriter
+from raydata.store import format as fmt
 
 SUCCESS_HOLD_STEPS = 5  # an attempt ends once the task has stayed solved this many control steps
 
@@ -48,24 +51,42 @@ class Rollout:
 
 @dataclass
 class CollectSummary:
+    """One run of :func:`collect`. ``attempts`` are this run's; the ``series_*`` counts cover every
+    attempt of this (task, seed) series recorded in the store, earlier (resumed) runs included."""
+
     task: str
     store: str
     hdf5: str | None
     attempts: list[Attempt] = field(default_factory=list)
     frames: int = 0
+    already_stored: int = 0  # demos of the series in the store before this run
+    series_attempts: int = 0
+    series_successes: int = 0
+    hdf5_missing: int = 0  # demos of the series in the store but not in the HDF5 file
 
     @property
     def successes(self) -> int:
+        """Demos collected by this run."""
         return sum(a.success for a in self.attempts)
 
     @property
+    def stored(self) -> int:
+        """Demos of the series in the store after this run."""
+        return self.already_stored + self.successes
+
+    @property
     def success_rate(self) -> float:
-        return self.successes / len(self.attempts) if self.attempts else 0.0
+        """The expert's success rate over all recorded attempts of the series."""
+        return self.series_successes / self.series_attempts if self.series_attempts else 0.0
 
     def to_dict(self) -> dict[str, Any]:
+        run_rate = self.successes / len(self.attempts) if self.attempts else None
         return {
-            "task": self.task, "store": self.store, "hdf5": self.hdf5, "episodes": self.successes,
-            "attempts": len(self.attempts), "expert_success_rate": self.success_rate, "frames": self.frames,
+            "task": self.task, "store": self.store, "hdf5": self.hdf5, "episodes": self.stored,
+            "already_stored": self.already_stored, "collected": self.successes,
+            "attempts": self.series_attempts, "expert_success_rate": self.success_rate,
+            "run_attempts": len(self.attempts), "run_success_rate": run_rate,
+            "hdf5_missing": self.hdf5_missing, "frames": self.frames,
             "seconds": sum(a.seconds for a in self.attempts),
             "render_seconds": sum(a.render_seconds for a in self.attempts),
             "store_seconds": sum(a.store_seconds for a in self.attempts),
@@ -90,10 +111,13 @@ class _TimedRig:
             self.seconds += time.perf_counter() - t0
 
 
-def run_attempt(sim: SimEnv, rng: np.random.Generator, max_steps: int | None = None) -> Rollout:
-    """Reset (perturbing cameras if configured) and let the expert act until the task has stayed
-    solved for ``SUCCESS_HOLD_STEPS`` steps or ``max_steps`` (default: the task's limit) ran out."""
-    obs = sim.reset(rng)
+def run_attempt(sim: SimEnv, seed: int, index: int, max_steps: int | None = None) -> Rollout:
+    """Attempt ``index`` of series ``seed``: reset (perturbing cameras if configured) and let the
+    expert act until the task has stayed solved for ``SUCCESS_HOLD_STEPS`` steps or ``max_steps``
+    (default: the task's limit) ran out. Depends only on ``(seed, index)``, not on earlier attempts,
+    so a resumed run can skip attempts and still reproduce the ones it makes."""
+    np.random.seed([seed, index])  # robosuite's placement samplers draw from numpy's global generator
+    obs = sim.reset(np.random.default_rng([seed, index]))
     expert = sim.task.expert(sim.env)
     rig = _TimedRig(sim.rig)
     rec = EpisodeRecorder(rig, sim.proprio)  # type: ignore[arg-type]
@@ -112,6 +136,15 @@ def run_attempt(sim: SimEnv, rng: np.random.Generator, max_steps: int | None = N
     return Rollout(rec, np.asarray(actions), np.asarray(rewards), solved >= SUCCESS_HOLD_STEPS, rig.seconds)
 
 
+def _committed_sources(writer: StoreWriter) -> list[str]:
+    return [str(s) for s in writer.root[fmt.EPISODE_SOURCE][: writer.num_episodes]]
+
+
+def series_id(task_name: str, seed: int) -> str:
+    """The prefix of the source ids of one collection series; attempt ``k`` is ``<series>:attempt<k>``."""
+    return f"sim:{task_name}:seed{seed}"
+
+
 def collect(
     task_name: str,
     episodes: int,
@@ -127,52 +160,90 @@ def collect(
     max_attempts: int | None = None,
     max_steps: int | None = None,
     on_attempt: Callable[[Attempt], None] | None = None,
+    on_start: Callable[[int], None] | None = None,
 ) -> CollectSummary:
-    """Collect ``episodes`` successful demos of ``task_name`` into the store ``out`` (and ``hdf5``).
+    """Collect successful demos of ``task_name`` until the store ``out`` holds ``episodes`` of them
+    from this ``(task, seed)`` series (and mirror them in ``hdf5``). Resumable: rerunning resumes.
 
-    Failed attempts are dropped and counted in the success rate; at most ``max_attempts`` (default
-    ``3 * episodes``) are made. Attempt ``k`` is seeded from ``(seed, k)``, so runs are reproducible.
+    Attempt ``k`` depends only on ``(seed, k)`` and has source id ``sim:<task>:seed<seed>:attempt<k>``.
+    Every attempt's outcome is recorded in ``attrs.raydata.source.attempts[<source id>]``; a rerun
+    skips attempts already committed or recorded as failed (without simulating them), so the success
+    rate covers all runs. Attempt indices stop at ``max_attempts`` (default ``3 * episodes``), counted
+    over all runs. The collection settings are recorded per series in ``source.collections`` and a
+    rerun with other settings is refused. HDF5 demos are written before their store commit; on open,
+    demos not committed to the store are dropped (see :mod:`raydata.sim.hdf5`). ``on_start`` is
+    called with the number of the series' demos already stored, ``on_attempt`` after each attempt.
     """
     task = get_task(task_name)
+    series = series_id(task.name, seed)
+    config = {"cameras": list(cameras), "size": list(size), "patch_size": patch_size, "max_steps": max_steps,
+              "perturb": vars(perturb) if perturb else None,
+              "extra_cameras": [repr(c) for c in extra_cameras or []]}
     sim = SimEnv(task, cameras, size, seed=seed, extra_cameras=extra_cameras, perturb=perturb)
     summary = CollectSummary(task=task.name, store=str(out), hdf5=str(hdf5) if hdf5 else None)
-    h5 = RobomimicWriter(hdf5, sim.env_args()) if hdf5 else None
+    h5: RobomimicWriter | None = None
     try:
         source = {"simulator": "robosuite", "task": task.name, "seed": seed,
                   "world_from_base": sim.world_from_base().tolist(), "perturbations": {}}
         with StoreWriter(out, fps=sim.control_freq, world_frame=ROBOT_BASE, source=source) as writer:
+            info = writer.info["source"]
+            stored_config = info.setdefault("collections", {}).setdefault(series, config)
+            if json.loads(json.dumps(stored_config)) != json.loads(json.dumps(config)):
+                raise StoreInputError(f"{out}: series {series} was collected with {stored_config}, this run asks for "
+                                      f"{config}; use another --seed or store")
+            record: dict[str, dict[str, Any]] = info.setdefault("attempts", {})
+            in_series = [s for s in _committed_sources(writer) if s.startswith(series + ":")]
+            summary.already_stored = len(in_series)
+            if on_start:
+                on_start(summary.already_stored)
+            if hdf5:
+                h5 = RobomimicWriter(hdf5, sim.env_args(), keep=writer.has_source)
             k = 0
-            while summary.successes < episodes and k < (max_attempts or 3 * episodes):
+            while summary.stored < episodes and k < (max_attempts or 3 * episodes):
+                source_id = f"{series}:attempt{k}"
+                done_before = record.get(source_id, {})
+                if writer.has_source(source_id) or done_before.get("success") is False:
+                    k += 1  # deterministic: rerunning it would give the same outcome
+                    continue
                 t0 = time.perf_counter()
-                rollout = run_attempt(sim, np.random.default_rng([seed, k]), max_steps)
+                rollout = run_attempt(sim, seed, k, max_steps)
                 rec, actions = rollout.recorder, rollout.actions
                 t_store = time.perf_counter()
+                record[source_id] = {"success": rollout.success, "steps": len(actions)}
                 if rollout.success:
                     perturbation = {n: vars(p) for n, p in sim.last_perturbation.items()}
-                    source_id = f"sim:{task.name}:seed{seed}:attempt{k}"
                     if perturbation:
                         # Keyed by source id (meta/episode_source), not position: written with the
                         # episode's attrs, so a crash before its commit leaves no misaligned entry.
-                        writer.info["source"].setdefault("perturbations", {})[source_id] = perturbation
-                    episode = Episode(
+                        info.setdefault("perturbations", {})[source_id] = perturbation
+                    if h5 is not None:  # before the store commit: a kill in between leaves an extra
+                        # HDF5 demo, which the next open drops, never a store demo missing from it
+                        obs = {k2: np.stack(v) for k2, v in rec.state.items()}
+                        obs.update({f"{n}_image": np.stack(rec.rgb[n]) for n in rec.rig.names})
+                        h5.add_demo(np.stack(rec.states), actions, obs, sim.model_xml(), rollout.rewards, source_id)
+                    writer.append_episode(Episode(
                         source_id=source_id,
                         frames=rec.frames(actions, sim.control_freq),
                         cameras=rec.camera_infos(patch_size, {n: {"perturbation": p} for n, p in perturbation.items()}),
                         task=task.instruction,
                         report={"attempt": k, "perturbation": perturbation},
-                    )
-                    writer.append_episode(episode)
+                    ))  # its commit writes the attrs, attempt record included
                     summary.frames += len(actions)
-                    if h5 is not None:
-                        obs = {k2: np.stack(v) for k2, v in rec.state.items()}
-                        obs.update({f"{n}_image": np.stack(rec.rgb[n]) for n in rec.rig.names})
-                        h5.add_demo(np.stack(rec.states), actions, obs, sim.model_xml(), rollout.rewards)
+                else:
+                    writer.write_attrs()  # keep the failure on record even if the run dies next
                 done = time.perf_counter()
                 attempt = Attempt(k, rollout.success, len(actions), done - t0, rollout.render_seconds, done - t_store)
                 summary.attempts.append(attempt)
                 if on_attempt:
                     on_attempt(attempt)
                 k += 1
+            in_series = [s for s in _committed_sources(writer) if s.startswith(series + ":")]
+            # Stores written before attempts were recorded have committed demos without a record.
+            tried = {s for s in record if s.startswith(series + ":")} | set(in_series)
+            summary.series_attempts = len(tried)
+            summary.series_successes = len(in_series)
+            if h5 is not None:
+                summary.hdf5_missing = sum(s not in h5.sources for s in in_series)
     finally:
         if h5 is not None:
             h5.close()

@@ -38,7 +38,8 @@ def run_demo(out_dir: str | Path, episodes: int = 2, size: tuple[int, int] = (12
     if store.exists():
         import shutil
 
-        shutil.rmtree(store)  # the demo always starts afresh (the same seed's demos would collide)
+        shutil.rmtree(store)  # the demo always starts afresh (another --size would not resume)
+    hdf5.unlink(missing_ok=True)
     collected = collect("Lift", episodes, store, cameras=DEFAULT_CAMERAS, size=size, seed=seed, hdf5=hdf5,
                         on_attempt=on_attempt)
     problems = [str(p) for p in validate_store(store)]

@@ -53,7 +53,7 @@ def recompute_rays(
             _fill_rays(writer, cam, p, Distortion.from_dict(c.get("distortion")), progress)
             if c["patch_size"] != p:
                 c["patch_size"] = p
-                writer._write_attrs()
+                writer.write_attrs()
             done[cam] = writer.num_frames
         return done
 
@@ -106,7 +106,7 @@ def set_camera_geometry(
             distortion_model=distortion.model if distortion else "none",
             calibration=calibration,
         )
-        writer._write_attrs()
+        writer.write_attrs()
         p = c["patch_size"]
         writer._array(fmt.camera_array(camera, "rays"), (c["height"] // p, c["width"] // p, 6), np.float32, "image")
         _fill_rays(writer, camera, p, distortion, None)

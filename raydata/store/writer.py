@@ -203,7 +203,12 @@ class StoreWriter:
                 ep.append(batch)
         return self.num_episodes - 1
 
-    def _write_attrs(self) -> None:
+    def write_attrs(self) -> None:
+        """Persist :attr:`info` (``attrs["raydata"]``) now, in one atomic write.
+
+        For provenance a caller records under ``info["source"]`` between episodes (e.g. failed
+        simulator attempts); the format's own keys are maintained by the writer.
+        """
         self.root.attrs[fmt.ATTRS_KEY] = self.info
 
     def _array(self, path: str, tail: tuple[int, ...], dtype: Any, kind: str) -> zarr.Array:
@@ -408,7 +413,7 @@ class EpisodeWriter:
         for key, s in self._stats.items():
             stats[key] = merge_optional(stats.get(key), s)
         info["stats"] = {"episodes": w.num_episodes + 1, "arrays": {k: s.to_dict() for k, s in stats.items()}}
-        w._write_attrs()
+        w.write_attrs()
         e = w.num_episodes
         for path, value in ((fmt.EPISODE_TASK, task_index), (fmt.EPISODE_SOURCE, self.source_id)):
             array = w.root[path]
