@@ -20,9 +20,12 @@ demo ``N`` of a file seeded by ``(seed, N)``.
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # mujoco picks its GL backend at import: headless EGL unless MUJOCO_GL is set
 
 import h5py
 import mujoco

@@ -15,10 +15,13 @@ after each ``reset`` (the environment never hard-resets, which would reload the 
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # mujoco picks its GL backend at import: headless EGL unless MUJOCO_GL is set
 
 import mujoco
 import numpy as np

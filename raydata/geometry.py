@@ -143,14 +143,20 @@ def _first_bad(mask: np.ndarray) -> str:
     return "" if idx.size == 0 or idx.shape[1] == 0 else f" at index {tuple(int(i) for i in idx[0])}"
 
 
-def validate_rotation(rotation: np.ndarray, what: str = "rotation", atol: float = 1e-5) -> None:
-    """Raise :class:`GeometryError` unless every ``(..., 3, 3)`` matrix is orthonormal with det +1."""
-    R = np.asarray(rotation, dtype=np.float64)
-    if R.shape[-2:] != (3, 3):
-        raise GeometryError(f"{what}: expected (..., 3, 3), got shape {R.shape}")
-    finite = np.isfinite(R).all(axis=(-2, -1))
+def _finite_matrices(value: np.ndarray, size: int, what: str) -> np.ndarray:
+    """``value`` as float64 ``(..., size, size)``, or :class:`GeometryError` on another shape or NaN/inf."""
+    M = np.asarray(value, dtype=np.float64)
+    if M.shape[-2:] != (size, size):
+        raise GeometryError(f"{what}: expected (..., {size}, {size}), got shape {M.shape}")
+    finite = np.isfinite(M).all(axis=(-2, -1))
     if not finite.all():
         raise GeometryError(f"{what}: contains NaN or inf{_first_bad(~finite)}")
+    return M
+
+
+def validate_rotation(rotation: np.ndarray, what: str = "rotation", atol: float = 1e-5) -> None:
+    """Raise :class:`GeometryError` unless every ``(..., 3, 3)`` matrix is orthonormal with det +1."""
+    R = _finite_matrices(rotation, 3, what)
     err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-2, -1))
     if (err > atol).any():
         raise GeometryError(
@@ -163,12 +169,7 @@ def validate_rotation(rotation: np.ndarray, what: str = "rotation", atol: float 
 
 def validate_transform(transform: np.ndarray, what: str = "transform", atol: float = 1e-5) -> None:
     """Raise :class:`GeometryError` unless ``(..., 4, 4)`` is a finite rigid transform."""
-    T = np.asarray(transform, dtype=np.float64)
-    if T.shape[-2:] != (4, 4):
-        raise GeometryError(f"{what}: expected (..., 4, 4), got shape {T.shape}")
-    finite = np.isfinite(T).all(axis=(-2, -1))
-    if not finite.all():
-        raise GeometryError(f"{what}: contains NaN or inf{_first_bad(~finite)}")
+    T = _finite_matrices(transform, 4, what)
     bottom = np.abs(T[..., 3, :] - [0, 0, 0, 1]).max(axis=-1)
     if (bottom > atol).any():
         raise GeometryError(f"{what}: last row must be [0, 0, 0, 1]{_first_bad(bottom > atol)}")
@@ -177,12 +178,7 @@ def validate_transform(transform: np.ndarray, what: str = "transform", atol: flo
 
 def validate_intrinsics(K: np.ndarray, what: str = "intrinsics") -> None:
     """Raise :class:`GeometryError` unless ``(..., 3, 3)`` is an upper-triangular K with f > 0."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape[-2:] != (3, 3):
-        raise GeometryError(f"{what}: expected (..., 3, 3), got shape {K.shape}")
-    finite = np.isfinite(K).all(axis=(-2, -1))
-    if not finite.all():
-        raise GeometryError(f"{what}: contains NaN or inf{_first_bad(~finite)}")
+    K = _finite_matrices(K, 3, what)
     bad_f = (K[..., 0, 0] <= 0) | (K[..., 1, 1] <= 0)
     if bad_f.any():
         raise GeometryError(f"{what}: focal lengths must be positive{_first_bad(bad_f)}")

@@ -55,8 +55,10 @@ def test_rays_recomputes_after_calibration_change(store_url: str) -> None:
     K[:, 0, 0] *= 1.05  # a new calibration: rays are now stale
     root["data/cameras/front/intrinsics"][:] = K
     assert CliRunner().invoke(main, ["validate", store_url]).exit_code == 1
-    result = CliRunner().invoke(main, ["rays", store_url, "--patch-size", "8"])
+    result = CliRunner().invoke(main, ["rays", store_url, "--patch-size", "8", "--json"])
     assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["frames_recomputed"] == {"front": StoreReader(store_url).num_frames,
+                                                              "wrist": StoreReader(store_url).num_frames}
     assert CliRunner().invoke(main, ["validate", store_url]).exit_code == 0
     assert StoreReader(store_url).rays("wrist", 0, 1).shape == (1, 4, 6, 6)
 

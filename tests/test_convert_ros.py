@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from click.testing import CliRunner
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -279,6 +280,9 @@ def test_cli_convert_and_inspect(tmp_path: Path) -> None:
     assert {c["name"] for c in info["cameras"]} == {"front", "wrist"}
     assert info["tf"]["roots"] == ["base"] and info["tf"]["frames"]["ee"]["kind"] == "dynamic"
     assert "/wrist/image_raw" in info["suggested_recipe"]
+    suggested = yaml.safe_load(info["suggested_recipe"])  # the same signals as converting without a recipe
+    assert suggested["action"] == [{"topic": "/leader/joint_states", "field": "position"}]
+    assert [s["topic"] for s in suggested["state"].values()] == ["/follower/joint_states"]
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"junk")
     res = CliRunner().invoke(main, ["convert", str(bad), "-o", str(tmp_path / "o2.zarr")])

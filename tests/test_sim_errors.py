@@ -28,6 +28,19 @@ from raydata.store import StoreWriter, validate_store  # noqa: E402
 V10_LIFT = "robosuite_hdf5/StanfordVL_robosuite/robosuite/models/assets/demonstrations/lift/panda/demo.hdf5"
 
 
+@pytest.mark.parametrize("module", ["converters.robosuite", "raydata.evaluate", "raydata.sim.cameras"])
+def test_importing_sim_code_first_selects_headless_gl(module: str) -> None:
+    """mujoco picks its GL backend when first imported; ``raydata convert demo.hdf5`` (which imports
+    the converter before any rendering) used to get GLFW and fail with "gladLoadGL error"."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    code = f"import {module}, mujoco; print(mujoco.GLContext.__module__)"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-1] == "mujoco.egl", out.stderr
+
+
 def _demo_file(path, states=True, model_file=None):
     with h5py.File(path, "w") as f:
         data = f.create_group("data")

@@ -16,8 +16,9 @@ import zarr
 from store_fixtures import H, W, slice_frames, synthetic_episode
 
 from raydata.errors import StoreError, StoreInputError
-from raydata.geometry import patch_rays
+from raydata.geometry import Distortion, patch_rays
 from raydata.store import (
+    CameraInfo,
     CameraFrames,
     Episode,
     Frames,
@@ -261,6 +262,8 @@ def _corrupt(url: str, path: str, index: tuple, value: object) -> None:
         ("data/cameras/front/rays", (9, 1, 1, 2), 5.0, "data/cameras/front/rays: episode 0, frame 9"),
         ("data/action", (2, 3), np.nan, "data/action: episode 0, frame 2"),
         ("data/timestamp", (6,), 0, "data/timestamp: episode 0, frame 6"),
+        ("data/cameras/wrist/cam_from_world", (2, 1, 3), np.inf, "data/cameras/wrist/cam_from_world: episode 0, frame 2"),
+        ("data/cameras/front/intrinsics", (5, 1, 0), 0.5, "data/cameras/front/intrinsics: episode 0, frame 5"),
     ],
 )
 def test_validate_locates_corruption(store_url: str, path: str, index: tuple, value: object, expected: str) -> None:
@@ -302,6 +305,12 @@ def test_set_camera_geometry_calibrates_a_raw_camera(store_url: str) -> None:
         set_camera_geometry(store_url, "raw", intrinsics=K, cam_from_world=np.diag([2.0, 1, 1, 1]),
                             distortion=None, calibration={})
     assert StoreReader(store_url).cameras["raw"]["calibrated"] is False  # nothing written on error
+    skewed = K + [[0, 0.5, 0], [0, 0, 0], [0, 0, 0]]
+    with pytest.raises(StoreInputError, match="skew"):
+        set_camera_geometry(store_url, "raw", intrinsics=skewed, cam_from_world=np.eye(4),
+                            distortion=Distortion("plumb_bob", (0.1, 0, 0, 0)), calibration={})
+    assert StoreReader(store_url).cameras["raw"]["calibrated"] is False
+    assert not StoreReader(store_url).has_array(fmt.camera_array("raw", "intrinsics"))
     set_camera_geometry(store_url, "raw", intrinsics=K, cam_from_world=np.eye(4), distortion=None,
                         calibration={"method": "apriltag", "reprojection_rms_px": 0.4})
     reader = StoreReader(store_url)
@@ -370,3 +379,134 @@ def test_world_frame_is_declared_by_episodes_and_must_agree(store_url: str) -> N
         writer.append_episode(synthetic_episode(2))  # no frame named: the store's applies
     reader = StoreReader(store_url)
     assert reader.info["world_frame"] == "robot0_base" and reader.num_episodes == 2
+
+
+# ---------------------------------------------------------------------------------------------------
+# writer edge cases: shard alignment, streaming consistency, failed commits
+# ---------------------------------------------------------------------------------------------------
+
+
+def _data_stats(url: str, key: str) -> tuple[np.ndarray, np.ndarray, int]:
+    values = StoreReader(url).lowdim(fmt.ACTION if key == "action" else f"data/{key}").astype(np.float64)
+    return values.mean(axis=0), values.std(axis=0), len(values)
+
+
+@pytest.mark.parametrize("reopen", [False, True])
+def test_failed_commit_leaves_stats_of_committed_episodes_only(store_url: str, monkeypatch: pytest.MonkeyPatch,
+                                                               reopen: bool) -> None:
+    """A commit that dies after the attrs write (stats, tasks) but before episode_ends grows must not
+    leak the dead episode into the stats of later episodes, in this writer or the next one."""
+    from raydata.store import writer as writer_module
+
+    _write(store_url, 1)
+    real = writer_module._append_then_grow
+
+    def dies(*args: object) -> None:
+        raise _Killed("before episode_ends")
+
+    with StoreWriter(store_url) as writer:
+        monkeypatch.setattr(writer_module, "_append_then_grow", dies)
+        with pytest.raises(_Killed):
+            writer.append_episode(synthetic_episode(5, length=30))
+        monkeypatch.setattr(writer_module, "_append_then_grow", real)
+        assert writer.info["stats"]["episodes"] == 1 or reopen
+        if not reopen:
+            writer.append_episode(synthetic_episode(6))
+    if reopen:
+        with StoreWriter(store_url) as writer:
+            writer.append_episode(synthetic_episode(6))
+    reader = StoreReader(store_url)
+    assert reader.episode_sources == ["synthetic-0", "synthetic-6"]
+    assert reader.info["stats"]["episodes"] == 2
+    for key in ("action", "state/qpos"):
+        mean, std, count = _data_stats(store_url, key)
+        stored = reader.stats(key)
+        assert stored.count == count
+        np.testing.assert_allclose(stored.mean, mean, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(stored.std, std, rtol=1e-6, atol=1e-9)
+
+
+def test_streamed_batches_must_carry_the_same_fields(store_url: str) -> None:
+    """The first episode has no store schema to check against: its own batches must agree."""
+    ep = synthetic_episode(0, length=12)
+    second = slice_frames(ep.frames, 6, 12)
+    del second.state["eef"]
+    with StoreWriter(store_url) as writer:
+        with pytest.raises(StoreInputError, match=r"episode 0 \(synthetic-0\), frames.*frame 6.*state/eef"):
+            with writer.episode(ep.source_id, ep.task, ep.cameras) as epw:
+                epw.append(slice_frames(ep.frames, 0, 6))
+                epw.append(second)
+        assert writer.num_episodes == 0
+        writer.append_episode(ep)
+    assert validate_store(store_url) == []
+    _assert_episode_equal(StoreReader(store_url).load_episode(0), ep)
+
+
+def test_per_frame_intrinsics_of_the_wrong_length_name_the_field(store_url: str) -> None:
+    ep = synthetic_episode(0, length=8)
+    bad = _bad(ep, wrist__intrinsics=np.broadcast_to(np.eye(3), (5, 3, 3)))
+    with StoreWriter(store_url) as writer, pytest.raises(StoreInputError, match=r"camera wrist intrinsics: expected \(3, 3\) or \(8, 3, 3\), got \(5, 3, 3\)"):
+        writer.append_episode(bad)
+
+
+def test_camera_model_must_match_the_store(store_url: str) -> None:
+    """A later episode with another distortion or patch size would store rays the attrs cannot explain."""
+    _write(store_url, 1)
+    ep = synthetic_episode(1)
+    ep.cameras["wrist"] = CameraInfo(H, W, patch_size=16, distortion=Distortion("plumb_bob", (-0.2, 0.0, 0.0, 0.0)))
+    with StoreWriter(store_url) as writer:
+        with pytest.raises(StoreInputError, match=r"episode 1 \(synthetic-1\), camera wrist: distortion"):
+            writer.append_episode(ep)
+        ep.cameras["wrist"] = CameraInfo(H, W, patch_size=8, distortion=synthetic_episode(0).cameras["wrist"].distortion)
+        with pytest.raises(StoreInputError, match=r"camera wrist: patch_size 8, but the store's is 16"):
+            writer.append_episode(ep)
+        writer.append_episode(synthetic_episode(1))
+    assert validate_store(store_url) == []
+
+
+@pytest.mark.parametrize("lengths", [(3, 2), (5, 9, 4), (8, 8, 1)])
+def test_small_shards_partial_tail_and_rollback_after_flush(tmp_path: Path, lengths: tuple[int, ...]) -> None:
+    """Episodes shorter than a shard, episodes that start inside a partial shard, streamed batches that
+    cross shard boundaries, and an episode rolled back after some of its shards were flushed."""
+    layout = fmt.StoreLayout(frames_per_shard=4)
+    url = str(tmp_path / "s.zarr")
+    episodes = [synthetic_episode(i, length=n) for i, n in enumerate(lengths)]
+    with StoreWriter(url, layout=layout) as writer:
+        for i, ep in enumerate(episodes):
+            # A doomed episode first: long enough to flush whole shards before it fails.
+            doomed = synthetic_episode(100 + i, length=11)
+            with pytest.raises(RuntimeError), writer.episode(doomed.source_id, doomed.task, doomed.cameras) as epw:
+                for start in range(0, 11, 3):
+                    epw.append(slice_frames(doomed.frames, start, start + 3))
+                assert epw._written > 0, "no shard was flushed before the failure"
+                raise RuntimeError("source broke")
+            with writer.episode(ep.source_id, ep.task, ep.cameras) as epw:
+                for start in range(0, len(ep.frames), 3):
+                    epw.append(slice_frames(ep.frames, start, start + 3))
+    reader = StoreReader(url)
+    assert reader.episode_sources == [e.source_id for e in episodes]
+    assert reader.array(fmt.camera_array("front", "rgb")).shards[0] == 4
+    for i, want in enumerate(episodes):
+        _assert_episode_equal(reader.load_episode(i), want)
+    assert validate_store(url) == []
+
+
+def test_first_commit_dying_after_its_attrs_leaves_no_schema(store_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The attrs of a first episode that never committed (cameras, state) must not bind the next one."""
+    from raydata.store import writer as writer_module
+
+    def dies(*args: object) -> None:
+        raise _Killed("before episode_ends")
+
+    monkeypatch.setattr(writer_module, "_append_then_grow", dies)
+    with StoreWriter(store_url) as writer, pytest.raises(_Killed):
+        writer.append_episode(synthetic_episode(0))
+    monkeypatch.undo()
+    assert "raw" in zarr.open_group(store_url, mode="r").attrs["raydata"]["cameras"]  # the dead commit's attrs
+    ep = synthetic_episode(1, with_uncalibrated=False)
+    del ep.frames.state["eef"]
+    with StoreWriter(store_url) as writer:
+        writer.append_episode(ep)
+    reader = StoreReader(store_url)
+    assert sorted(reader.cameras) == ["front", "wrist"] and reader.state_keys == ["qpos"]
+    assert validate_store(store_url) == []

@@ -72,8 +72,15 @@ class _Signal:
 _SIGNAL_FIELDS = {M.JOINTS: ("position", "velocity", "effort"), M.SCALAR: ("data",), M.POSE: ("pose",)}
 
 
-def _signal_key(topic: str) -> str:
+def signal_key(topic: str) -> str:
     return topic.strip("/").replace("/", "_") or "signal"
+
+
+def default_signal_topics(joint_topics: list[str]) -> tuple[str | None, list[str]]:
+    """Without a recipe: the first JointState topic named like a command (leader/action/command)
+    is the action, every other JointState topic is state. ``inspect``'s suggested recipe uses it too."""
+    leader = [t for t in joint_topics if any(w in t.lower() for w in ("leader", "action", "command"))]
+    return (leader[0] if leader else None), [t for t in joint_topics if t not in leader]
 
 
 @dataclass
@@ -256,9 +263,8 @@ class _Conversion:
         if recipe.action or recipe.state:
             return [_Signal(s) for s in recipe.action], {k: [_Signal(s) for s in v] for k, v in recipe.state.items()}
         joints = M.topics_of(self.rec.topics, M.JOINTS)
-        leader = [t for t in joints if any(w in t.lower() for w in ("leader", "action", "command"))]
-        state = {_signal_key(t): [_Signal(Signal(t))] for t in joints if t not in leader}
-        return [_Signal(Signal(t)) for t in leader[:1]], state
+        action, state = default_signal_topics(joints)
+        return ([_Signal(Signal(action))] if action else []), {signal_key(t): [_Signal(Signal(t))] for t in state}
 
     def _stamp(self, msg: Any, log_time: int) -> int:
         if self.recipe.time_source == "log":
@@ -348,10 +354,10 @@ class _Conversion:
                 raise ConversionError(f"{where}: joint state lacks {field} of joints {missing or list(sig.names)}")
             value = vec[[index[n] for n in sig.names]]
         elif kind == M.SCALAR:
-            value, sig.names = np.array([M.scalar(m.msg)]), sig.names or (_signal_key(m.topic),)
+            value, sig.names = np.array([M.scalar(m.msg)]), sig.names or (signal_key(m.topic),)
         else:
             value = M.pose_vector(m.msg)
-            sig.names = sig.names or tuple(f"{_signal_key(m.topic)}.{k}" for k in ("x", "y", "z", "qx", "qy", "qz", "qw"))
+            sig.names = sig.names or tuple(f"{signal_key(m.topic)}.{k}" for k in ("x", "y", "z", "qx", "qy", "qz", "qw"))
         sig.times.append(self._stamp(m.msg, m.log_time))
         sig.values.append(np.asarray(value, dtype=np.float64))
 

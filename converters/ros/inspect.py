@@ -9,6 +9,7 @@ import yaml
 
 from converters.ros import messages as M
 from converters.ros.cameras import detect_cameras
+from converters.ros.converter import signal_key, default_signal_topics
 from converters.ros.sources import open_recording
 from raydata.tf_tree import TFBuffer
 
@@ -51,9 +52,11 @@ def describe(path: Path) -> dict[str, Any]:
             "cameras": {c["name"]: {k: v for k, v in (("topic", c["topic"]), ("camera_info", c["camera_info"])) if v}
                         for c in cameras},
         }
-        if joints:
-            recipe["action"] = [{"topic": joints[0], "field": "position"}]
-            recipe["state"] = {t.strip("/").replace("/", "_"): {"topic": t, "field": "position"} for t in joints}
+        action, state = default_signal_topics(joints)
+        if action:
+            recipe["action"] = [{"topic": action, "field": "position"}]
+        if state:
+            recipe["state"] = {signal_key(t): {"topic": t, "field": "position"} for t in state}
         return {
             "path": str(path),
             "start_ns": rec.start_ns, "end_ns": rec.end_ns, "duration_s": span_s,

@@ -95,13 +95,17 @@ def validate(store: str, no_rays: bool, as_json: bool) -> None:
 @click.argument("store")
 @click.option("--patch-size", "-p", type=int, default=None, help="New patch size (default: keep each camera's).")
 @click.option("--camera", "cameras", multiple=True, help="Only these cameras (repeatable).")
-def rays(store: str, patch_size: int | None, cameras: tuple[str, ...]) -> None:
+@click.option("--json", "as_json", is_flag=True, help="Print frames recomputed per camera as JSON.")
+def rays(store: str, patch_size: int | None, cameras: tuple[str, ...], as_json: bool) -> None:
     """Recompute ray maps of STORE in place from its stored K and poses."""
     reader = StoreReader(store)
     names = list(cameras) or [c for c, v in reader.cameras.items() if v["calibrated"]]
     with progress_bar() as bar:
         task = bar.add_task("rays", total=reader.num_frames * len(names))
         done = recompute_rays(store, names, patch_size, progress=lambda n: bar.advance(task, n))
+    if as_json:
+        print_json({"store": store, "frames_recomputed": done})
+        return
     for cam, n in done.items():
         console.print(f"{cam}: {n} frames of rays recomputed")
 

@@ -44,7 +44,8 @@ def train_group() -> None:
 @click.option("--ckpt-every", type=int, default=None, help="Steps between checkpoints.")
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoints/last.pt.")
 @click.option("--dry-run", is_flag=True, help="Resolve the config and build the model, do not train.")
-@click.option("--json", "as_json", is_flag=True, help="Print the config and parameter counts as JSON.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print JSON: with --dry-run the config and parameter counts, else the run summary (out, step, checkpoint, final loss).")
 def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | None, weights: str | None,
                steps: int | None, epochs: float | None, batch_size: int | None, grad_accum: int | None,
                lr: float | None, cameras: str | None, anchor_camera: str | None, cos_weight: float | None,
@@ -115,7 +116,7 @@ def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | Non
 @click.option("--clip", "clip_weights", type=click.Path(exists=True), default=None,
               help="Local CLIP weights: open_clip checkpoint file or transformers CLIP folder.")
 @click.option("--model", "model_name", default="ViT-B-32", show_default=True, help="open_clip model name.")
-@click.option("--json", "as_json", is_flag=True)
+@click.option("--json", "as_json", is_flag=True, help="Print the store, tasks, embedding shape and provenance as JSON.")
 def embed_tasks_cmd(store: str, clip_weights: str | None, model_name: str, as_json: bool) -> None:
     """Write frozen CLIP text embeddings of the store's tasks into meta/task_embedding.
 

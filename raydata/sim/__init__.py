@@ -6,6 +6,10 @@ Modules: ``cameras`` (K, ``cam_from_world``, rendering), ``state`` (simulator st
 ``demo`` (``raydata demo``). Importing this package does not import robosuite.
 """
 
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # mujoco picks its GL backend at import: headless EGL unless MUJOCO_GL is set
+
 from raydata.sim.errors import SimError
 from raydata.sim.perturb import PerturbRanges, Perturbation, orbit_camera, sample_perturbation
 

@@ -18,8 +18,8 @@ from raydata.errors import StoreError
 from raydata.geometry import Distortion
 from raydata.store import format as fmt
 from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
-from raydata.store.stats import RunningStats
 from raydata.store.group import open_group, walk_arrays
+from raydata.store.stats import RunningStats
 
 
 class StoreReader:
@@ -37,6 +37,7 @@ class StoreReader:
         except KeyError:
             raise StoreError(f"{self.url}: {fmt.EPISODE_ENDS} is missing") from None
         self.episode_starts = np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
+        self._lowdim: dict[str, np.ndarray] = {}
 
     # -- description ---------------------------------------------------------------------------
     @property
@@ -108,11 +109,14 @@ class StoreReader:
         return self.tasks[int(self.episode_task_index[episode])]
 
     # -- arrays --------------------------------------------------------------------------------
-    @functools.lru_cache(maxsize=None)
     def lowdim(self, path: str) -> np.ndarray:
         """A whole low-dimensional array (committed frames), cached in memory, read-only."""
-        values = self.array(path)[: self.num_frames]
-        values.setflags(write=False)
+        # A per-reader dict, not functools.lru_cache on the method, which would keep every reader alive.
+        values = self._lowdim.get(path)
+        if values is None:
+            values = self.array(path)[: self.num_frames]
+            values.setflags(write=False)
+            self._lowdim[path] = values
         return values
 
     def read(self, path: str, start: int, stop: int) -> np.ndarray:

@@ -96,6 +96,8 @@ def set_camera_geometry(
         try:
             validate_intrinsics(K, f"camera {camera} intrinsics")
             validate_transform(T, f"camera {camera} cam_from_world")
+            if n:  # what only ray making checks (skew with distortion), before anything is written
+                patch_rays(K[:1], T[:1], c["height"], c["width"], c["patch_size"], distortion)
         except GeometryError as exc:
             raise StoreInputError(f"{url}: {exc}") from None
         writer._array(fmt.camera_array(camera, "intrinsics"), (3, 3), np.float32, "lowdim")[:] = K.astype(np.float32)

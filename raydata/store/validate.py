@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -183,40 +183,47 @@ class _Validator:
                           "run `raydata rays` to recompute")
 
     def check_intrinsics(self, path: str, K: np.ndarray) -> Iterator[Problem]:
-        finite = np.isfinite(K).all(axis=(1, 2))
-        bad = ~finite | (K[:, 0, 0] <= 0) | (K[:, 1, 1] <= 0)
-        bad |= np.abs(K[:, 2] - [0, 0, 1]).max(axis=1) > 1e-6
-        if bad.any():
-            frames = np.flatnonzero(bad)
+        frames = np.flatnonzero(_bad_intrinsics(K))
+        if frames.size:
             f = int(frames[0])
             yield Problem("error", self.locate(path, f, frames.size),
-                          f"bad K (need finite, fx, fy > 0, last row [0, 0, 1]): {np.round(K[f], 3).tolist()}")
+                          f"bad K (need finite [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0): {np.round(K[f], 3).tolist()}")
 
     def check_poses(self, path: str, T: np.ndarray) -> Iterator[Problem]:
-        finite = np.isfinite(T).all(axis=(1, 2))
-        if (~finite).any():
-            frames = np.flatnonzero(~finite)
-            yield Problem("error", self.locate(path, int(frames[0]), frames.size), "NaN or inf in cam_from_world")
-        R = np.where(finite[:, None, None], T[:, :3, :3], np.eye(3))
-        ortho = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
-        det = np.linalg.det(R)
-        bottom = np.abs(np.where(finite[:, None], T[:, 3], [0, 0, 0, 1]) - [0, 0, 0, 1]).max(axis=1)
-        for mask, message in (
-            ((ortho > 1e-5), lambda f: f"rotation not orthonormal (max |R Rᵀ - I| = {ortho[f]:.3g})"),
-            ((det < 0), lambda f: f"rotation has det {det[f]:.3g} (a reflection)"),
-            ((bottom > 1e-9), lambda f: "last row is not [0, 0, 0, 1]"),
-        ):
+        for mask, message in _pose_faults(T):
             frames = np.flatnonzero(mask)
             if frames.size:
                 yield Problem("error", self.locate(path, int(frames[0]), frames.size), message(int(frames[0])))
 
 
+def _bad_intrinsics(K: np.ndarray) -> np.ndarray:
+    """Per frame of ``K`` (N, 3, 3): not a finite upper-triangular K with positive focal lengths."""
+    bad = ~np.isfinite(K).all(axis=(1, 2))
+    K = np.where(bad[:, None, None], np.eye(3), K)
+    bad |= (K[:, 0, 0] <= 0) | (K[:, 1, 1] <= 0) | (np.abs(K[:, 1, 0]) > 1e-6)
+    bad |= np.abs(K[:, 2] - [0, 0, 1]).max(axis=1) > 1e-6
+    return bad
+
+
+def _pose_faults(T: np.ndarray) -> list[tuple[np.ndarray, Callable[[int], str]]]:
+    """Per frame of ``T`` (N, 4, 4), each way a pose can break the format, with its message."""
+    finite = np.isfinite(T).all(axis=(1, 2))
+    T = np.where(finite[:, None, None], T, np.eye(4))
+    R = T[:, :3, :3]
+    ortho = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bottom = np.abs(T[:, 3] - [0, 0, 0, 1]).max(axis=1)
+    return [
+        (~finite, lambda f: "NaN or inf in cam_from_world"),
+        (ortho > 1e-5, lambda f: f"rotation not orthonormal (max |R Rᵀ - I| = {ortho[f]:.3g})"),
+        (det < 0, lambda f: f"rotation has det {det[f]:.3g} (a reflection)"),
+        (bottom > 1e-9, lambda f: "last row is not [0, 0, 0, 1]"),
+    ]
+
+
 def _good_cameras(K: np.ndarray, T: np.ndarray) -> np.ndarray:
     """Frames whose K and pose are usable for a ray check (bad ones are reported on their own)."""
-    ok = np.isfinite(K).all(axis=(1, 2)) & np.isfinite(T).all(axis=(1, 2))
-    ok &= (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0) & (np.abs(K[:, 2] - [0, 0, 1]).max(axis=1) <= 1e-6)
-    R = np.where(ok[:, None, None], T[:, :3, :3], np.eye(3))
-    ok &= np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2)) <= 1e-5
-    ok &= np.linalg.det(R) > 0
-    ok &= np.abs(np.where(ok[:, None], T[:, 3], [0, 0, 0, 1]) - [0, 0, 0, 1]).max(axis=1) <= 1e-9
-    return ok
+    bad = _bad_intrinsics(K)
+    for mask, _ in _pose_faults(T):
+        bad |= mask
+    return ~bad

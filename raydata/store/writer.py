@@ -9,12 +9,13 @@ readers ignore and the next writer truncates.
 from __future__ import annotations
 
 import asyncio
+import copy
 import datetime as _dt
 import fcntl
 import os
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import zarr
@@ -28,6 +29,10 @@ from raydata.store import format as fmt
 from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
 from raydata.store.group import is_local, open_group, walk_arrays
 from raydata.store.stats import RunningStats, merge_optional
+
+
+#: Keys of ``attrs["raydata"]`` that committing an episode may change.
+_COMMIT_KEYS = ("tasks", "cameras", "action", "state", "stats", "world_frame")
 
 
 def _append_then_grow(array: zarr.Array, index: int, value: Any) -> None:
@@ -98,6 +103,10 @@ class StoreWriter:
         self._ends = np.asarray(self.root[fmt.EPISODE_ENDS][:], dtype=np.int64)
         self._sources = set(self._committed_sources())
         self._truncate_to_committed()
+        if not self.num_episodes:
+            # A first commit killed after its attrs write left a schema no episode backs; the next
+            # first episode defines it afresh.
+            info.update(cameras={}, action={}, state={}, stats={})
 
     # -- context management --------------------------------------------------------------------
     def __enter__(self) -> StoreWriter:
@@ -142,11 +151,26 @@ class StoreWriter:
         n = self.num_episodes
         return [str(s) for s in self.root[fmt.EPISODE_SOURCE][:n]] if n else []
 
+    def _committed_stats(self, keys: Iterable[str]) -> dict[str, RunningStats]:
+        """Stats of the committed frames per key: the attrs copy if it covers exactly the committed
+        episodes, else recomputed from the data (a commit died after writing its stats)."""
+        stored = self.info.get("stats") or {}
+        if stored.get("episodes") == self.num_episodes:
+            return {key: RunningStats.from_dict(v) for key, v in stored.get("arrays", {}).items()}
+        if not self.num_episodes:
+            return {}
+        return {key: RunningStats.of(self.root[fmt.ACTION if key == "action" else f"data/{key}"][: self.num_frames])
+                for key in keys}
+
     def _data_arrays(self) -> list[zarr.Array]:
         return walk_arrays(self.root["data"]) if "data" in self.root else []
 
     def _truncate_to_committed(self) -> None:
         n = self.num_frames
+        if n == 0 and "data" in self.root:
+            # Nothing under data/ is committed yet; arrays of a dead first episode would otherwise
+            # outlive it (with zero frames) and bind the next first episode to their fields.
+            del self.root["data"]
         for array in self._data_arrays():
             if array.shape[0] < n:
                 raise StoreError(
@@ -184,14 +208,16 @@ class StoreWriter:
                 f"but the store's world frame is {stored!r}"
             )
         ep = EpisodeWriter(self, source_id, task, dict(cameras or {}), world_frame)
+        # What a commit changes in the attrs. ``source`` is the caller's (it may record the failure) and
+        # ``info`` stays the same dict, since callers hold references into it.
+        committed = copy.deepcopy({key: self.info.get(key) for key in _COMMIT_KEYS})
         try:
             yield ep
-        except BaseException:
-            self._truncate_to_committed()
-            raise
-        try:
             ep._commit()
         except BaseException:
+            # The attrs on storage may already describe the dropped episode (tasks, stats); stats
+            # carry their episode count, so readers and the next commit detect and ignore them.
+            self.info.update(committed)
             self._truncate_to_committed()
             raise
 
@@ -246,6 +272,7 @@ class EpisodeWriter:
         self._written = 0  # frames of this episode already in the image arrays
         self._pending: dict[str, tuple[str, list[np.ndarray]]] = {}  # path -> (kind, validated values not yet written)
         self._last_timestamp: int | None = None
+        self._paths: set[str] | None = None  # arrays the first batch wrote; later batches must match
         self._stats: dict[str, RunningStats] = {}
         self.index = writer.num_episodes
 
@@ -258,7 +285,17 @@ class EpisodeWriter:
         T = len(frames)
         if T == 0:
             return
-        for path, value, kind in self._validated(frames, T):
+        validated = self._validated(frames, T)
+        paths = {path for path, _, _ in validated}
+        if self._paths is not None and paths != self._paths:
+            # Every array must grow by the same frames, or the commit would publish unequal lengths.
+            raise StoreInputError(
+                self._where("frames", self.length) + ": this batch's fields differ from the episode's earlier batches "
+                f"(missing {sorted(self._paths - paths)}, extra {sorted(paths - self._paths)})"
+            )
+        self._paths = paths
+        self._last_timestamp = int(validated[0][1][-1])
+        for path, value, kind in validated:
             self._pending.setdefault(path, (kind, []))[1].append(value)
         self.length += T
         self._flush(final=False)
@@ -318,7 +355,6 @@ class EpisodeWriter:
         if (steps < 0).any():
             bad = int(np.argmax(steps < 0)) + (0 if prev is None else -1) + 1
             raise StoreInputError(self._where("timestamp", self.length + bad) + ": timestamps go backwards (sort the source first)")
-        self._last_timestamp = int(ts[-1])
         out.append((fmt.TIMESTAMP, ts, "lowdim"))
         out.append((fmt.ACTION, self._finite_2d(frames.action, "action", T), "lowdim"))
         known_state = set(w.info["state"]) if w.num_episodes else None
@@ -346,14 +382,21 @@ class EpisodeWriter:
 
     def _camera_info(self, cam: str, rgb: np.ndarray) -> CameraInfo:
         info = self.cameras.get(cam)
+        stored = self.writer.info["cameras"].get(cam)
         if info is None:
-            stored = self.writer.info["cameras"].get(cam)
             info = CameraInfo(
-                height=rgb.shape[1], width=rgb.shape[2],
+                height=stored["height"] if stored else rgb.shape[1], width=stored["width"] if stored else rgb.shape[2],
                 patch_size=stored["patch_size"] if stored else 16,
                 distortion=Distortion.from_dict(stored.get("distortion")) if stored else None,
             )
-            self.cameras[cam] = info
+        elif stored is not None:
+            # The attrs hold one camera model per camera: rays made with another could not be checked.
+            given = {"height": info.height, "width": info.width, "patch_size": info.patch_size,
+                     "distortion": info.distortion.to_dict() if info.distortion else None}
+            for key, value in given.items():
+                if value != stored[key]:
+                    raise StoreInputError(self._where(f"camera {cam}") + f": {key} {value}, but the store's is {stored[key]}")
+        self.cameras[cam] = info
         return info
 
     def _camera_arrays(self, cam: str, data: CameraFrames, T: int) -> list[tuple[str, np.ndarray, str]]:
@@ -389,7 +432,12 @@ class EpisodeWriter:
         """``value`` broadcast to ``shape`` and validated by ``check``, or None for an uncalibrated camera."""
         if value is None:
             return None
-        full = np.broadcast_to(np.asarray(value, dtype=np.float64), shape)
+        try:
+            full = np.broadcast_to(np.asarray(value, dtype=np.float64), shape)
+        except ValueError:
+            raise StoreInputError(
+                self._where(f"camera {cam} {field}") + f": expected {shape[1:]} or {shape}, got {np.shape(value)}"
+            ) from None
         try:
             check(full, field)
         except GeometryError as exc:
@@ -409,7 +457,7 @@ class EpisodeWriter:
             self._describe_first_episode(info)
         if self.world_frame and not info.get("world_frame"):
             info["world_frame"] = self.world_frame
-        stats = {key: RunningStats.from_dict(v) for key, v in info["stats"].get("arrays", {}).items()}
+        stats = w._committed_stats(self._stats)
         for key, s in self._stats.items():
             stats[key] = merge_optional(stats.get(key), s)
         info["stats"] = {"episodes": w.num_episodes + 1, "arrays": {k: s.to_dict() for k, s in stats.items()}}
@@ -427,9 +475,9 @@ class EpisodeWriter:
     def _describe_first_episode(self, info: dict[str, Any]) -> None:
         w = self.writer
         info["action"] = {**info.get("action", {}), "dim": int(w.root[fmt.ACTION].shape[1])}
-        if "data" in w.root and "state" in w.root["data"]:
-            for key, array in w.root["data"]["state"].arrays():
-                info["state"].setdefault(key, {})["dim"] = int(array.shape[1])
+        for path in sorted(self._paths or ()):
+            if path.startswith(fmt.STATE_GROUP + "/"):
+                info["state"].setdefault(path.removeprefix(fmt.STATE_GROUP + "/"), {})["dim"] = int(w.root[path].shape[1])
         for cam, cinfo in self.cameras.items():
             has_k = fmt.camera_array(cam, "intrinsics") in w.root
             has_pose = fmt.camera_array(cam, "cam_from_world") in w.root
