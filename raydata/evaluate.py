@@ -32,7 +32,7 @@ from raydata.sim.env import DEFAULT_CAMERAS, SimEnv
 from raydata.sim.errors import SimError
 from raydata.sim.frames import MUJOCO_WORLD, ROBOT_BASE, frame_body, frame_from_world
 from raydata.sim.perturb import PerturbRanges
-from raydata.sim.tasks import TASKS, SimTask
+from raydata.sim.tasks import SimTask, get_task
 
 CONDITIONS = ("default", "variant")
 
@@ -205,13 +205,6 @@ class EvalResult:
                 "conditions": summary, "drop": self.drop, "records": [asdict(r) for r in self.records]}
 
 
-def get_eval_task(name: str) -> SimTask:
-    task = TASKS.get(name)
-    if task is None:
-        raise EvalError(f"unknown task {name!r}; raydata evaluates on: {', '.join(TASKS)}")
-    return task
-
-
 class _Session:
     """One condition's environment and camera rig, built for a policy."""
 
@@ -302,7 +295,7 @@ def evaluate(policy: ChunkPolicy, task_name: str, episodes: int = 10, conditions
 
     ``max_steps`` defaults to twice the task's expert attempt limit (control steps at 20 Hz).
     """
-    task = get_eval_task(task_name)
+    task = get_task(task_name, need_expert=False)
     unknown = [c for c in conditions if c not in CONDITIONS]
     if unknown or not conditions:
         raise EvalError(f"unknown condition(s) {unknown or list(conditions)}; choose from {', '.join(CONDITIONS)}")

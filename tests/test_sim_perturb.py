@@ -68,3 +68,12 @@ def test_orbit_refuses_to_pass_over_the_pole():
     base = look_at_pose(np.array([0.1, 0.0, 2.0]), np.array([0.0, 0.0, 0.8]))
     with pytest.raises(SimError, match="elevation"):
         orbit_camera(base, np.array([0.0, 0.0, 0.8]), Perturbation(0.0, 10.0, 1.0))
+
+
+def test_cli_perturbation_defaults_are_the_library_defaults() -> None:
+    from raydata.cli.common import PERTURB_DEFAULTS
+    from raydata.sim.perturb import PerturbRanges
+
+    ranges = PerturbRanges()
+    assert PERTURB_DEFAULTS == {"azimuth": ranges.azimuth_deg, "elevation": ranges.elevation_deg,
+                                "distance": ranges.distance_frac}

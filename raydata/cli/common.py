@@ -34,6 +34,19 @@ def progress_bar(transient: bool = False) -> Progress:
     )
 
 
+#: Defaults of raydata.sim.perturb.PerturbRanges (not imported here: it pulls in MuJoCo; a test keeps them equal).
+PERTURB_DEFAULTS = {"azimuth": 20.0, "elevation": 10.0, "distance": 0.10}
+
+
+def perturb_range_options(command: Any) -> Any:
+    """``--azimuth --elevation --distance``: the half-ranges of the camera perturbation, one definition for all CLIs."""
+    units = {"azimuth": "degrees", "elevation": "degrees", "distance": "fraction of the distance"}
+    for name in reversed(list(PERTURB_DEFAULTS)):
+        command = click.option(f"--{name}", type=float, default=PERTURB_DEFAULTS[name], show_default=True,
+                               help=f"Camera perturbation {name} half-range ({units[name]}).")(command)
+    return command
+
+
 def parse_size(value: str | None) -> tuple[int, int] | None:
     """``"256x256"`` or ``"240x320"`` (height x width) -> ``(H, W)``; one number means square."""
     if value is None:

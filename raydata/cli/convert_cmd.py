@@ -10,7 +10,7 @@ from rich.progress import TaskID
 from rich.table import Table
 
 from converters import ConvertOptions, Source, converter_for
-from raydata.cli.common import console, parse_size, print_json, progress_bar
+from raydata.cli.common import console, parse_size, perturb_range_options, print_json, progress_bar
 from raydata.convert import SourceResult, convert as run_convert, plan_sources
 
 
@@ -29,9 +29,7 @@ from raydata.convert import SourceResult, convert as run_convert, plan_sources
               help="Parallel engine: local processes, or a Ray cluster (--ray-address).")
 @click.option("--ray-address", help="Ray cluster address for --executor ray (default: start a local one).")
 @click.option("--perturb", is_flag=True, help="Simulator demos: re-render with perturbed static cameras (a Variant).")
-@click.option("--azimuth", type=float, default=20.0, show_default=True, help="--perturb azimuth half-range (degrees).")
-@click.option("--elevation", type=float, default=10.0, show_default=True, help="--perturb elevation half-range (degrees).")
-@click.option("--distance", type=float, default=0.10, show_default=True, help="--perturb distance half-range (fraction).")
+@perturb_range_options
 @click.option("--seed", type=int, default=0, show_default=True, help="--perturb seed (demo N draws from (seed, N)).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | None, size: str | None,

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import click
 
-from raydata.cli.common import console, parse_size, print_json, progress_bar
+from raydata.cli.common import console, parse_size, perturb_range_options, print_json, progress_bar
 
 
 def _names(value: str | None) -> list[str]:
@@ -21,9 +20,7 @@ def _names(value: str | None) -> list[str]:
 @click.option("--task", default="Lift", show_default=True, help="robosuite task: Lift, Stack, PickPlaceCan, ...")
 @click.option("--episodes", type=int, default=10, show_default=True, help="Episodes per condition.")
 @click.option("--conditions", default="default,variant", show_default=True, help="Comma-separated: default, variant.")
-@click.option("--azimuth", type=float, default=20.0, show_default=True, help="Variant azimuth half-range (degrees).")
-@click.option("--elevation", type=float, default=10.0, show_default=True, help="Variant elevation half-range (degrees).")
-@click.option("--distance", type=float, default=0.10, show_default=True, help="Variant distance half-range (fraction).")
+@perturb_range_options
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of placements, perturbations and policy noise.")
 @click.option("--max-steps", type=int, help="Control steps per episode [default: 2 x the task's expert limit].")
 @click.option("--cameras", help="--expert only: cameras to render [default: agentview,sideview,robot0_eye_in_hand].")
@@ -37,14 +34,14 @@ def eval_cmd(checkpoint: Path | None, expert: bool, task: str, episodes: int, co
              world_frame: str | None, device: str | None, out: Path | None, as_json: bool) -> None:
     """Success rate of a policy on --task under the training cameras (default) and under static cameras
     orbited by random azimuth/elevation and shifted in distance (variant); reports the drop."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from raydata.evaluate import EvalError, EpisodeRecord, ExpertPolicy, TrainedPolicy, eval_figure, evaluate, get_eval_task
+    from raydata.evaluate import EvalError, EpisodeRecord, ExpertPolicy, TrainedPolicy, eval_figure, evaluate
     from raydata.sim.env import DEFAULT_CAMERAS
     from raydata.sim.perturb import PerturbRanges
+    from raydata.sim.tasks import get_task
 
     if expert == (checkpoint is not None):
         raise click.UsageError("give exactly one of --checkpoint DIR and --expert")
-    get_eval_task(task)  # fail fast, before a model or robosuite loads
+    get_task(task, need_expert=False)  # fail fast, before a model or robosuite loads
     if expert:
         frame = {"world_frame": world_frame} if world_frame else {}
         policy = ExpertPolicy(_names(cameras) or DEFAULT_CAMERAS, parse_size(size) or (128, 128), **frame)

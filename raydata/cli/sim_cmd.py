@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
 import click
 
-from raydata.cli.common import console, parse_size, print_json, progress_bar
+from raydata.cli.common import console, parse_size, perturb_range_options, print_json, progress_bar
 
 
 def _cameras(value: str | None) -> list[str] | None:
@@ -32,9 +31,7 @@ def sim() -> None:
 @click.option("--hdf5", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write robomimic-compatible HDF5 here (appended to; demos not in the store are dropped).")
 @click.option("--perturb", is_flag=True, help="Orbit the static cameras per episode within --azimuth, --elevation, --distance.")
-@click.option("--azimuth", type=float, default=20.0, show_default=True, help="--perturb azimuth half-range (degrees).")
-@click.option("--elevation", type=float, default=10.0, show_default=True, help="--perturb elevation half-range (degrees).")
-@click.option("--distance", type=float, default=0.10, show_default=True, help="--perturb distance half-range (fraction).")
+@perturb_range_options
 @click.option("--patch-size", type=int, default=16, show_default=True, help="Ray-map patch size.")
 @click.option("--max-attempts", type=int, help="Give up after this many attempts, earlier runs' included [default: 3 x episodes].")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
@@ -47,7 +44,6 @@ def collect(task: str, episodes: int, out: str, cameras: str | None, size: str, 
     collects only what is missing. Prints the expert's success rate over all attempts of this task
     and seed (earlier runs included); exits 1 if the store holds fewer than --episodes of its demos.
     """
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from raydata.sim.collect import Attempt, collect as run_collect
     from raydata.sim.env import DEFAULT_CAMERAS
     from raydata.sim.perturb import PerturbRanges
@@ -94,7 +90,6 @@ def collect(task: str, episodes: int, out: str, cameras: str | None, size: str, 
 def demo(out_dir: Path, episodes: int, size: str, seed: int, as_json: bool) -> None:
     """The whole pipeline, no data needed: scripted Lift demos (agentview, sideview, eye-in-hand) ->
     store with K, per-frame poses and rays -> validation -> summary and contact sheet PNG."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from raydata.sim.collect import Attempt
     from raydata.sim.demo import run_demo
 

@@ -9,7 +9,6 @@ a file renders the same images.
 from __future__ import annotations
 
 import functools
-import os
 from typing import Any
 
 import numpy as np
@@ -26,7 +25,6 @@ DEFAULT_CAMERAS = ("agentview", "sideview", "robot0_eye_in_hand")
 
 
 def _robosuite() -> Any:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import robosuite
     import robosuite.macros as macros
 

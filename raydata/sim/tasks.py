@@ -46,10 +46,13 @@ def expert_tasks() -> list[str]:
     return [name for name, task in TASKS.items() if task.plan is not None]
 
 
-def get_task(name: str) -> SimTask:
+def get_task(name: str, need_expert: bool = True) -> SimTask:
+    """The task ``name``; collection needs its scripted expert, evaluation only the environment."""
     task = TASKS.get(name)
     if task is None:
-        raise SimError(f"unknown task {name!r}; tasks with a scripted expert: {', '.join(expert_tasks())}")
+        known = expert_tasks() if need_expert else list(TASKS)
+        what = "tasks with a scripted expert" if need_expert else "raydata evaluates on"
+        raise SimError(f"unknown task {name!r}; {what}: {', '.join(known)}")
     return task
 
 
