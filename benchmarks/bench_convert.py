@@ -32,14 +32,18 @@ def write_bag(path: Path, frames: int, hw: tuple[int, int], cams: int = 3) -> li
     base = cv2.GaussianBlur(rng.integers(0, 255, (hw[0], hw[1], 3), dtype=np.uint8), (0, 0), 3)
     payloads = []
     with Writer(path) as w:
-        conns = [w.add_connection(f"/cam{c}/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts) for c in range(cams)]
+        conns = [w.add_connection(f"/cam{c}/image_raw/compressed", "sensor_msgs/msg/CompressedImage",
+                                  typestore=ts) for c in range(cams)]
         for i in range(frames):
             t = 1_700_000_000_000_000_000 + int(i * 1e9 / 30)
             for c, conn in enumerate(conns):
-                jpg = cv2.imencode(".jpg", np.roll(base, i + 7 * c, axis=1), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+                jpg = cv2.imencode(".jpg", np.roll(base, i + 7 * c, axis=1),
+                                   [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
                 payloads.append(jpg)
                 msg = T["sensor_msgs/msg/CompressedImage"](
-                    header=T["std_msgs/msg/Header"](seq=i, stamp=T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9), frame_id=f"cam{c}"),
+                    header=T["std_msgs/msg/Header"](
+                        seq=i, stamp=T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9),
+                        frame_id=f"cam{c}"),
                     format="jpeg", data=np.frombuffer(jpg, np.uint8))
                 w.write(conn, t + c * 1000, ts.serialize_ros1(msg, "sensor_msgs/msg/CompressedImage"))
     return payloads
@@ -109,7 +113,8 @@ def main() -> None:
         for rep in range(a.repeat):
             for name, run in (("decode_only", lambda: decode_only(payloads, size)),  # type: ignore[arg-type]
                               ("naive", lambda: naive(bags[0], tmp / "naive.zarr", size)),  # type: ignore[arg-type]
-                              ("convert", lambda: raydata_convert(bags[:1], tmp / f"one{rep}.zarr", size, 1))):  # type: ignore[arg-type]
+                              ("convert",
+                               lambda rep=rep: raydata_convert(bags[:1], tmp / f"one{rep}.zarr", size, 1))):  # type: ignore[arg-type]
                 cpu = time.process_time()
                 wall = run()
                 cpu = time.process_time() - cpu
@@ -117,9 +122,11 @@ def main() -> None:
             shutil.rmtree(tmp / f"one{rep}.zarr", ignore_errors=True)
         (t_dec, c_dec), (t_naive, _), (t_conv, c_conv) = best["decode_only"], best["naive"], best["convert"]
         print(json.dumps({"bench": "convert_1_worker", "frames": n, "cameras": 3, "src": a.src, "size": a.size,
-                          "repeat": a.repeat, "convert_fps": n / t_conv, "decode_only_fps": n / t_dec, "naive_fps": n / t_naive,
+                          "repeat": a.repeat, "convert_fps": n / t_conv, "decode_only_fps": n / t_dec,
+                          "naive_fps": n / t_naive,
                           "ratio_vs_decode_only": t_dec / t_conv, "ratio_vs_naive": t_naive / t_conv,
-                          "cpu_s_convert": c_conv, "cpu_s_decode_only": c_dec, "cpu_ratio_vs_decode_only": c_dec / c_conv}))
+                          "cpu_s_convert": c_conv, "cpu_s_decode_only": c_dec,
+                          "cpu_ratio_vs_decode_only": c_dec / c_conv}))
         base = None
         for w in a.workers:
             shutil.rmtree(tmp / "multi.zarr", ignore_errors=True)

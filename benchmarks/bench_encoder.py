@@ -55,7 +55,8 @@ def main() -> None:
     grid = args.size // 16
     rays = torch.randn(args.batch, args.views, grid, grid, 6, generator=g)
     images, rays = images.to(device), rays.to(device)
-    encoders = {name: ViewEncoder(EncoderConfig(name=name, backbone=args.backbone), (args.size, args.size), args.views).to(device)
+    encoders = {name: ViewEncoder(EncoderConfig(name=name, backbone=args.backbone, allow_random_init=True),
+                                  (args.size, args.size), args.views).to(device)
                 for name in ("rgb", "rayvit-cls", "rayvit")}
     # interleave the measurements so that load changes on a shared machine hit all encoders alike
     samples: dict[str, list[float]] = {n: [] for n in encoders}

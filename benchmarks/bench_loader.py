@@ -1,18 +1,32 @@
-"""DataLoader throughput over a raydata store vs the same arrays in RAM (the limit).
+"""DataLoader throughput: streaming JPEG frames from the store vs the decoded cache vs the decode limit.
 
 Prints JSON lines: samples/s (and per worker) of
-- ``raydata``: StoreDataset over the decoded memmap cache (what ``raydata train`` uses),
-- ``ram``: the same batched dataset over numpy arrays already in memory (the baseline),
-- ``zarr_per_sample``: a naive loader doing one zarr ``a[i]`` per camera per sample (context),
-for 3 cameras at 128x128 and 256x256, action chunk 10, batch 32, 0 and 2 workers.
+- ``stream_jpeg``: StoreDataset streaming frames from a JPEG store (``raydata train --cache off``):
+  one index read per shard and one ranged read per frame, decoded in the worker into the batch;
+- ``stream_jpeg_no_rays``: the same without the rays (what the ``rgb`` encoder reads; compare this
+  one with the decode limit, which decodes only the JPEG frames);
+- ``cached``: StoreDataset over the decoded memmap cache (``--cache auto`` on a small store);
+- ``decode_limit`` (the baseline, measured in the same run): the same JPEG bytes, already in RAM,
+  decoded by the same library (simplejpeg) on one core, divided by the cameras per sample;
+- ``zarr_per_sample`` (``--naive``): one zarr ``a[i]`` per camera array per sample (context),
+for 3 cameras, action chunk 10, batch 32, at 128x128 and 256x256, with 0 and 2 workers. Streaming
+and cached samples include the rays (Blosc float32), as training the RayViT encoder reads them.
 
-    python benchmarks/bench_loader.py [--frames 400] [--sizes 128 256] [--batches 60]
+    python benchmarks/bench_loader.py [--frames 640] [--sizes 128 256] [--batches 60] [--store URL]
+
+Without ``--store`` a synthetic JPEG store is generated per size (simple images decode faster than
+camera frames; ``--store`` measures a given store, e.g. a ``raydata sim collect`` one, at its size).
+The machine's cores may be shared: compare each line with its ``decode_limit`` of the same run.
+Besides wall-clock samples/s, each line has ``samples_per_cpu_s``: samples per CPU second of the
+process that produced them (the worker's own ``__getitem__`` CPU time with workers), which other
+jobs on the machine disturb much less than wall time.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -21,8 +35,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from raydata.store import StoreReader
+from raydata.store import StoreLayout, StoreReader
 from raydata.store import format as fmt
+from raydata.store.codecs import FrameBatchReader, JpegCodec
 from raydata.train.data import BatchIndexSampler, StoreDataset, load_arrays
 from raydata.train.synthetic import make_store
 
@@ -48,50 +63,118 @@ class ZarrPerSample(Dataset):
         }
 
 
-def rate(loader: DataLoader, batches: int, batch: int) -> float:
+class CpuTimed(Dataset):
+    """A batched dataset whose items also carry the CPU seconds their ``__getitem__`` took, in
+    whichever process ran it (the main one, or a worker)."""
+
+    def __init__(self, inner: Dataset) -> None:
+        self.inner = inner
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    def __getitem__(self, index: list[int]) -> dict[str, torch.Tensor]:
+        c = time.process_time()
+        batch = self.inner[index]
+        batch["cpu_s"] = torch.tensor(time.process_time() - c, dtype=torch.float64)
+        return batch
+
+
+def rate(loader: DataLoader, batches: int, batch: int) -> tuple[float, float]:
+    """Samples per wall second, and per CPU second of the process that loaded them (a worker, or
+    the main process): on a machine whose cores other jobs share, CPU time is what the loader
+    itself costs. Datasets not wrapped in :class:`CpuTimed` are timed from this process."""
     it = iter(loader)
     for _ in range(3):  # warm-up: worker start, page cache
         next(it)
-    t = time.perf_counter()
+    t, c, worker_cpu = time.perf_counter(), time.process_time(), 0.0
     for _ in range(batches):
-        next(it)
-    return batches * batch / (time.perf_counter() - t)
+        item = next(it)
+        if isinstance(item, dict) and "cpu_s" in item:
+            worker_cpu += float(item["cpu_s"])
+    wall = time.perf_counter() - t
+    cpu = worker_cpu if worker_cpu else time.process_time() - c
+    return batches * batch / wall, batches * batch / max(cpu, 1e-9)
+
+
+def jpeg_chunks(reader: StoreReader, camera: str, frames: np.ndarray) -> tuple[list[bytes], JpegCodec, tuple[int, ...]]:
+    """The stored JPEG files of ``frames`` (what the loader decodes), read into RAM."""
+    array = reader.array(fmt.camera_array(camera, "rgb"))
+    fast = FrameBatchReader(array)
+    if not isinstance(fast.serializer, JpegCodec):
+        raise SystemExit(f"{reader.url}: camera {camera} is not a sharded jpeg array")
+    strip = 4 if fast.checksummed else 0
+    return [d[: len(d) - strip] for d in fast.encoded(frames)], fast.serializer, tuple(array.shape[1:])
+
+
+def decode_limit(reader: StoreReader, cameras: list[str], n: int, seconds: float = 1.5) -> tuple[float, float]:
+    """Samples/s of decoding the cameras' JPEG bytes (in RAM) on this core, one frame per camera per sample."""
+    frames = np.arange(min(n, reader.num_frames))
+    chunks, frame_shape, codec = [], None, None
+    for cam in cameras:
+        data, codec, frame_shape = jpeg_chunks(reader, cam, frames)
+        chunks.extend(data)
+    out = np.empty(frame_shape, np.uint8)
+    done, t, c = 0, time.perf_counter(), time.process_time()
+    while time.perf_counter() - t < seconds:
+        for data in chunks:
+            codec.decode_into(data, out)
+        done += len(chunks)
+    samples = done / len(cameras)
+    return samples / (time.perf_counter() - t), samples / max(time.process_time() - c, 1e-9)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=400, help="frames in the generated store")
+    ap.add_argument("--frames", type=int, default=640, help="frames in each generated store")
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--batches", type=int, default=60)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
+    ap.add_argument("--store", help="measure this JPEG store instead of generated ones")
+    ap.add_argument("--naive", action="store_true", help="also time a per-sample zarr loop (slow)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        for size in args.sizes:
-            url = make_store(Path(tmp) / f"s{size}.zarr", episodes=max(1, args.frames // 50), frames=50, size=size)
+        runs = [(StoreReader(args.store).cameras[sorted(StoreReader(args.store).cameras)[0]]["height"], args.store)] \
+            if args.store else [(size, None) for size in args.sizes]
+        for size, url in runs:
+            if url is None:
+                url = make_store(Path(tmp) / f"s{size}.zarr", episodes=max(1, args.frames // 64), frames=64, size=size,
+                                 layout=StoreLayout(rgb_codec="jpeg"))
             reader = StoreReader(url)
-            cams = sorted(reader.cameras)
+            cams = sorted(reader.cameras)[:3]
             A = reader.lowdim(fmt.ACTION).shape[1]
             zeros, ones = np.zeros(A, np.float32), np.ones(A, np.float32)
+            streamed = load_arrays(reader, cams, 10, True, 512, None, zeros, ones, stream=True)
+            streamed_rgb = load_arrays(reader, cams, 10, False, 512, None, zeros, ones, stream=True)
             cached = load_arrays(reader, cams, 10, True, 512, Path(tmp) / "cache", zeros, ones)
-            ram = load_arrays(reader, cams, 10, True, 512, None, zeros, ones)
             for workers in args.workers:
-                def loader(ds: Dataset, w: int = workers) -> DataLoader:
+                def loader(ds: Dataset, w: int = workers, n: int = reader.num_frames) -> DataLoader:
                     return DataLoader(ds, batch_size=None, num_workers=w, persistent_workers=False,
-                                      sampler=BatchIndexSampler(reader.num_frames, args.batch, seed=0))
-                base = rate(loader(StoreDataset(ram)), args.batches, args.batch)
-                ours = rate(loader(StoreDataset(cached)), args.batches, args.batch)
-                naive_loader = DataLoader(ZarrPerSample(url, cams, 10), batch_size=args.batch, shuffle=True,
-                                          num_workers=workers)
-                naive = rate(naive_loader, max(5, args.batches // 6), args.batch)
+                                      sampler=BatchIndexSampler(n, args.batch, seed=0))
+                limit_run = decode_limit(reader, cams, 256)
+                limit = limit_run[0]
+                results = {"stream_jpeg": rate(loader(CpuTimed(StoreDataset(streamed))), args.batches, args.batch),
+                           "stream_jpeg_no_rays": rate(loader(CpuTimed(StoreDataset(streamed_rgb))), args.batches,
+                                                       args.batch),
+                           "cached": rate(loader(CpuTimed(StoreDataset(cached))), args.batches, args.batch),
+                           "decode_limit": limit_run}
+                if args.naive and workers == 0:
+                    naive = DataLoader(ZarrPerSample(url, cams, 10), batch_size=args.batch, shuffle=True, num_workers=0)
+                    results["zarr_per_sample"] = rate(naive, max(5, args.batches // 6), args.batch)
                 per = max(workers, 1)
-                for name, value in (("raydata", ours), ("ram", base), ("zarr_per_sample", naive)):
+                for name, (value, per_cpu) in results.items():
+                    per_worker = value if name == "decode_limit" else value / per
+                    cpu = {} if name == "zarr_per_sample" else {  # per CPU second of the loading process
+                        "samples_per_cpu_s": round(per_cpu, 1),
+                        "ratio_per_cpu_s_vs_decode_limit": round(per_cpu / limit_run[1], 3)}
                     print(json.dumps({
-                        "bench": "loader", "impl": name, "size": size, "cameras": len(cams), "chunk": 10,
-                        "batch": args.batch, "workers": workers, "samples_per_s": round(value, 1),
-                        "samples_per_s_per_worker": round(value / per, 1), "baseline": "ram",
-                        "ratio_vs_ram": round(value / base, 3),
+                        "bench": "loader", "impl": name, "store": "synthetic" if not args.store else args.store,
+                        "size": size, "cameras": len(cams), "chunk": 10, "batch": args.batch, "workers": workers,
+                        "samples_per_s": round(value, 1), "samples_per_s_per_worker": round(per_worker, 1),
+                        "baseline": "decode_limit", "ratio_per_worker_vs_decode_limit": round(per_worker / limit, 3),
+                        **cpu, "loadavg_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count(),
                     }), flush=True)
 
 

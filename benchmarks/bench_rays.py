@@ -42,14 +42,14 @@ def main() -> None:
 
     patch_rays(cams[0], poses[0][:2], args.size, args.size, args.patch)  # warm the per-K cache like a real run
     t0 = time.perf_counter()
-    fast = [patch_rays(K, T, args.size, args.size, args.patch) for K, T in zip(cams, poses)]
+    fast = [patch_rays(K, T, args.size, args.size, args.patch) for K, T in zip(cams, poses, strict=True)]
     fast_s = time.perf_counter() - t0
 
     n = min(args.naive_poses, args.poses)
     t0 = time.perf_counter()
-    naive = [naive_patch_rays(K, T[:n], args.size, args.patch) for K, T in zip(cams, poses)]
+    naive = [naive_patch_rays(K, T[:n], args.size, args.patch) for K, T in zip(cams, poses, strict=True)]
     naive_s = time.perf_counter() - t0
-    max_diff = max(float(np.abs(f[:n] - s).max()) for f, s in zip(fast, naive))
+    max_diff = max(float(np.abs(f[:n] - s).max()) for f, s in zip(fast, naive, strict=True))
 
     common = {"size": args.size, "patch": args.patch, "cameras": args.cameras}
     fast_fps = frames / fast_s

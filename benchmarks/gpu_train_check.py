@@ -54,6 +54,8 @@ def main() -> None:
         cfg = preset("tiny" if args.tiny else "paper")
         cfg.data.store = store
         cfg.data.num_workers = args.workers
+        # a synthetic store: no DINOv3 weights or CLIP embeddings to be had; this measures speed only
+        cfg.encoder.allow_random_init = cfg.policy.allow_placeholder_language = True
         cfg.encoder.name = args.encoder
         cfg.optim.steps, cfg.optim.epochs, cfg.optim.batch_size = args.steps, None, args.batch_size
         cfg.run.out, cfg.run.log_every, cfg.run.ckpt_every = str(out / "run"), 10, args.steps
@@ -70,7 +72,8 @@ def main() -> None:
         step_times = [args.batch_size / r for r in rates]
         report = {
             "check": "train", "preset": cfg.preset, "encoder": args.encoder, "steps": result.step,
-            "batch_size": args.batch_size, "size": args.size, "bf16": use_bf16(cfg, torch.device("cuda" if cuda else "cpu")),
+            "batch_size": args.batch_size, "size": args.size,
+            "bf16": use_bf16(cfg, torch.device("cuda" if cuda else "cpu")),
             "samples_per_s": round(statistics.median(rates), 1),
             "step_time_s": round(statistics.median(step_times), 4),
             "wall_s": round(total, 1),

@@ -5,7 +5,8 @@ listed in :mod:`converters.registry`; third parties register theirs under the ``
 entry-point group (the entry point names a zero-argument callable returning a converter).
 """
 
-from converters.base import ConvertOptions, Converter, FrameStream, Source, close_frames
+from converters.base import Converter, ConvertOptions, FrameStream, Source, close_frames
 from converters.registry import available_converters, converter_for, converter_named
 
-__all__ = ["ConvertOptions", "Converter", "FrameStream", "Source", "close_frames", "available_converters", "converter_for", "converter_named"]
+__all__ = ["ConvertOptions", "Converter", "FrameStream", "Source", "close_frames", "available_converters",
+           "converter_for", "converter_named"]

@@ -9,11 +9,13 @@ from pathlib import Path
 
 from converters.base import Converter
 from raydata.errors import ConversionError
+from raydata.inputs import check_input
 
 # module:attribute of each built-in converter, tried in order.
 BUILTIN = [
     "converters.ros:RosConverter",
     "converters.robosuite:RobosuiteConverter",
+    "converters.lerobot:LeRobotConverter",
 ]
 
 
@@ -43,13 +45,31 @@ def converter_named(name: str) -> Converter:
     raise ConversionError(f"no converter named {name!r}; converters: {', '.join(c.name for c in _instances())}")
 
 
-def converter_for(path: Path) -> Converter:
+def unclaimed_hint(path: Path) -> str | None:
+    """What to pass instead of ``path`` when it is part of a recording no converter takes alone
+    (a ROS 2 bag's ``.db3`` / ``.mcap`` storage file or its ``metadata.yaml``); ``None`` otherwise."""
     path = Path(path)
-    if not path.exists():
-        raise ConversionError(f"{path}: no such file or directory")
+    name = path.name.lower()
+    if name == "metadata.yaml" or path.suffix.lower() in (".db3", ".sqlite3"):
+        bag = path.parent
+        if (bag / "metadata.yaml").is_file():
+            return f"it is part of the ROS 2 bag {bag}: pass the bag directory"
+        return (f"it looks like part of a ROS 2 bag, but {bag} has no metadata.yaml "
+                "(`ros2 bag reindex` recreates it): pass the bag directory")
+    return None
+
+
+def converter_for(path: Path) -> Converter:
+    """The first converter that claims ``path``. Raises ``InputError`` for paths that cannot be read
+    safely (missing, symlink loop, FIFO, device) and ``ConversionError`` when none claims it."""
+    path = Path(path)
+    check_input(path)  # before any converter opens it: a FIFO would block, a loop would raise
     convs = _instances()
     for conv in convs:
         if conv.claims(path):
             return conv
+    hint = unclaimed_hint(path)
+    if hint:
+        raise ConversionError(f"{path}: no converter recognises this file: {hint}")
     names = ", ".join(f"{c.name} ({c.description})" for c in convs) or "none installed"
     raise ConversionError(f"{path}: no converter recognises this file; converters: {names}")

@@ -11,10 +11,10 @@ robosuite builds for the task, provided its state size matches.
 
 Poses and proprio are stored in the robot base frame (``robot0_base``; ``--world-frame
 mujoco_world`` keeps MuJoCo's world, any other name picks that MuJoCo body); ``world_from_base``
-is in each camera's calibration record and the episode report. ``ConvertOptions.extra["perturb"]``
-(``{"azimuth": deg, "elevation": deg, "distance": fraction, "seed": int}``, half-ranges) re-renders a Variant:
-the static cameras orbit their look-at points exactly as ``raydata sim collect --perturb`` does,
-demo ``N`` of a file seeded by ``(seed, N)``.
+is in each camera's calibration record and the episode report. ``ConvertOptions.perturbation``
+(a :class:`raydata.sim.options.PerturbRequest`: half-ranges and a seed) re-renders a Variant: the
+static cameras orbit their look-at points exactly as ``raydata sim collect --perturb`` does, demo
+``N`` of a file seeded by ``(seed, N)``.
 """
 
 from __future__ import annotations
@@ -23,18 +23,22 @@ import json
 import os
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # mujoco picks its GL backend at import: headless EGL unless MUJOCO_GL is set
 
 import h5py
-import mujoco
 import numpy as np
 
 from converters.base import ConvertOptions, Source
 from raydata.errors import ConversionError
+from raydata.optional import require_package
 from raydata.sim.errors import SimError
+from raydata.sim.options import PerturbRequest
 from raydata.store import Episode
+
+if TYPE_CHECKING:  # MuJoCo is the [sim] extra: imported by convert(), so the registry loads without it
+    import mujoco
 
 DEFAULT_SIZE = (128, 128)
 DEFAULT_CAMERAS = ("agentview", "robot0_eye_in_hand")
@@ -54,23 +58,41 @@ def _demo_number(key: str) -> int:
 
 
 def _demo_keys(data: h5py.Group) -> list[str]:
-    keys = [k for k in data.keys() if k.startswith("demo")]
+    keys = [k for k in data if k.startswith("demo") and isinstance(data.get(k), h5py.Group)]
     return sorted(keys, key=lambda k: (_demo_number(k), k))
 
 
 def _attr_str(value: Any) -> str:
-    return value.decode() if isinstance(value, bytes) else str(value)
+    if isinstance(value, np.ndarray) and value.size == 1:  # h5py returns 1-element string arrays as arrays
+        value = value.reshape(-1)[0]
+    return value.decode(errors="replace") if isinstance(value, bytes) else str(value)
+
+
+def _json_attr(path: Path, data: h5py.Group, name: str) -> dict[str, Any]:
+    """``data.attrs[name]`` parsed as the JSON object robomimic / robosuite write there."""
+    text = _attr_str(data.attrs[name])
+    try:
+        value = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        shown = text if len(text) <= 60 else text[:57] + "..."
+        raise ConversionError(f"{path}: data.attrs[{name!r}] is not JSON ({exc}): {shown!r}") from None
+    if not isinstance(value, dict):
+        raise ConversionError(f"{path}: data.attrs[{name!r}] is JSON {type(value).__name__}, expected an object")
+    return value
 
 
 def _file_meta(path: Path, data: h5py.Group) -> dict[str, Any]:
     """Task name, robots and control rate from robomimic ``env_args`` or robosuite ``env``/``env_info``."""
     meta: dict[str, Any] = {"env_name": None, "robots": "Panda", "fps": None}
     if "env_args" in data.attrs:
-        args = json.loads(_attr_str(data.attrs["env_args"]))
+        args = _json_attr(path, data, "env_args")
         kwargs = args.get("env_kwargs", {})
+        if not isinstance(kwargs, dict):
+            raise ConversionError(f"{path}: data.attrs['env_args'] env_kwargs is {type(kwargs).__name__}, expected an "
+                                  "object")
         meta.update(env_name=args.get("env_name"), robots=kwargs.get("robots", "Panda"), fps=kwargs.get("control_freq"))
     if "env_info" in data.attrs:
-        info = json.loads(_attr_str(data.attrs["env_info"]))
+        info = _json_attr(path, data, "env_info")
         meta["robots"] = info.get("robots", meta["robots"])
         meta["fps"] = meta["fps"] or info.get("control_freq")
         meta["env_name"] = meta["env_name"] or info.get("env_name")
@@ -79,8 +101,16 @@ def _file_meta(path: Path, data: h5py.Group) -> dict[str, Any]:
     if not meta["env_name"]:
         raise ConversionError(f"{path}: data has neither attrs['env_args'] (robomimic) nor attrs['env'] (robosuite); "
                               "cannot tell which task was recorded")
-    if isinstance(meta["robots"], list):
-        meta["robots"] = tuple(meta["robots"]) if len(meta["robots"]) > 1 else meta["robots"][0]
+    if not isinstance(meta["env_name"], str):
+        raise ConversionError(f"{path}: env_name is {meta['env_name']!r}, expected a task name")
+    robots = meta["robots"]
+    if isinstance(robots, list) and robots and all(isinstance(r, str) for r in robots):
+        meta["robots"] = tuple(robots) if len(robots) > 1 else robots[0]
+    elif not isinstance(robots, str):
+        raise ConversionError(f"{path}: robots is {robots!r}, expected a robot name or a list of names")
+    fps = meta["fps"]
+    if fps is not None and not (isinstance(fps, (int, float)) and not isinstance(fps, bool) and 0 < fps < 1e6):
+        raise ConversionError(f"{path}: control_freq is {fps!r}, expected a positive rate in Hz")
     return meta
 
 
@@ -134,10 +164,13 @@ class RobosuiteConverter:
                      f"(recorded model_file {recorded!r} is not in the file)")
 
     def convert(self, source: Source, options: ConvertOptions) -> Episode:
+        mujoco = require_package("mujoco", "sim", "rendering robosuite demos")
+        require_package("robosuite", "sim", "rendering robosuite demos")
         from raydata.sim.cameras import CameraRig, camera_names
         from raydata.sim.frames import frame_name
         from raydata.sim.modelxml import compile_model
         from raydata.sim.record import EpisodeRecorder
+        from raydata.sim.replay import check_replay
         from raydata.sim.state import Proprio, set_flat_state, state_size
         from raydata.sim.tasks import instruction_for
 
@@ -166,20 +199,24 @@ class RobosuiteConverter:
                 f"(T, 1 + nq + nv) = (T, {state_size(model)}); the recorded model cannot be reproduced"
             )
         T = min(len(states), len(actions))
+        bad = np.flatnonzero(~np.isfinite(states[:T]).all(axis=1))
+        if len(bad):
+            raise ConversionError(f"{where}: states hold NaN or inf at frame {int(bad[0])} ({len(bad)} frames)")
         names = list(options.cameras) if options.cameras else [c for c in DEFAULT_CAMERAS if c in camera_names(model)]
         height, width = options.size or DEFAULT_SIZE
         fps = float(options.fps or meta["fps"] or DEFAULT_FPS)
         frame = _world_body(options.world_frame)
         try:
             rig = CameraRig(model, names or camera_names(model), height, width,
-                            quality=options.extra.get("render_quality", "fast"), frame=frame)
+                            quality=options.render_quality, frame=frame)
             proprio = Proprio(model, frame=frame)
         except SimError as exc:
             raise ConversionError(f"{where}: {exc}") from None
         try:
             sim_data = mujoco.MjData(model)
-            provenance = self._perturb(model, sim_data, rig.names, states[0], options.extra.get("perturb"),
-                                       _demo_number(source.key), where)
+            replay = check_replay(model, sim_data, states[:T])
+            provenance = self._perturb(model, sim_data, rig.names, states[0], options.perturbation,
+                                       _demo_number(source.key or ""), where)
             rec = EpisodeRecorder(rig, proprio)
             for t in range(T):
                 set_flat_state(model, sim_data, states[t])
@@ -187,10 +224,21 @@ class RobosuiteConverter:
             frames = rec.frames(actions[:T], fps)
         finally:
             rig.close()
-        report = {"calibration": {n: "simulator (exact)" for n in rig.names}, "model": model_source,
-                  "world_frame": frame_name(frame), "world_from_frame": rec.world_from_frame.tolist()}
+        problems = replay.problems()
+        # The cameras are exact for the rendered scene, but a scene the recording never had is not the demo.
+        label = "simulator (exact)" if not problems else f"simulator (replay inconsistent: {problems[0]})"
+        assert rec.world_from_frame is not None  # set by the first recorded frame
+        report = {"calibration": {n: label for n in rig.names}, "model": model_source,
+                  "world_frame": frame_name(frame), "world_from_frame": rec.world_from_frame.tolist(),
+                  "replay": replay.to_dict()}
+        if problems:
+            # The runner prints these after the source id, so they do not repeat it.
+            report["warnings"] = [f"replay is not consistent with the recording: {p}; model: {model_source}"
+                                  for p in problems]
         if provenance:
             report["perturbation"] = {n: p["perturbation"] for n, p in provenance.items()}
+        replay_note = {"exact": not problems, "replay": replay.to_dict()}
+        provenance = {n: {**provenance.get(n, {}), **replay_note} for n in rig.names}
         if len(states) != len(actions):
             report["dropped_frames"] = abs(len(states) - len(actions))
         return Episode(
@@ -202,9 +250,9 @@ class RobosuiteConverter:
 
     @staticmethod
     def _perturb(model: mujoco.MjModel, data: mujoco.MjData, names: list[str], state: np.ndarray,
-                 request: dict[str, Any] | None, demo: int, where: str) -> dict[str, dict[str, Any]]:
+                 request: PerturbRequest | None, demo: int, where: str) -> dict[str, dict[str, Any]]:
         """Orbit the rig's static cameras as collection does; returns per-camera provenance."""
-        from raydata.sim.perturb import PerturbRanges, perturb_cameras, static_cameras
+        from raydata.sim.perturb import perturb_cameras, static_cameras
         from raydata.sim.state import set_flat_state
 
         if not request:
@@ -212,16 +260,17 @@ class RobosuiteConverter:
         set_flat_state(model, data, state)
         bases, look_at = static_cameras(model, data, names)
         if not bases:
-            raise ConversionError(f"{where}: --perturb needs a static camera; {', '.join(names)} all move with the robot")
-        ranges = PerturbRanges(request["azimuth"], request["elevation"], request["distance"])
+            raise ConversionError(f"{where}: --perturb needs a static camera; {', '.join(names)} all move with the "
+                                  "robot")
         try:
-            drawn = perturb_cameras(model, data, list(bases), look_at, np.random.default_rng([request["seed"], demo]),
-                                    ranges, base_poses=bases)
+            drawn = perturb_cameras(model, data, list(bases), look_at, np.random.default_rng([request.seed, demo]),
+                                    request.ranges, base_poses=bases)
         except SimError as exc:
             raise ConversionError(f"{where}: {exc}") from None
         return {n: {"perturbation": {**vars(p), "look_at_mujoco_world": look_at[n].tolist()}} for n, p in drawn.items()}
 
     def inspect(self, path: Path) -> dict[str, Any]:
+        require_package("mujoco", "sim", "listing a robosuite demo's cameras")
         from raydata.sim.cameras import camera_names
         from raydata.sim.modelxml import compile_model
 
@@ -238,7 +287,7 @@ class RobosuiteConverter:
             }
             if demos:
                 first = data[demos[0]]
-                out["obs"] = sorted(first["obs"].keys()) if "obs" in first else []
+                out["obs"] = sorted(first["obs"].keys()) if isinstance(first.get("obs"), h5py.Group) else []
                 xml, out["model"] = self._model_xml(path, first, meta)
         try:
             out["cameras"] = camera_names(compile_model(xml)) if demos else []

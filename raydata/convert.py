@@ -1,29 +1,56 @@
-"""Running converters over many sources into one store: ordered, resumable, parallel.
+"""Running converters over many sources: into one store serially, or into a dataset of shards in parallel.
 
-Serially, episodes stream from the converter straight into the store. In parallel, workers
-(processes, or Ray tasks when asked) convert sources into private staging stores and the parent
-alone writes the output, appending staged episodes in source order (the writer recomputes rays
-from the same K and poses), so a parallel run produces the same store as a serial one. A source
-that fails is reported and skipped; the others still convert and earlier episodes stay intact.
+Serially (``workers=1``, no executor, a store as output), episodes stream from the converter straight
+into the one store. In parallel (``executor="process"`` or ``"ray"``, or ``workers > 1``), the output
+is a dataset (:mod:`raydata.dataset`): the sources are cut, in order, into groups of
+``shard_episodes``; one task per group converts its sources and writes its own shard store with the
+episode-atomic writer, directly at its place in the dataset, and returns a small record (per-source
+results and the shard's manifest entry: counts, content marker, stats). The driver never reads or
+copies frames: it keeps a bounded number of tasks in flight (``2 x workers``), retries tasks whose
+worker died, and records committed shards in the manifest, in source order, so the dataset reads
+episode for episode like a serial store. Shard names derive from their sources, so a rerun after any
+kill finds the same shards: committed ones are adopted, partial ones resume through the writer's own
+resume. The same task function runs in local processes and on Ray: one code path for laptop and
+cluster. A source that fails is reported and skipped; the others still convert.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
+import hashlib
+import math
+import posixpath
 import shutil
 import tempfile
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
-from converters import ConvertOptions, FrameStream, Source, available_converters, close_frames, converter_for, converter_named
-from raydata.errors import ConversionError, RaydataError
-from raydata.store import CameraFrames, Episode, Frames, StoreReader, StoreWriter
-from raydata.store import format as fmt
-from raydata.store.group import is_local
+from converters import (
+    ConvertOptions,
+    FrameStream,
+    Source,
+    available_converters,
+    close_frames,
+    converter_for,
+    converter_named,
+)
+from converters.registry import unclaimed_hint
+from raydata import dataset as ds
+from raydata.errors import ConversionError, RaydataError, StoreError
+from raydata.inputs import display_path
+from raydata.store import Episode, Frames, StoreReader, StoreWriter
 
-# Frames per block when copying a staged episode: the store's shard size, so writes stay aligned.
-STAGE_BLOCK = fmt.StoreLayout().frames_per_shard
+EXECUTORS = ("process", "ray")
+#: Folder of the shard stores inside a dataset.
+SHARDS_DIR = "shards"
+#: A shard task waits this long for a shard's writer lock still held by a worker of a killed run.
+LOCK_WAIT_S = 60.0
+#: The driver rewrites the manifest at most this often (and at the end); a shard committed but not
+#: yet recorded when the driver dies is adopted by the rerun, so delaying costs no work.
+MANIFEST_INTERVAL_S = 1.0
 
 
 @dataclass
@@ -39,13 +66,16 @@ class SourceResult:
 class ConvertSummary:
     store: str
     results: list[SourceResult] = field(default_factory=list)
+    #: Dataset runs: shards recorded in the manifest, and CPU seconds the shard tasks spent (all workers).
+    shards: int | None = None
+    worker_cpu_s: float = 0.0
 
     @property
     def failed(self) -> list[SourceResult]:
         return [r for r in self.results if r.status == "failed"]
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d = {
             "store": self.store,
             "converted": sum(r.status == "converted" for r in self.results),
             "skipped": sum(r.status == "skipped" for r in self.results),
@@ -56,6 +86,9 @@ class ConvertSummary:
                 for r in self.results
             ],
         }
+        if self.shards is not None:
+            d["shards"] = self.shards
+        return d
 
 
 def expand_inputs(paths: Iterable[str | Path]) -> list[Path]:
@@ -70,7 +103,9 @@ def expand_inputs(paths: Iterable[str | Path]) -> list[Path]:
                 raise ConversionError(f"{raw}: the pattern matches nothing")
             out.extend(matches)
         elif p.is_dir() and not any(c.claims(p) for c in convs):
-            children = sorted(c for c in p.iterdir() if any(conv.claims(c) for conv in convs))
+            # Parts of a ROS 2 bag (a .db3 without its metadata.yaml) are listed too, so they fail with a hint, not
+            # silently.
+            children = sorted(c for c in p.iterdir() if any(conv.claims(c) for conv in convs) or unclaimed_hint(c))
             if not children:
                 raise ConversionError(f"{p}: directory holds no recording that a converter recognises")
             out.extend(children)
@@ -91,83 +126,103 @@ class Plan:
         return len(self.sources) + len(self.failures)
 
 
-def plan_sources(paths: Iterable[str | Path], options: ConvertOptions) -> Plan:
-    """All sources in the inputs, and failures for inputs that cannot even be listed."""
+#: Converters of recordings given as URLs, by suffix: one recording, one episode (listed without reading it).
+URL_CONVERTERS = {".mcap": "ros", ".bag": "ros"}
+
+
+def _first_of_each(sources: Iterable[Source], seen: set[str]) -> list[Source]:
+    """``sources`` whose id is not in ``seen`` yet (then added): the same recording named twice converts once."""
+    out = []
+    for s in sources:
+        if s.id not in seen:
+            seen.add(s.id)
+            out.append(s)
+    return out
+
+
+def _url_sources(url: str, storage_options: dict[str, Any] | None) -> list[Source]:
+    """Sources of an fsspec URL (a file or a pattern of files), listed without downloading them."""
+    import fsspec
+
+    try:
+        fs, path = fsspec.core.url_to_fs(url, **(storage_options or {}))
+        found = sorted(fs.glob(path)) if any(ch in path for ch in "*?[") else [path]
+        if not found:
+            raise ConversionError(f"{url}: the pattern matches nothing")
+        out = []
+        for p in found:
+            if not fs.isfile(p):
+                raise ConversionError(f"{fs.unstrip_protocol(p)}: not a file (URL inputs are .mcap or .bag files; "
+                                      "ROS 2 bag folders and HDF5 demo files must be local)")
+            suffix = posixpath.splitext(p)[1].lower()
+            if suffix not in URL_CONVERTERS:
+                raise ConversionError(f"{fs.unstrip_protocol(p)}: URL inputs must be {' or '.join(URL_CONVERTERS)} "
+                                      "files")
+            out.append(Source(fs.unstrip_protocol(p), Path(posixpath.basename(p)), URL_CONVERTERS[suffix]))
+        return out
+    except (OSError, ValueError, ImportError) as exc:
+        raise ConversionError(f"{url}: cannot list: {type(exc).__name__}: {exc}") from None
+
+
+def plan_sources(paths: Iterable[str | Path], options: ConvertOptions,
+                 storage_options: dict[str, Any] | None = None) -> Plan:
+    """All sources in the inputs, and failures for inputs that cannot even be listed.
+
+    An input with a scheme (``s3://bucket/raw/*.mcap``) is listed with fsspec (``storage_options``)
+    and downloaded by whichever process converts it, into its temporary space, removed after.
+    """
     sources: list[Source] = []
     failures: list[SourceResult] = []
     seen: set[str] = set()
-    for path in expand_inputs(paths):
+    paths = list(paths)
+    for url in [str(p) for p in paths if _is_input_url(str(p))]:
+        try:
+            sources.extend(_first_of_each(_url_sources(url, storage_options), seen))
+        except RaydataError as exc:
+            failures.append(SourceResult(Source(url, Path(url.rsplit("/", 1)[-1]), "?"), "failed", error=str(exc)))
+    for path in expand_inputs([p for p in paths if not _is_input_url(str(p))]):
         try:
             found = converter_for(path).sources(path, options)
         except RaydataError as exc:
-            failures.append(SourceResult(Source(str(Path(path).resolve()), path, "?"), "failed", error=str(exc)))
+            failures.append(SourceResult(Source(display_path(path), path, "?"), "failed", error=str(exc)))
+            continue
+        except Exception as exc:  # a reader bug on one odd input must not cost the other inputs
+            failures.append(SourceResult(Source(display_path(path), path, "?"), "failed",
+                                         error=f"{display_path(path)}: {type(exc).__name__}: {exc}"))
             continue
         # The same recording named twice (e.g. by a glob and by hand) converts once.
-        sources.extend(s for s in found if not (s.id in seen or seen.add(s.id)))
+        sources.extend(_first_of_each(found, seen))
     return Plan(sources, failures)
+
+
+def _is_input_url(raw: str) -> bool:
+    return "://" in raw and not raw.startswith("file://")
 
 
 def _convert_one(source: Source, options: ConvertOptions) -> Episode:
     return converter_named(source.converter).convert(source, options)
 
 
-@dataclass
-class StagedEpisode:
-    """What a worker sends back: where its episode waits, and the small metadata (no frames)."""
+def _download(source: Source, options: ConvertOptions, storage_options: dict[str, Any] | None) -> tuple[Source, str]:
+    """A URL source fetched into a fresh temporary folder: the local source and the folder to remove."""
+    import fsspec
 
-    source_id: str
-    url: str
-    cameras: dict[str, Any]
-    task: str
-    report: dict[str, Any]
-    world_frame: str | None
-
-
-def _staged(source: Source, options: ConvertOptions, staging: str, index: int) -> StagedEpisode:
-    """Worker entry point: convert ``source`` into a private store under ``staging``.
-
-    Shipping decoded frames back through pickling costs more than decoding them; writing them to
-    a local store (compressed, in shard-sized blocks) and sending the path keeps the parent's work
-    to an lz4 copy.
-    """
-    url = str(Path(staging) / f"{index:06d}.zarr")
+    tmp = tempfile.mkdtemp(prefix="raydata-input-")
+    local = Path(tmp) / source.path.name
     try:
-        ep = _convert_one(source, options)
-        try:
-            with StoreWriter(url, fps=options.fps, world_frame=options.world_frame) as writer:
-                writer.append_episode(ep)
-        finally:
-            close_frames(ep.frames)
-    except BaseException:
-        _remove_store(url)
-        raise
-    return StagedEpisode(ep.source_id, url, dict(ep.cameras), ep.task, ep.report, ep.world_frame)
-
-
-def _remove_store(url: str) -> None:
-    """Delete a staging store and the writer's lock file beside it."""
-    p = Path(url)
-    shutil.rmtree(p, ignore_errors=True)
-    (p.parent / f".{p.name}.raydata-lock").unlink(missing_ok=True)
-
-
-def _staged_frames(r: StoreReader, block: int = STAGE_BLOCK) -> Iterator[Frames]:
-    """The one episode of a staging store, in blocks of ``block`` frames."""
-    for start in range(0, r.num_frames, block):
-        stop = min(start + block, r.num_frames)
-        cams = {cam: CameraFrames(
-            rgb=r.read(fmt.camera_array(cam, "rgb"), start, stop),
-            intrinsics=r.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop] if c["has_intrinsics"] else None,
-            cam_from_world=r.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop] if c["has_extrinsics"] else None)
-            for cam, c in r.cameras.items()}
-        yield Frames(timestamp=r.lowdim(fmt.TIMESTAMP)[start:stop], action=r.lowdim(fmt.ACTION)[start:stop],
-                     state={k: r.lowdim(fmt.state_array(k))[start:stop] for k in r.state_keys}, cameras=cams)
-
-
-def _unstage(staged: StagedEpisode) -> Episode:
-    reader = StoreReader(staged.url)
-    return Episode(staged.source_id, FrameStream(_staged_frames(reader), reader.num_frames), staged.cameras,
-                   staged.task, staged.report, staged.world_frame)
+        fs, path = fsspec.core.url_to_fs(source.id, **(storage_options or {}))
+        fs.get_file(path, str(local))
+    except Exception as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ConversionError(f"{source.id}: cannot download: {type(exc).__name__}: {exc}") from None
+    try:
+        listed = converter_named(source.converter).sources(local, options)
+    except RaydataError:
+        listed = []  # the conversion itself reports what is wrong with the file
+    if len(listed) > 1:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ConversionError(f"{source.id}: splits into {len(listed)} episodes; split recordings must be local inputs")
+    return replace(source, path=local), tmp
 
 
 def _frame_count(frames: Frames | Iterable[Frames]) -> int | None:
@@ -190,40 +245,359 @@ def _reporting(episode: Episode, report: Callable[[int, int | None], None]) -> E
     return replace(episode, frames=batches())
 
 
-def staging_dir(out: str, options: ConvertOptions) -> str:
-    """Where workers stage episodes: ``options.extra["staging_dir"]``, else beside a local output
-    store (same filesystem; on a cluster, storage every node sees), else the system temp dir."""
-    root = options.extra.get("staging_dir")
-    if root is None and is_local(out):
-        root = Path(out.removeprefix("file://")).absolute().parent
-    Path(root or tempfile.gettempdir()).mkdir(parents=True, exist_ok=True)
-    return tempfile.mkdtemp(prefix=".raydata-staging-", dir=root)
+def _append_source(writer: StoreWriter, source: Source, options: ConvertOptions,
+                   on_frames: Callable[[Source, int, int | None], None] | None = None,
+                   storage_options: dict[str, Any] | None = None) -> SourceResult:
+    """Convert ``source`` and append it to ``writer``; a failure is this source's result, not an exception."""
+    episode = None
+    downloaded = None
+    try:
+        local = source
+        if _is_input_url(source.id) and source.key is None:
+            local, downloaded = _download(source, options, storage_options)
+        episode = _convert_one(local, options)
+        appended = _reporting(episode, lambda done, total: on_frames(source, done, total)) if on_frames else episode
+        before = writer.num_frames
+        writer.append_episode(appended)
+        return SourceResult(source, "converted", frames=writer.num_frames - before, report=episode.report)
+    except RaydataError as exc:
+        return SourceResult(source, "failed", error=str(exc))
+    except Exception as exc:  # a reader bug on odd input must not cost the other sources
+        return SourceResult(source, "failed", error=f"{source.id}: {type(exc).__name__}: {exc}")
+    finally:
+        if episode is not None:  # read fully, partly or not at all: its source closes now
+            close_frames(episode.frames)
+        if downloaded is not None:
+            shutil.rmtree(downloaded, ignore_errors=True)
 
 
-def _episodes(sources: list[Source], options: ConvertOptions, workers: int, executor: str,
-              staging: str) -> Iterator[tuple[Source, Callable[[], Episode | StagedEpisode]]]:
-    """Yield each source with a thunk returning its episode (serial) or staged episode, in order."""
-    if workers <= 1 and executor == "process":
-        for s in sources:
-            yield s, (lambda s=s: _convert_one(s, options))
-        return
+# -- shard tasks (run in workers) -----------------------------------------------------------------------
+
+
+@dataclass
+class ShardTask:
+    """One unit of parallel work: the sources of one shard and where the shard goes. Small and picklable."""
+
+    root: str
+    path: str  # relative to root
+    sources: list[Source]
+    options: ConvertOptions
+    storage_options: dict[str, Any] | None = None
+    #: Every source id the shard was given, across runs (a rerun retries only the missing ones).
+    assigned: list[str] | None = None
+
+
+@dataclass
+class ShardResult:
+    """What a shard task sends back: per-source results and the manifest entry (no frames)."""
+
+    path: str
+    results: list[SourceResult]
+    entry: dict[str, Any] | None
+    cpu_s: float
+
+
+def shard_name(sources: Iterable[Source]) -> str:
+    """The shard of a group of sources: named by their ids, so every rerun finds it again."""
+    digest = hashlib.sha256("\n".join(s.id for s in sources).encode()).hexdigest()[:16]
+    return f"{SHARDS_DIR}/shard-{digest}.zarr"
+
+
+def _open_writer(url: str, options: ConvertOptions, storage_options: dict[str, Any] | None) -> StoreWriter:
+    deadline = time.monotonic() + LOCK_WAIT_S
+    while True:
+        try:
+            return StoreWriter(url, fps=options.fps, world_frame=options.world_frame, storage_options=storage_options,
+                               layout=options.store_layout())
+        except StoreError as exc:
+            # A worker of a killed run may still hold the shard for a moment (its process is being
+            # reaped); any other error, or a lock held for longer, is this task's failure.
+            if "another process" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+def _remove_empty_store(url: str, storage_options: dict[str, Any] | None) -> None:
+    if ds._is_url(url):
+        fs, path = ds._fs(url, storage_options)
+        if fs.exists(path):  # a writer removes a store it created and committed nothing to itself
+            fs.rm(path, recursive=True)
+    else:
+        shutil.rmtree(ds._local(url), ignore_errors=True)
+
+
+def convert_shard(task: ShardTask) -> ShardResult:
+    """Worker entry point: convert ``task.sources`` into the shard store, resuming what is there.
+
+    Sources the shard already holds (a run killed after they committed) are reported as skipped. A
+    shard left with no episode is removed, so a failed group leaves nothing behind.
+    """
+    cpu0 = time.process_time()
+    url = ds.shard_url(task.root, task.path)
+    results: list[SourceResult] = []
+    with _open_writer(url, task.options, task.storage_options) as writer:
+        for source in task.sources:
+            if writer.has_source(source.id):
+                results.append(SourceResult(source, "skipped"))
+            else:
+                results.append(_append_source(writer, source, task.options, storage_options=task.storage_options))
+        committed = writer.num_episodes
+    if committed:
+        reader = StoreReader(url, task.storage_options)
+        held = set(reader.episode_sources)
+        assigned = task.assigned or [s.id for s in task.sources]
+        entry = ds.shard_entry(reader, task.path, assigned)
+        entry["missing"] = [sid for sid in assigned if sid not in held]
+    else:
+        entry = None
+        _remove_empty_store(url, task.storage_options)
+    return ShardResult(task.path, results, entry, time.process_time() - cpu0)
+
+
+# -- executors: the same tasks on local processes or Ray ------------------------------------------------
+
+
+def _die_with_parent() -> None:
+    """Process-pool worker initialiser: on Linux, die with the driver instead of writing on alone."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class _InlineExecutor:
+    """One worker: tasks run in the driver's own process, one at a time (no pool to start)."""
+
+    def __init__(self) -> None:
+        self._done: deque[tuple[int, Any]] = deque()
+
+    def submit(self, key: int, task: ShardTask) -> None:
+        try:
+            self._done.append((key, convert_shard(task)))
+        except Exception as exc:
+            self._done.append((key, exc))
+
+    def wait(self) -> tuple[int, Any]:
+        return self._done.popleft()
+
+    def close(self) -> None:
+        pass
+
+
+def _run_child(conn: Any, task: ShardTask) -> None:
+    _die_with_parent()
+    try:
+        outcome: Any = convert_shard(task)
+    except Exception as exc:  # sent back as one line; the driver decides about retrying
+        outcome = RaydataError(f"{type(exc).__name__}: {exc}" if not isinstance(exc, RaydataError) else str(exc))
+    conn.send(outcome)
+    conn.close()
+
+
+class _ProcessExecutor:
+    """Local processes, one per shard task (forked: ~10 ms, nothing to import again). Unlike a pool,
+    a worker that dies (killed, out of memory) takes only its own task with it, which comes back
+    from :meth:`wait` as ``_LOST`` for the driver to retry."""
+
+    def __init__(self, workers: int) -> None:
+        import multiprocessing as mp
+
+        self.mp = mp.get_context("fork")
+        self.running: dict[int, tuple[Any, Any]] = {}  # key -> (process, receiving end)
+
+    def submit(self, key: int, task: ShardTask) -> None:
+        recv, send = self.mp.Pipe(duplex=False)
+        proc = self.mp.Process(target=_run_child, args=(send, task), daemon=True)
+        proc.start()
+        send.close()
+        self.running[key] = (proc, recv)
+
+    def wait(self) -> tuple[int, Any]:
+        from multiprocessing.connection import wait
+
+        by_handle = {}
+        for key, (proc, recv) in self.running.items():
+            by_handle[recv] = key
+            by_handle[proc.sentinel] = key
+        ready = wait(list(by_handle))
+        key = by_handle[ready[0]]
+        proc, recv = self.running.pop(key)
+        try:
+            outcome = recv.recv() if recv.poll() else _LOST
+        except Exception:  # noqa: BLE001 - died before or while answering (EOF, a torn pickle)
+            outcome = _LOST
+        recv.close()
+        proc.join()
+        return key, outcome
+
+    def close(self) -> None:
+        for proc, recv in self.running.values():
+            proc.kill()
+            proc.join()
+            recv.close()
+        self.running.clear()
+
+
+class _RayExecutor:
+    """Ray tasks (``num_cpus=1``); Ray itself retries a task whose worker died, up to ``retries``."""
+
+    def __init__(self, retries: int, address: str | None) -> None:
+        from raydata.distributed import ray_remote
+
+        self.ray, self.remote = ray_remote(convert_shard, address=address, max_retries=retries)
+        self.refs: dict[Any, int] = {}
+
+    def submit(self, key: int, task: ShardTask) -> None:
+        self.refs[self.remote.remote(task)] = key
+
+    def wait(self) -> tuple[int, Any]:
+        ready, _ = self.ray.wait(list(self.refs), num_returns=1)
+        ref = ready[0]
+        key = self.refs.pop(ref)
+        try:
+            return key, self.ray.get(ref)
+        except self.ray.exceptions.RayTaskError as exc:
+            return key, exc.as_instanceof_cause()
+        except (self.ray.exceptions.WorkerCrashedError, self.ray.exceptions.ObjectLostError) as exc:
+            return key, RaydataError(f"the Ray worker died {type(exc).__name__} after all retries")
+        except self.ray.exceptions.RayError as exc:
+            return key, RaydataError(f"Ray task failed: {type(exc).__name__}: "
+                                     f"{str(exc).splitlines()[0] if str(exc) else ''}")
+
+    def close(self) -> None:
+        for ref in self.refs:
+            self.ray.cancel(ref, force=True)
+
+
+_LOST = object()  # a task whose worker died with it (process pool)
+
+
+def _executor(executor: str, workers: int, retries: int, options: ConvertOptions) -> Any:
     if executor == "ray":
-        from raydata.distributed import ray_map
+        return _RayExecutor(retries, options.ray_address)
+    return _InlineExecutor() if workers <= 1 else _ProcessExecutor(workers)
 
-        args = [(s, options, staging, i) for i, s in enumerate(sources)]
-        for s, thunk in zip(sources, ray_map(_staged, args, address=options.extra.get("ray_address"))):
-            yield s, thunk
-        return
-    # A bounded window of sources in flight, so staged episodes do not pile up on disk.
-    window = 2 * workers
-    with cf.ProcessPoolExecutor(max_workers=workers) as pool:
-        futures: dict[int, cf.Future[StagedEpisode]] = {}
-        submitted = 0
-        for i, s in enumerate(sources):
-            while submitted < min(len(sources), i + window):
-                futures[submitted] = pool.submit(_staged, sources[submitted], options, staging, submitted)
-                submitted += 1
-            yield s, futures.pop(i).result
+
+def default_shard_episodes(num_sources: int, workers: int) -> int:
+    """Sources per shard when not given: about four shards per worker (so a slow shard does not
+    idle the others), at most 64 episodes each. A function of the whole plan and the worker count
+    only, so rerunning the same command cuts the same shards."""
+    return max(1, min(64, math.ceil(num_sources / (4 * max(workers, 1)))))
+
+
+def _convert_dataset(plan: Plan, out: str, options: ConvertOptions, *, workers: int, executor: str,
+                     shard_episodes: int | None, retries: int, storage_options: dict[str, Any] | None,
+                     record: Callable[[SourceResult], None],
+                     on_frames: Callable[[Source, int, int | None], None] | None, summary: ConvertSummary) -> None:
+    if not ds.is_dataset(out, storage_options) and _is_store(out):
+        raise ConversionError(f"{out}: is a single store; a parallel conversion writes a dataset of shards: "
+                              "name a new folder (`raydata merge` can join the two later)")
+    entries: list[dict[str, Any]] = (ds.read_manifest(out, storage_options)["shards"]
+                                     if ds.is_dataset(out, storage_options) else [])
+    position = {s.id: i for i, s in enumerate(plan.sources)}
+    by_id = {s.id: s for s in plan.sources}
+    assigned = {sid: e for e in entries for sid in e.get("sources", [])}
+    tasks: list[ShardTask] = []
+    for entry in entries:  # recorded shards with sources still missing (failed, or added by hand)
+        missing = [by_id[sid] for sid in entry.get("missing", []) if sid in by_id]
+        # Only shards this dataset made are written to: never a store a manifest merely points at.
+        own = entry["path"].startswith(SHARDS_DIR + "/") and ".." not in entry["path"].split("/")
+        if missing and own:
+            tasks.append(ShardTask(out, entry["path"], missing, options, storage_options, assigned=entry["sources"]))
+    retry_ids = {s.id for t in tasks for s in t.sources}
+    for s in plan.sources:
+        if s.id in assigned and s.id not in retry_ids:
+            record(SourceResult(s, "skipped"))
+    todo = [s for s in plan.sources if s.id not in assigned]
+    k = shard_episodes or default_shard_episodes(len(plan.sources), workers)
+    for i in range(0, len(todo), k):
+        group = todo[i:i + k]
+        tasks.append(ShardTask(out, shard_name(group), group, options, storage_options))
+
+    def order(entry: dict[str, Any]) -> int:
+        return min((position[sid] for sid in entry.get("sources", []) if sid in position), default=-1)
+
+    last_write = [0.0, 0.0]  # when, and what it cost
+
+    def save(force: bool = False) -> None:
+        # A manifest grows with the shards (~1.5 kB each): writing it at most once per 20 of its own
+        # write times keeps the driver's share of a huge run small.
+        now = time.monotonic()
+        if force or now - last_write[0] >= max(MANIFEST_INTERVAL_S, 20 * last_write[1]):
+            entries.sort(key=order)  # stable: shards from other runs' inputs keep their place, first
+            ds.write_manifest(out, ds.build_manifest(entries), storage_options)
+            last_write[:] = [time.monotonic(), time.monotonic() - now]
+
+    def accept(task: ShardTask, result: ShardResult) -> None:
+        summary.worker_cpu_s += result.cpu_s
+        entry = result.entry
+        if entry is not None:
+            reference = next((e for e in entries if e["episodes"] and e["path"] != entry["path"]), None)
+            try:
+                if reference is not None:
+                    ds.check_compatible(reference["geometry"], entry["geometry"], f"{out}: shard {entry['path']}",
+                                        f"shard {reference['path']}")
+            except ds.DatasetError as exc:
+                for r in result.results:
+                    record(SourceResult(r.source, "failed", error=str(exc)) if r.status == "converted" else r)
+                return
+            known = next((i for i, e in enumerate(entries) if e["path"] == entry["path"]), None)
+            if known is None:
+                entries.append(entry)
+            else:
+                entries[known] = entry
+        for r in result.results:
+            if r.status == "converted" and on_frames:
+                on_frames(r.source, 0, r.frames)
+                on_frames(r.source, r.frames, r.frames)
+            record(r)
+        save()
+
+    def fail(task: ShardTask, error: str) -> None:
+        for s in task.sources:
+            record(SourceResult(s, "failed", error=f"{s.id}: shard {task.path}: {error}"))
+
+    pool = _executor(executor, workers, retries, options)
+    window = 2 * max(workers, 1)
+    pending = deque(range(len(tasks)))
+    attempts = [0] * len(tasks)
+    inflight = 0
+    try:
+        while pending or inflight:
+            while pending and inflight < window:
+                key = pending.popleft()
+                pool.submit(key, tasks[key])
+                inflight += 1
+            key, outcome = pool.wait()
+            inflight -= 1
+            task = tasks[key]
+            if isinstance(outcome, ShardResult):
+                accept(task, outcome)
+                continue
+            attempts[key] += 1
+            # Ray retries dead workers itself; here come the process pool's losses and task errors.
+            if attempts[key] <= retries and (outcome is _LOST or executor != "ray"):
+                pending.append(key)
+                continue
+            if outcome is _LOST:
+                reason = "its worker process died"
+            else:
+                reason = str(outcome).splitlines()[-1] if str(outcome) else type(outcome).__name__
+            fail(task, f"{reason} ({attempts[key]} attempts)" if attempts[key] > 1 else reason)
+    finally:
+        pool.close()
+        save(force=True)  # also with no shard: the output is then an empty dataset, recognised as one
+    summary.shards = len(entries)
+
+
+def _is_store(url: str) -> bool:
+    if ds._is_url(url):
+        return False
+    p = Path(ds._local(url))
+    return (p / "zarr.json").is_file()
 
 
 def convert(
@@ -232,22 +606,36 @@ def convert(
     options: ConvertOptions,
     *,
     workers: int = 1,
-    executor: str = "process",
+    executor: str | None = None,
+    shard_episodes: int | None = None,
+    retries: int = 2,
+    storage_options: dict[str, Any] | None = None,
     on_source: Callable[[SourceResult], None] | None = None,
     on_frames: Callable[[Source, int, int | None], None] | None = None,
 ) -> ConvertSummary:
-    """Convert every source in ``inputs`` into the store ``out``; one failing source fails alone.
+    """Convert every source in ``inputs`` into ``out``; one failing source fails alone.
 
+    ``out`` is one store (serial: ``workers=1`` and no ``executor``) or a dataset of shards
+    (``executor="process"|"ray"``, ``workers > 1``, or ``out`` already a dataset); see the module
+    docstring. ``shard_episodes`` sources per shard (default :func:`default_shard_episodes`);
+    ``retries``: tries again for a shard task whose worker died or that raised.
     ``inputs`` are paths (files, directories, globs) or their :func:`plan_sources` result, for a
     caller that wants the number of sources before converting starts (a progress bar's total).
     ``on_source`` gets each source's result as it is decided (failed to list, skipped, converted,
-    failed). ``on_frames(source, frames, total)`` reports a source's frames as they are appended,
-    from 0 up to the episode's frames; ``total`` is ``None`` when the converter cannot tell in
-    advance. Serially that follows decoding; with workers it follows the parent's copy of a
-    finished staged episode, so it marks per-source completion.
+    failed). ``on_frames(source, frames, total)`` reports a source's frames: serially from 0 up to
+    the episode's frames as they are appended (``total`` is ``None`` when the converter cannot tell
+    in advance); in a dataset run 0 and then all frames, when its shard task returns.
     """
+    if executor is not None and executor not in EXECUTORS:
+        raise ConversionError(f"unknown executor {executor!r}; expected one of {', '.join(EXECUTORS)}")
+    if workers < 1:
+        raise ConversionError(f"workers must be at least 1, got {workers}")
+    if shard_episodes is not None and shard_episodes < 1:
+        raise ConversionError(f"shard episodes must be at least 1, got {shard_episodes}")
+    if retries < 0:
+        raise ConversionError(f"retries must be 0 or more, got {retries}")
     summary = ConvertSummary(store=out)
-    plan = inputs if isinstance(inputs, Plan) else plan_sources(inputs, options)
+    plan = inputs if isinstance(inputs, Plan) else plan_sources(inputs, options, storage_options)
 
     def record(result: SourceResult) -> None:
         summary.results.append(result)
@@ -256,36 +644,19 @@ def convert(
 
     for f in plan.failures:
         record(f)
-    with StoreWriter(out, fps=options.fps, world_frame=options.world_frame) as writer:
-        todo = []
+    if executor is not None or workers > 1 or ds.is_dataset(out, storage_options):
+        _convert_dataset(plan, out, options, workers=workers, executor=executor or "process",
+                         shard_episodes=shard_episodes, retries=retries, storage_options=storage_options,
+                         record=record, on_frames=on_frames, summary=summary)
+        # Reported as they finish; summarised in source order, as a serial run lists them.
+        rank = {s.id: i for i, s in enumerate(plan.sources)}
+        summary.results.sort(key=lambda r: rank.get(r.source.id, -1))
+        return summary
+    with StoreWriter(out, fps=options.fps, world_frame=options.world_frame, storage_options=storage_options,
+                     layout=options.store_layout()) as writer:
         for s in plan.sources:
             if writer.has_source(s.id):
                 record(SourceResult(s, "skipped"))
             else:
-                todo.append(s)
-        staging = staging_dir(out, options) if todo and (workers > 1 or executor != "process") else None
-        try:
-            for source, get_episode in _episodes(todo, options, workers, executor, staging or ""):
-                staged = episode = None
-                try:
-                    got = get_episode()
-                    staged = got if isinstance(got, StagedEpisode) else None
-                    episode = _unstage(got) if staged else got
-                    appended = _reporting(episode, lambda done, total, s=source: on_frames(s, done, total)) if on_frames else episode
-                    before = writer.num_frames
-                    writer.append_episode(appended)
-                    result = SourceResult(source, "converted", frames=writer.num_frames - before, report=episode.report)
-                except RaydataError as exc:
-                    result = SourceResult(source, "failed", error=str(exc))
-                except Exception as exc:  # a reader bug on odd input must not cost the other sources
-                    result = SourceResult(source, "failed", error=f"{source.id}: {type(exc).__name__}: {exc}")
-                finally:
-                    if episode is not None:  # read fully, partly or not at all: its source closes now
-                        close_frames(episode.frames)
-                    if staged is not None:
-                        _remove_store(staged.url)
-                record(result)
-        finally:
-            if staging:
-                shutil.rmtree(staging, ignore_errors=True)
+                record(_append_source(writer, s, options, on_frames, storage_options))
     return summary

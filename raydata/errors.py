@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 
 class RaydataError(Exception):
     """Base class of raydata's own errors; the CLI prints these as one line and exits non-zero."""
@@ -17,3 +19,21 @@ class StoreInputError(StoreError, ValueError):
 
 class ConversionError(RaydataError):
     """A source recording that cannot be converted; names the file and, where known, the topic."""
+
+
+class InputError(RaydataError):
+    """An input path that cannot be read safely: missing, a symlink loop, a FIFO or device, too large."""
+
+
+_POSITION = re.compile(r"line \d+, column \d+")
+
+
+def one_line(text: str) -> str:
+    """``text`` as the one line an error may take: its first line, plus the first ``line N, column M``
+    the rest gives (a YAML parser's multi-line report keeps where it stopped, drops its caret art)."""
+    lines = [line.strip() for line in str(text).strip().splitlines() if line.strip()]
+    if len(lines) <= 1:
+        return lines[0] if lines else ""
+    first, rest = lines[0], " ".join(lines[1:])
+    where = _POSITION.search(rest)
+    return f"{first} ({where.group(0)})" if where and not _POSITION.search(first) else first

@@ -1,5 +1,5 @@
 """Closed-loop evaluation on robosuite: success under the training cameras (Default) and under
-perturbed static cameras (Variant), the RayViT paper's protocol (``../shared/RAYVIT.md``).
+perturbed static cameras (Variant), the RayViT paper's protocol (docs/eval.md).
 
 Any object satisfying :class:`ChunkPolicy` can be evaluated: the trained
 :class:`raydata.train.rollout.Policy` (through :class:`TrainedPolicy`) and the scripted experts
@@ -35,6 +35,7 @@ from raydata.sim.perturb import PerturbRanges
 from raydata.sim.tasks import SimTask, get_task
 
 CONDITIONS = ("default", "variant")
+RAY_MODES = ("observed", "training")  # rays from the observed cameras, or from the training cameras (ablation)
 
 
 class EvalError(RaydataError):
@@ -52,6 +53,10 @@ class Observation:
     task: str  # the language instruction
     env_obs: dict[str, Any]
     step: int  # control steps executed so far in the episode
+    # The K / poses a ray-conditioned policy computes its rays from: the observed ones, unless the
+    # ray ablation (``rays="training"``) substitutes the training (unperturbed) cameras' geometry.
+    ray_intrinsics: dict[str, np.ndarray] | None = None
+    ray_cam_from_world: dict[str, np.ndarray] | None = None
 
 
 class ChunkPolicy(Protocol):
@@ -106,7 +111,8 @@ class TrainedPolicy:
         self._generator = torch.Generator(device=policy.device)
 
     @classmethod
-    def load(cls, checkpoint: str | Path, device: str | None = None, world_frame: str | None = None) -> TrainedPolicy:
+    def load(cls, checkpoint: str | Path, device: str | None = None, world_frame: str | None = None,
+             storage_options: dict[str, Any] | None = None) -> TrainedPolicy:
         """Load ``checkpoint`` (a ``.pt`` file, a run folder or its ``checkpoints/`` folder).
 
         The world frame comes from ``world_frame``, else the checkpoint's metadata, else the attrs
@@ -116,7 +122,7 @@ class TrainedPolicy:
 
         path = resolve_checkpoint(checkpoint)
         policy = Policy.load(path, device=device)
-        frame = world_frame or policy.meta.get("world_frame") or _store_world_frame(policy.meta, path)
+        frame = world_frame or policy.meta.get("world_frame") or _store_world_frame(policy.meta, path, storage_options)
         return cls(policy, frame, name=str(path))
 
     def reset(self, sim: SimEnv, seed: int) -> None:
@@ -130,7 +136,9 @@ class TrainedPolicy:
         self._generator.manual_seed(seed)
 
     def __call__(self, obs: Observation) -> np.ndarray:
-        return self.policy(obs.images, obs.intrinsics, obs.cam_from_world, obs.task, generator=self._generator)
+        K = obs.ray_intrinsics if obs.ray_intrinsics is not None else obs.intrinsics
+        T = obs.ray_cam_from_world if obs.ray_cam_from_world is not None else obs.cam_from_world
+        return self.policy(obs.images, K, T, obs.task, generator=self._generator)
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -142,12 +150,60 @@ def resolve_checkpoint(path: str | Path) -> Path:
     raise EvalError(f"checkpoint {p} not found (looked for {p}, {p / 'checkpoints' / 'last.pt'}, {p / 'last.pt'})")
 
 
-def _store_world_frame(meta: dict[str, Any], checkpoint: Path) -> str:
-    from raydata.store import StoreReader
+def _checkpoint_folder(run: Path) -> Path:
+    return run / "checkpoints" if (run / "checkpoints").is_dir() else run
+
+
+def kept_checkpoints(run: str | Path) -> list[Path]:
+    """A run's kept epoch checkpoints (``checkpoints/epoch_NNN.pt``, by epoch), else its ``last.pt``;
+    a ``.pt`` file is itself."""
+    run = Path(run)
+    if run.is_file():
+        return [run]
+    epochs = sorted(_checkpoint_folder(run).glob("epoch_*.pt"), key=lambda f: _epoch_of(f) or 0)
+    return epochs or [resolve_checkpoint(run)]
+
+
+def _epoch_of(path: Path) -> int | None:
+    stem = path.stem
+    return int(stem[6:]) if stem.startswith("epoch_") and stem[6:].isdigit() else None
+
+
+SELECTIONS = "last, best-of or epoch:N"
+
+
+def select_checkpoints(run: str | Path, select: str = "last") -> list[Path]:
+    """The checkpoints ``select`` names: ``last`` (``last.pt``), ``epoch:N`` (``epoch_NNN.pt``) or
+    ``best-of`` (every kept checkpoint: the caller evaluates each and keeps :func:`best_of`'s pick)."""
+    run = Path(run)
+    if select == "last":
+        return [resolve_checkpoint(run)]
+    if select == "best-of":
+        return kept_checkpoints(run)
+    if select.startswith("epoch:") and select[6:].isdigit():
+        from raydata.train.loop import epoch_checkpoint_name
+
+        target = _checkpoint_folder(run) / epoch_checkpoint_name(int(select[6:]))
+        if not target.is_file():
+            kept = [f.name for f in sorted(_checkpoint_folder(run).glob("epoch_*.pt"))]
+            raise EvalError(f"{run}: no checkpoint {target.name}; kept: {', '.join(kept) or 'none (train with --keep-epochs)'}")
+        return [target]
+    raise EvalError(f"--select {select!r}: choose {SELECTIONS}")
+
+
+def best_of(default_rates: dict[Path, float]) -> Path:
+    """The selection rule of ``--select best-of``: the highest Default success rate; a tie goes to the
+    later checkpoint (more training, as the paper's best of epochs 30/40/50 would read it)."""
+    order = list(default_rates)  # in epoch order, as kept_checkpoints lists them
+    return max(order, key=lambda p: (default_rates[p], order.index(p)))
+
+
+def _store_world_frame(meta: dict[str, Any], checkpoint: Path, storage_options: dict[str, Any] | None = None) -> str:
+    from raydata.dataset import open_store
 
     store = meta.get("store")
     try:
-        return str(StoreReader(store).info["world_frame"])
+        return str(open_store(store, storage_options).info["world_frame"])
     except Exception as exc:  # gone, moved or unreadable: the user must say which frame
         raise EvalError(f"{checkpoint}: its metadata has no world_frame and its training store {store!r} cannot "
                         f"be read ({exc}); pass --world-frame (e.g. {ROBOT_BASE} or {MUJOCO_WORLD})") from None
@@ -181,6 +237,7 @@ class EvalResult:
     seed: int
     max_steps: int
     world_frame: str
+    rays: str = "observed"
     records: list[EpisodeRecord] = field(default_factory=list)
     first_observation: dict[str, Observation] = field(default_factory=dict)  # condition -> episode 0, step 0
 
@@ -201,14 +258,16 @@ class EvalResult:
             summary[c] = {"success_rate": self.success_rate(c), "successes": sum(r.success for r in rows),
                           "episodes": len(rows), "mean_steps": float(np.mean([r.steps for r in rows])) if rows else None}
         return {"task": self.task, "policy": self.policy, "episodes": self.episodes, "seed": self.seed,
-                "max_steps": self.max_steps, "world_frame": self.world_frame, "ranges": asdict(self.ranges),
+                "max_steps": self.max_steps, "world_frame": self.world_frame, "rays": self.rays,
+                "ranges": asdict(self.ranges),
                 "conditions": summary, "drop": self.drop, "records": [asdict(r) for r in self.records]}
 
 
 class _Session:
     """One condition's environment and camera rig, built for a policy."""
 
-    def __init__(self, task: SimTask, policy: ChunkPolicy, condition: str, ranges: PerturbRanges, seed: int) -> None:
+    def __init__(self, task: SimTask, policy: ChunkPolicy, condition: str, ranges: PerturbRanges, seed: int,
+                 rays: str = "observed") -> None:
         try:
             self.sim = SimEnv(task, list(policy.cameras), tuple(policy.image_size), seed=seed,
                               perturb=ranges if condition == "variant" else None)
@@ -224,15 +283,26 @@ class _Session:
         self.frame = frame
         self.rig = self.sim.rig if self.sim.rig.frame == frame else CameraRig(
             self.sim.model, list(policy.cameras), *policy.image_size, frame=frame)
+        # Ray ablation: the geometry of the cameras the Variant perturbs, as built (no reset has
+        # perturbed them yet). Static cameras: fixed for the whole session.
+        self.training_geometry: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+        if rays == "training" and self.sim.perturbed:
+            mujoco.mj_forward(self.sim.model, self.sim.data)
+            geometry = self.rig.geometry(self.sim.data)
+            self.training_geometry = {n: geometry[n] for n in self.sim.perturbed}
 
     def observe(self, env_obs: dict[str, Any], step: int, render: bool) -> Observation:
         model, data = self.sim.model, self.sim.data
         mujoco.mj_forward(model, data)  # robosuite leaves positions one integration step stale
         geometry = self.rig.geometry(data)
         images = {n: self.rig.render(data, n) for n in self.rig.names} if render else {}
-        return Observation(images=images, intrinsics={n: g[0] for n, g in geometry.items()},
-                           cam_from_world={n: g[1] for n, g in geometry.items()},
-                           task=self.sim.task.instruction, env_obs=env_obs, step=step)
+        obs = Observation(images=images, intrinsics={n: g[0] for n, g in geometry.items()},
+                          cam_from_world={n: g[1] for n, g in geometry.items()},
+                          task=self.sim.task.instruction, env_obs=env_obs, step=step)
+        if self.training_geometry is not None:
+            obs.ray_intrinsics = {**obs.intrinsics, **{n: g[0] for n, g in self.training_geometry.items()}}
+            obs.ray_cam_from_world = {**obs.cam_from_world, **{n: g[1] for n, g in self.training_geometry.items()}}
+        return obs
 
     def look_at(self) -> dict[str, list[float]]:
         """The orbit centres of the perturbed cameras in the rig's frame."""
@@ -290,11 +360,15 @@ def run_episode(session: _Session, policy: ChunkPolicy, condition: str, episode:
 
 def evaluate(policy: ChunkPolicy, task_name: str, episodes: int = 10, conditions: Sequence[str] = CONDITIONS,
              ranges: PerturbRanges = PerturbRanges(), seed: int = 0, max_steps: int | None = None,
-             on_episode: Callable[[EpisodeRecord], None] | None = None) -> EvalResult:
+             on_episode: Callable[[EpisodeRecord], None] | None = None, rays: str = "observed") -> EvalResult:
     """Evaluate ``policy`` on ``task_name`` for ``episodes`` episodes per condition.
 
     ``max_steps`` defaults to twice the task's expert attempt limit (control steps at 20 Hz).
+    ``rays="training"`` is the ray ablation: the images come from the (perturbed) cameras, the
+    rays from the training cameras' K and poses, so a policy that ignores geometry scores the same.
     """
+    if rays not in RAY_MODES:
+        raise EvalError(f"unknown ray mode {rays!r}; choose from {', '.join(RAY_MODES)}")
     task = get_task(task_name, need_expert=False)
     unknown = [c for c in conditions if c not in CONDITIONS]
     if unknown or not conditions:
@@ -303,9 +377,9 @@ def evaluate(policy: ChunkPolicy, task_name: str, episodes: int = 10, conditions
         raise EvalError(f"episodes must be >= 1, got {episodes}")
     limit = max_steps or 2 * task.max_steps
     result = EvalResult(task=task.name, policy=policy.name, episodes=episodes, conditions=list(conditions),
-                        ranges=ranges, seed=seed, max_steps=limit, world_frame=policy.world_frame)
+                        ranges=ranges, seed=seed, max_steps=limit, world_frame=policy.world_frame, rays=rays)
     for condition in conditions:
-        session = _Session(task, policy, condition, ranges, seed)
+        session = _Session(task, policy, condition, ranges, seed, rays)
         try:
             for e in range(episodes):
                 record, first = run_episode(session, policy, condition, e, seed, limit)

@@ -28,14 +28,17 @@ from scipy.spatial.transform import Rotation, Slerp
 from raydata.errors import RaydataError
 
 __all__ = [
+    "CAMERA_ATOL",
     "CV_FROM_GL",
     "Distortion",
     "GeometryError",
+    "bad_cameras",
     "camera_center",
     "center_crop_box",
     "crop_intrinsics",
     "crop_resize_intrinsics",
     "interpolate_transforms",
+    "intrinsics_faults",
     "intrinsics_from_fovy",
     "invert_transform",
     "make_transform",
@@ -47,6 +50,8 @@ __all__ = [
     "project_points",
     "rays_from_camera_directions",
     "resize_intrinsics",
+    "rotation_faults",
+    "transform_faults",
     "transform_from_xyz_quat",
     "undistort_pixels",
     "validate_intrinsics",
@@ -138,53 +143,175 @@ class Distortion:
 # ---------------------------------------------------------------------------------------------------
 
 
+#: The one tolerance of "a valid camera", shared by the writer's checks and ``raydata validate`` (so
+#: whatever the writer accepts validates): how far ``R Rᵀ`` may be from ``I``, a pose's last row from
+#: ``[0, 0, 0, 1]`` and the fixed entries of K from ``[0, fy, cy] / [0, 0, 1]``. float32 round-off of a
+#: real calibration is about 1e-7.
+CAMERA_ATOL = 1e-5
+
+
 def _first_bad(mask: np.ndarray) -> str:
     idx = np.argwhere(mask)
     return "" if idx.size == 0 or idx.shape[1] == 0 else f" at index {tuple(int(i) for i in idx[0])}"
 
 
-def _finite_matrices(value: np.ndarray, size: int, what: str) -> np.ndarray:
-    """``value`` as float64 ``(..., size, size)``, or :class:`GeometryError` on another shape or NaN/inf."""
+def _matrices(value: np.ndarray, size: int, what: str) -> np.ndarray:
     M = np.asarray(value, dtype=np.float64)
-    if M.shape[-2:] != (size, size):
+    if M.ndim < 2 or M.shape[-2:] != (size, size):
         raise GeometryError(f"{what}: expected (..., {size}, {size}), got shape {M.shape}")
-    finite = np.isfinite(M).all(axis=(-2, -1))
-    if not finite.all():
-        raise GeometryError(f"{what}: contains NaN or inf{_first_bad(~finite)}")
     return M
 
 
-def validate_rotation(rotation: np.ndarray, what: str = "rotation", atol: float = 1e-5) -> None:
-    """Raise :class:`GeometryError` unless every ``(..., 3, 3)`` matrix is orthonormal with det +1."""
-    R = _finite_matrices(rotation, 3, what)
+def rotation_faults(rotation: np.ndarray, atol: float = CAMERA_ATOL) -> dict[str, np.ndarray]:
+    """Per matrix, each way a rotation can be invalid.
+
+    Args:
+        rotation: ``(..., 3, 3)``.
+        atol: allowed ``max |R Rᵀ - I|``.
+
+    Returns:
+        ``{reason: mask}``, each mask a bool array of the leading shape ``(...)``; a matrix is valid
+        when no mask is set. A non-finite matrix sets only the first mask.
+
+    >>> faults = rotation_faults(np.stack([np.eye(3), np.diag([1.0, 1.0, -1.0]), 1.1 * np.eye(3)]))
+    >>> for reason, mask in faults.items():
+    ...     print(mask.tolist(), reason)
+    [False, False, False] contains NaN or inf
+    [False, False, True] not orthonormal (max |R Rᵀ - I| > 1e-05)
+    [False, True, False] det < 0, a reflection, not a rotation
+    """
+    R = _matrices(rotation, 3, "rotation")
+    finite = np.isfinite(R).all(axis=(-2, -1))
+    R = np.where(finite[..., None, None], R, np.eye(3))
     err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-2, -1))
-    if (err > atol).any():
-        raise GeometryError(
-            f"{what}: not orthonormal (max |R Rᵀ - I| = {err.max():.3g} > {atol:g}){_first_bad(err > atol)}"
-        )
-    det = np.linalg.det(R)
-    if (det < 0).any():
-        raise GeometryError(f"{what}: det = {det.min():.3g}, a reflection, not a rotation{_first_bad(det < 0)}")
+    return {
+        "contains NaN or inf": ~finite,
+        f"not orthonormal (max |R Rᵀ - I| > {atol:g})": err > atol,
+        "det < 0, a reflection, not a rotation": np.linalg.det(R) < 0,
+    }
 
 
-def validate_transform(transform: np.ndarray, what: str = "transform", atol: float = 1e-5) -> None:
-    """Raise :class:`GeometryError` unless ``(..., 4, 4)`` is a finite rigid transform."""
-    T = _finite_matrices(transform, 4, what)
-    bottom = np.abs(T[..., 3, :] - [0, 0, 0, 1]).max(axis=-1)
-    if (bottom > atol).any():
-        raise GeometryError(f"{what}: last row must be [0, 0, 0, 1]{_first_bad(bottom > atol)}")
-    validate_rotation(T[..., :3, :3], what=f"{what} rotation", atol=atol)
+def transform_faults(transform: np.ndarray, atol: float = CAMERA_ATOL) -> dict[str, np.ndarray]:
+    """Per matrix, each way a rigid transform ``(..., 4, 4)`` can be invalid.
+
+    Args:
+        transform: ``(..., 4, 4)`` ``a_from_b``.
+        atol: the tolerance of the rotation and of the last row ``[0, 0, 0, 1]``.
+
+    Returns:
+        ``{reason: mask}`` with masks of the leading shape ``(...)``, as :func:`rotation_faults`.
+
+    >>> T = np.stack([np.eye(4)] * 3)
+    >>> T[1, 3, 3] = 1 + 5e-6  # float round-off: still valid
+    >>> T[2, 3, 0] = 0.1
+    >>> bad = np.logical_or.reduce(list(transform_faults(T).values()))
+    >>> bad.tolist()
+    [False, False, True]
+    """
+    T = _matrices(transform, 4, "transform")
+    faults = rotation_faults(T[..., :3, :3], atol)
+    finite = np.isfinite(T).all(axis=(-2, -1))
+    bottom = np.abs(np.where(finite[..., None], T[..., 3, :], [0, 0, 0, 1]) - [0, 0, 0, 1]).max(axis=-1)
+    return {"contains NaN or inf": ~finite, "last row must be [0, 0, 0, 1]": bottom > atol,
+            **{reason: mask for reason, mask in faults.items() if reason != "contains NaN or inf"}}
+
+
+def intrinsics_faults(K: np.ndarray, atol: float = CAMERA_ATOL) -> dict[str, np.ndarray]:
+    """Per matrix, each way intrinsics can break the form ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``.
+
+    Args:
+        K: ``(..., 3, 3)`` pixel intrinsics.
+        atol: the tolerance of the fixed entries ``K[1, 0]`` and ``K[2]``.
+
+    Returns:
+        ``{reason: mask}`` with masks of the leading shape ``(...)``; focal lengths must be positive.
+
+    >>> K = np.stack([intrinsics_from_fovy(60, 48, 64)] * 2)
+    >>> K[1, 1, 1] = -K[1, 1, 1]
+    >>> [reason for reason, mask in intrinsics_faults(K).items() if mask[1]]
+    ['focal lengths must be positive']
+    """
+    K = _matrices(K, 3, "intrinsics")
+    finite = np.isfinite(K).all(axis=(-2, -1))
+    K = np.where(finite[..., None, None], K, np.eye(3))
+    form = np.maximum(np.abs(K[..., 2, :] - [0, 0, 1]).max(axis=-1), np.abs(K[..., 1, 0]))
+    return {
+        "contains NaN or inf": ~finite,
+        "focal lengths must be positive": (K[..., 0, 0] <= 0) | (K[..., 1, 1] <= 0),
+        f"must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (within {atol:g})": form > atol,
+    }
+
+
+def bad_cameras(K: np.ndarray | None = None, cam_from_world: np.ndarray | None = None) -> np.ndarray:
+    """Which frames have invalid intrinsics or an invalid pose (either may be left out).
+
+    Args:
+        K: ``(N, 3, 3)`` or None.
+        cam_from_world: ``(N, 4, 4)`` or None.
+
+    Returns:
+        ``(N,)`` bool, True where :func:`intrinsics_faults` or :func:`transform_faults` finds a fault.
+
+    >>> T = np.stack([np.eye(4), np.full((4, 4), np.nan)])
+    >>> bad_cameras(cam_from_world=T).tolist()
+    [False, True]
+    """
+    masks = [*(intrinsics_faults(K).values() if K is not None else ()),
+             *(transform_faults(cam_from_world).values() if cam_from_world is not None else ())]
+    if not masks:
+        raise GeometryError("bad_cameras: give K, cam_from_world or both")
+    return np.asarray(np.logical_or.reduce(masks), dtype=bool)
+
+
+def _raise_first(faults: dict[str, np.ndarray], what: str) -> None:
+    for reason, mask in faults.items():
+        if mask.any():
+            raise GeometryError(f"{what}: {reason}{_first_bad(mask)}")
+
+
+def validate_rotation(rotation: np.ndarray, what: str = "rotation", atol: float = CAMERA_ATOL) -> None:
+    """Raise :class:`GeometryError` naming the first bad index unless every rotation is valid.
+
+    Args:
+        rotation: ``(..., 3, 3)``: finite, orthonormal (``atol``) with det +1.
+        what: the name used in the message.
+
+    >>> validate_rotation(np.diag([1.0, -1.0, 1.0]), "R")
+    Traceback (most recent call last):
+    raydata.geometry.GeometryError: R: det < 0, a reflection, not a rotation
+    """
+    _raise_first(rotation_faults(_matrices(rotation, 3, what), atol), what)
+
+
+def validate_transform(transform: np.ndarray, what: str = "transform", atol: float = CAMERA_ATOL) -> None:
+    """Raise :class:`GeometryError` unless every ``(..., 4, 4)`` is a finite rigid transform.
+
+    Args:
+        transform: ``(..., 4, 4)``; see :func:`transform_faults`.
+        what: the name used in the message.
+
+    >>> batch = np.stack([np.eye(4)] * 3)
+    >>> batch[2, 0, 1] = 0.3
+    >>> validate_transform(batch, "pose")
+    Traceback (most recent call last):
+    raydata.geometry.GeometryError: pose: not orthonormal (max |R Rᵀ - I| > 1e-05) at index (2,)
+    """
+    _raise_first(transform_faults(_matrices(transform, 4, what), atol), what)
 
 
 def validate_intrinsics(K: np.ndarray, what: str = "intrinsics") -> None:
-    """Raise :class:`GeometryError` unless ``(..., 3, 3)`` is an upper-triangular K with f > 0."""
-    K = _finite_matrices(K, 3, what)
-    bad_f = (K[..., 0, 0] <= 0) | (K[..., 1, 1] <= 0)
-    if bad_f.any():
-        raise GeometryError(f"{what}: focal lengths must be positive{_first_bad(bad_f)}")
-    bad_rows = (np.abs(K[..., 2, :] - [0, 0, 1]).max(axis=-1) > 1e-9) | (np.abs(K[..., 1, 0]) > 1e-9)
-    if bad_rows.any():
-        raise GeometryError(f"{what}: must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]{_first_bad(bad_rows)}")
+    """Raise :class:`GeometryError` unless every ``(..., 3, 3)`` K is valid (see :func:`intrinsics_faults`).
+
+    Args:
+        K: ``(..., 3, 3)``.
+        what: the name used in the message.
+
+    >>> validate_intrinsics(intrinsics_from_fovy(60, 48, 64))
+    >>> validate_intrinsics(np.diag([-1.0, 1.0, 1.0]), "K")
+    Traceback (most recent call last):
+    raydata.geometry.GeometryError: K: focal lengths must be positive
+    """
+    _raise_first(intrinsics_faults(_matrices(K, 3, what)), what)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -196,7 +323,20 @@ CV_FROM_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
-    """``a_from_b`` from its rotation ``(..., 3, 3)`` and translation ``(..., 3)`` (metres)."""
+    """``a_from_b`` from its rotation and translation.
+
+    Args:
+        rotation: ``(..., 3, 3)``.
+        translation: ``(..., 3)`` metres; leading dimensions broadcast with ``rotation``'s.
+
+    Returns:
+        ``(..., 4, 4)`` float64 with last row ``[0, 0, 0, 1]``.
+
+    >>> make_transform(np.eye(3), [1.0, 2.0, 3.0])[:3, 3].tolist()
+    [1.0, 2.0, 3.0]
+    >>> make_transform(np.eye(3), np.zeros((5, 3))).shape
+    (5, 4, 4)
+    """
     R = np.asarray(rotation, dtype=np.float64)
     t = np.asarray(translation, dtype=np.float64)
     shape = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
@@ -208,25 +348,70 @@ def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
 
 
 def invert_transform(a_from_b: np.ndarray) -> np.ndarray:
-    """``b_from_a`` of a rigid ``a_from_b`` (exact: Rᵀ and -Rᵀt, no general matrix inverse)."""
+    """``b_from_a`` of a rigid ``a_from_b`` (exact: Rᵀ and -Rᵀt, no general matrix inverse).
+
+    Args:
+        a_from_b: ``(..., 4, 4)`` rigid transforms.
+
+    Returns:
+        ``(..., 4, 4)`` float64 ``b_from_a``.
+
+    >>> T = make_transform(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [1.0, 0.0, 0.0])
+    >>> bool(np.allclose(invert_transform(T) @ T, np.eye(4)))
+    True
+    """
     T = np.asarray(a_from_b, dtype=np.float64)
     Rt = np.swapaxes(T[..., :3, :3], -1, -2)
     return make_transform(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
 
 
 def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
-    """The camera centre in the world, ``o = -Rᵀt``, shape ``(..., 3)``."""
+    """The camera centre in the world, ``o = -Rᵀt``.
+
+    Args:
+        cam_from_world: ``(..., 4, 4)``.
+
+    Returns:
+        ``(..., 3)`` float64 world points (metres).
+
+    >>> (camera_center(make_transform(np.eye(3), [0.0, 0.0, -2.0])) + 0.0).tolist()  # + 0.0: no -0.0
+    [0.0, 0.0, 2.0]
+    """
     T = np.asarray(cam_from_world, dtype=np.float64)
-    return -np.einsum("...ji,...j->...i", T[..., :3, :3], T[..., :3, 3])
+    center: np.ndarray = -np.einsum("...ji,...j->...i", T[..., :3, :3], T[..., :3, 3])
+    return center
 
 
 def opencv_cam_from_opengl_cam(cam_gl_from_world: np.ndarray) -> np.ndarray:
-    """``cam_from_world`` in OpenCV axes from one in OpenGL axes (the map is its own inverse)."""
+    """``cam_from_world`` in OpenCV axes from one in OpenGL axes (the map is its own inverse).
+
+    Args:
+        cam_gl_from_world: ``(..., 4, 4)`` pose of a camera looking along -z with y up.
+
+    Returns:
+        ``(..., 4, 4)`` float64 pose of the same camera with OpenCV axes (+z forward, y down).
+
+    >>> T = opencv_cam_from_opengl_cam(np.eye(4))
+    >>> (T @ [0.0, 0.0, -1.0, 1.0]).tolist()  # a point ahead of the GL camera is at +z in OpenCV
+    [0.0, 0.0, 1.0, 1.0]
+    """
     return CV_FROM_GL @ np.asarray(cam_gl_from_world, dtype=np.float64)
 
 
 def transform_from_xyz_quat(xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
-    """``a_from_b`` from translation and a unit quaternion in ROS order ``(x, y, z, w)``."""
+    """``a_from_b`` from translation and a unit quaternion in ROS order ``(x, y, z, w)``.
+
+    Args:
+        xyz: ``(..., 3)`` metres.
+        quat_xyzw: ``(..., 4)``, normalised here; must be finite and non-zero.
+
+    Returns:
+        ``(..., 4, 4)`` float64.
+
+    >>> T = transform_from_xyz_quat([1.0, 2.0, 3.0], [0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
+    >>> np.round(T[:3, :3] @ [1.0, 0.0, 0.0], 6).tolist()  # 90 degrees about z
+    [0.0, 1.0, 0.0]
+    """
     quat = np.asarray(quat_xyzw, dtype=np.float64)
     norm = np.linalg.norm(quat, axis=-1, keepdims=True)
     if not np.all(np.isfinite(quat)) or np.any(norm < 1e-9):
@@ -236,7 +421,18 @@ def transform_from_xyz_quat(xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarra
 
 
 def xyz_quat_from_transform(a_from_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of :func:`transform_from_xyz_quat`: ``(xyz, quat_xyzw)``."""
+    """Inverse of :func:`transform_from_xyz_quat`.
+
+    Args:
+        a_from_b: ``(..., 4, 4)`` rigid transforms.
+
+    Returns:
+        ``(xyz, quat_xyzw)``: ``(..., 3)`` and ``(..., 4)`` unit quaternions in ROS order.
+
+    >>> xyz, quat = xyz_quat_from_transform(make_transform(np.eye(3), [1.0, 2.0, 3.0]))
+    >>> xyz.tolist(), quat.tolist()
+    ([1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0])
+    """
     T = np.asarray(a_from_b, dtype=np.float64)
     quat = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(T.shape[:-2] + (4,))
     return T[..., :3, 3].copy(), quat
@@ -245,8 +441,18 @@ def xyz_quat_from_transform(a_from_b: np.ndarray) -> tuple[np.ndarray, np.ndarra
 def interpolate_transforms(times: np.ndarray, transforms: np.ndarray, query_times: np.ndarray) -> np.ndarray:
     """Rigid transforms at ``query_times``: linear in translation, slerp in rotation.
 
-    ``times`` must be strictly increasing; queries outside ``[times[0], times[-1]]`` are clamped
-    (a static transform published once is valid for the whole recording).
+    Args:
+        times: ``(N,)`` strictly increasing sample times.
+        transforms: ``(N, 4, 4)`` rigid transforms at ``times``.
+        query_times: any shape ``Q``; outside ``[times[0], times[-1]]`` they are clamped (a static
+            transform published once is valid for the whole recording).
+
+    Returns:
+        ``Q + (4, 4)`` float64.
+
+    >>> T = np.stack([np.eye(4), make_transform(np.eye(3), [2.0, 0.0, 0.0])])
+    >>> interpolate_transforms([0.0, 1.0], T, [0.25, 5.0])[:, 0, 3].tolist()
+    [0.5, 2.0]
     """
     times = np.asarray(times, dtype=np.float64)
     T = np.asarray(transforms, dtype=np.float64)
@@ -270,13 +476,34 @@ def intrinsics_from_fovy(fovy_deg: float, height: int, width: int) -> np.ndarray
 
     MuJoCo puts the principal point at the image centre ``(W/2, H/2)`` in a convention where pixel
     centres sit at half-integers, so under ours it is ``(W/2 - 0.5, H/2 - 0.5)``.
+
+    Args:
+        fovy_deg: vertical field of view in degrees.
+        height, width: image size in pixels.
+
+    Returns:
+        ``(3, 3)`` float64 K.
+
+    >>> intrinsics_from_fovy(90, 100, 200).tolist()
+    [[50.00000000000001, 0.0, 99.5], [0.0, 50.00000000000001, 49.5], [0.0, 0.0, 1.0]]
     """
     f = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2.0)
     return np.array([[f, 0.0, width / 2.0 - 0.5], [0.0, f, height / 2.0 - 0.5], [0.0, 0.0, 1.0]])
 
 
 def crop_intrinsics(K: np.ndarray, x0: float, y0: float) -> np.ndarray:
-    """K after cropping the image at column ``x0``, row ``y0`` (``cx -= x0``, ``cy -= y0``)."""
+    """K after cropping the image at column ``x0``, row ``y0`` (``cx -= x0``, ``cy -= y0``).
+
+    Args:
+        K: ``(..., 3, 3)``.
+        x0, y0: the crop's top-left pixel in the source image.
+
+    Returns:
+        ``(..., 3, 3)`` float64 copy.
+
+    >>> crop_intrinsics(intrinsics_from_fovy(90, 100, 200), 50, 0)[:2, 2].tolist()
+    [49.5, 49.5]
+    """
     K = np.array(K, dtype=np.float64)
     K[..., 0, 2] -= x0
     K[..., 1, 2] -= y0
@@ -287,6 +514,16 @@ def resize_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int,
     """K after resizing an image from ``src_hw`` to ``dst_hw`` (``f *= s``, ``c = (c + 0.5) s - 0.5``).
 
     This matches ``cv2.resize``, which maps destination pixel centres to ``(x + 0.5) / s - 0.5``.
+
+    Args:
+        K: ``(..., 3, 3)``.
+        src_hw, dst_hw: ``(height, width)`` before and after.
+
+    Returns:
+        ``(..., 3, 3)`` float64 copy.
+
+    >>> resize_intrinsics(intrinsics_from_fovy(90, 100, 200), (100, 200), (50, 100))[:2, 2].tolist()
+    [49.5, 24.5]
     """
     K = np.array(K, dtype=np.float64)
     sy, sx = dst_hw[0] / src_hw[0], dst_hw[1] / src_hw[1]
@@ -298,7 +535,17 @@ def resize_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int,
 
 
 def center_crop_box(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> tuple[int, int, int, int]:
-    """The largest centred ``(x0, y0, width, height)`` crop of ``src_hw`` with the aspect of ``dst_hw``."""
+    """The largest centred crop of ``src_hw`` with the aspect of ``dst_hw``.
+
+    Args:
+        src_hw, dst_hw: ``(height, width)`` of the source image and of the wanted output.
+
+    Returns:
+        ``(x0, y0, width, height)`` of the crop in source pixels.
+
+    >>> center_crop_box((480, 640), (256, 256))
+    (80, 0, 480, 480)
+    """
     H, W = src_hw
     h_dst, w_dst = dst_hw
     if W * h_dst > H * w_dst:  # source is wider: crop columns
@@ -311,7 +558,19 @@ def center_crop_box(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> tuple[i
 def crop_resize_intrinsics(
     K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]
 ) -> tuple[np.ndarray, tuple[int, int, int, int]]:
-    """K after the usual centre crop to ``dst_hw``'s aspect then resize to ``dst_hw``; and the crop box."""
+    """K after the usual centre crop to ``dst_hw``'s aspect then resize to ``dst_hw``; and the crop box.
+
+    Args:
+        K: ``(..., 3, 3)`` of the source image.
+        src_hw, dst_hw: ``(height, width)`` before and after.
+
+    Returns:
+        ``(K, (x0, y0, width, height))``: the new ``(..., 3, 3)`` K and the crop of :func:`center_crop_box`.
+
+    >>> K, box = crop_resize_intrinsics(intrinsics_from_fovy(90, 480, 640), (480, 640), (240, 240))
+    >>> box, K[:2, 2].tolist()  # the principal point stays at the centre
+    ((80, 0, 480, 480), [119.5, 119.5])
+    """
     box = center_crop_box(src_hw, dst_hw)
     x0, y0, w, h = box
     return resize_intrinsics(crop_intrinsics(K, x0, y0), (h, w), dst_hw), box
@@ -325,13 +584,26 @@ _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-
 
 
 def undistort_pixels(pixels: np.ndarray, K: np.ndarray, distortion: Distortion | None) -> np.ndarray:
-    """Normalised image coordinates ``(x, y)`` (z = 1) of pixels ``(..., 2)`` of one camera."""
+    """Normalised image coordinates ``(x, y)`` (on the plane z = 1) of pixels of one camera.
+
+    Args:
+        pixels: ``(..., 2)`` ``(u, v)`` pixel coordinates.
+        K: ``(3, 3)``.
+        distortion: the lens model, or None for a pinhole.
+
+    Returns:
+        ``(..., 2)`` float64.
+
+    >>> K = intrinsics_from_fovy(90, 100, 100)
+    >>> np.round(undistort_pixels(np.array([[49.5, 49.5], [99.5, 49.5]]), K, None), 9).tolist()  # centre, edge
+    [[0.0, 0.0], [1.0, 0.0]]
+    """
     pts = np.asarray(pixels, dtype=np.float64)
     K = np.asarray(K, dtype=np.float64)
     flat = pts.reshape(-1, 1, 2)
     if distortion is None:
         xy = (flat[:, 0, :] - K[:2, 2]) @ np.linalg.inv(K[:2, :2]).T
-        return xy.reshape(pts.shape)
+        return np.asarray(xy).reshape(pts.shape)
     if abs(K[0, 1]) > 1e-12:
         # OpenCV's distortion models ignore skew; silently dropping it would bend every ray.
         raise GeometryError("intrinsics with skew are not supported together with lens distortion")
@@ -341,13 +613,28 @@ def undistort_pixels(pixels: np.ndarray, K: np.ndarray, distortion: Distortion |
         xy = cv2.undistortPointsIter(flat, K, distortion.array, None, None, _UNDISTORT_CRITERIA)
     else:  # OpenCV 5 folded the iterative variant into undistortPoints
         xy = cv2.undistortPoints(flat, K, distortion.array, criteria=_UNDISTORT_CRITERIA)
-    return xy.reshape(pts.shape)
+    return np.asarray(xy).reshape(pts.shape)
 
 
 def project_points(
     K: np.ndarray, cam_from_world: np.ndarray, points_world: np.ndarray, distortion: Distortion | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates ``(N, 2)`` and depths ``(N,)`` of world points ``(N, 3)`` in one camera."""
+    """Where world points land in one camera.
+
+    Args:
+        K: ``(3, 3)``.
+        cam_from_world: ``(4, 4)``.
+        points_world: ``(N, 3)`` metres.
+        distortion: the lens model, or None for a pinhole.
+
+    Returns:
+        ``(uv, depth)``: pixel coordinates ``(N, 2)`` and depths along +z ``(N,)``.
+
+    >>> K = intrinsics_from_fovy(90, 100, 100)
+    >>> uv, depth = project_points(K, np.eye(4), np.array([[0.0, 0.0, 2.0], [2.0, 0.0, 2.0]]))
+    >>> uv.tolist(), depth.tolist()
+    ([[49.5, 49.5], [99.5, 49.5]], [2.0, 2.0])
+    """
     X = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
     T = np.asarray(cam_from_world, dtype=np.float64)
     X_cam = X @ T[:3, :3].T + T[:3, 3]
@@ -366,11 +653,25 @@ def project_points(
 def pixel_directions(
     K: np.ndarray, height: int, width: int, distortion: Distortion | None = None
 ) -> np.ndarray:
-    """Unit camera-frame viewing directions of every pixel centre, ``(H, W, 3)`` float64."""
+    """Unit camera-frame viewing directions of every pixel centre.
+
+    Args:
+        K: ``(3, 3)``.
+        height, width: image size in pixels.
+        distortion: the lens model, or None for a pinhole.
+
+    Returns:
+        ``(H, W, 3)`` float64 unit vectors.
+
+    >>> d = pixel_directions(intrinsics_from_fovy(90, 3, 3), 3, 3)
+    >>> d.shape, d[1, 1].tolist()  # the centre pixel looks straight ahead
+    ((3, 3, 3), [0.0, 0.0, 1.0])
+    """
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     xy = undistort_pixels(np.stack([u, v], axis=-1), K, distortion)
     d = np.concatenate([xy, np.ones((height, width, 1))], axis=-1)
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+    unit: np.ndarray = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    return unit
 
 
 @functools.lru_cache(maxsize=64)
@@ -380,7 +681,7 @@ def _pooled_directions_cached(
     K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
     d = pixel_directions(K, height, width, distortion)
     p = patch_size
-    pooled = d.reshape(height // p, p, width // p, p, 3).mean(axis=(1, 3))
+    pooled: np.ndarray = d.reshape(height // p, p, width // p, p, 3).mean(axis=(1, 3))
     pooled.setflags(write=False)
     return pooled
 
@@ -388,10 +689,23 @@ def _pooled_directions_cached(
 def pooled_camera_directions(
     K: np.ndarray, height: int, width: int, patch_size: int, distortion: Distortion | None = None
 ) -> np.ndarray:
-    """Mean of the unit camera-frame directions over each ``p x p`` patch, ``(H/p, W/p, 3)``.
+    """Mean of the unit camera-frame directions over each ``p x p`` patch.
 
     Not renormalised (the paper pools raw ``[d, m]``). Cached per intrinsics: for a fixed K this grid
     is a constant that each frame's pose only rotates.
+
+    Args:
+        K: ``(3, 3)``.
+        height, width: image size, both divisible by ``patch_size``.
+        patch_size: ``p``.
+        distortion: the lens model, or None for a pinhole.
+
+    Returns:
+        ``(H/p, W/p, 3)`` float64, read-only (shared by the cache).
+
+    >>> grid = pooled_camera_directions(intrinsics_from_fovy(60, 32, 48), 32, 48, 16)
+    >>> grid.shape, bool((np.linalg.norm(grid, axis=-1) < 1).all())  # means of unit vectors are shorter
+    ((2, 3, 3), True)
     """
     _check_patch(height, width, patch_size)
     K = np.ascontiguousarray(K, dtype=np.float64)
@@ -406,24 +720,38 @@ def _check_patch(height: int, width: int, patch_size: int) -> None:
         )
 
 
+def _torch_rays_from_camera_directions(directions_cam: Any, cam_from_world: Any) -> Any:
+    """The torch path of :func:`rays_from_camera_directions` (differentiable, on the poses' device)."""
+    import torch
+
+    R = cam_from_world[..., :3, :3]
+    t = cam_from_world[..., :3, 3]
+    origin = -torch.einsum("...ji,...j->...i", R, t)
+    d = torch.einsum("...ji,...hwj->...hwi", R, directions_cam.to(R.dtype))
+    o = origin[..., None, None, :].expand_as(d)
+    return torch.cat([d, torch.cross(o, d, dim=-1)], dim=-1)
+
+
 def rays_from_camera_directions(directions_cam: Any, cam_from_world: Any) -> Any:
-    """Plücker rays ``[d, m]`` (..., 6) from camera-frame directions (..., 3) and ``cam_from_world``.
+    """Plücker rays ``[d, m]`` from camera-frame directions and ``cam_from_world``.
 
-    ``directions_cam`` is a grid ``(h, w, 3)``, or batched ``(N, h, w, 3)`` matching the pose batch
-    ``(N, 4, 4)``; the result is ``(N, h, w, 6)``. Because ``d_world = Rᵀ d_cam`` is linear and the
-    camera centre ``o`` is the same for every pixel, rotating the mean of ``d_cam`` and crossing with
-    ``o`` gives exactly the mean of the per-pixel rays. Works for numpy arrays and torch tensors.
+    Because ``d_world = Rᵀ d_cam`` is linear and the camera centre ``o`` is the same for every pixel,
+    rotating the mean of ``d_cam`` and crossing with ``o`` gives exactly the mean of the per-pixel
+    rays. Works for numpy arrays and torch tensors.
+
+    Args:
+        directions_cam: a grid ``(h, w, 3)``, or batched ``(N, h, w, 3)`` matching the poses.
+        cam_from_world: ``(4, 4)`` or ``(N, 4, 4)``.
+
+    Returns:
+        ``(h, w, 6)`` or ``(N, h, w, 6)``: ``d`` then the moment ``m = o × d``.
+
+    >>> T = make_transform(np.eye(3), [0.0, 0.0, -1.0])  # camera at z = 1 world, looking along +z
+    >>> (rays_from_camera_directions(np.array([[[1.0, 0.0, 0.0]]]), T) + 0.0).tolist()  # + 0.0: no -0.0
+    [[[1.0, 0.0, 0.0, 0.0, 1.0, 0.0]]]
     """
-    is_torch = type(cam_from_world).__module__.startswith("torch")
-    if is_torch:
-        import torch
-
-        R = cam_from_world[..., :3, :3]
-        t = cam_from_world[..., :3, 3]
-        origin = -torch.einsum("...ji,...j->...i", R, t)
-        d = torch.einsum("...ji,...hwj->...hwi", R, directions_cam.to(R.dtype))
-        o = origin[..., None, None, :].expand_as(d)
-        return torch.cat([d, torch.cross(o, d, dim=-1)], dim=-1)
+    if type(cam_from_world).__module__.startswith("torch"):
+        return _torch_rays_from_camera_directions(directions_cam, cam_from_world)
     T = np.asarray(cam_from_world, dtype=np.float64)
     dirs = np.asarray(directions_cam, dtype=np.float64)
     grid = dirs.shape[-3:-1]
@@ -465,7 +793,21 @@ def plucker_rays(
     width: int,
     distortion: Distortion | None = None,
 ) -> np.ndarray:
-    """Full-resolution Plücker rays ``(..., H, W, 6)`` float64 of every pixel centre."""
+    """Full-resolution Plücker rays of every pixel centre.
+
+    Args:
+        K: ``(..., 3, 3)``, broadcasting with the poses.
+        cam_from_world: ``(..., 4, 4)``, validated (:func:`validate_transform`).
+        height, width: image size in pixels.
+        distortion: the lens model, or None for a pinhole.
+
+    Returns:
+        ``(..., H, W, 6)`` float64 ``[d, m]``.
+
+    >>> rays = plucker_rays(intrinsics_from_fovy(90, 3, 3), np.eye(4), 3, 3)
+    >>> rays.shape, rays[1, 1].tolist()  # a camera at the origin: every moment is zero
+    ((3, 3, 6), [0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    """
     return _per_camera(K, cam_from_world, lambda k: pixel_directions(k, height, width, distortion))
 
 
@@ -478,13 +820,67 @@ def patch_rays(
     distortion: Distortion | None = None,
     dtype: Any = np.float32,
 ) -> np.ndarray:
-    """Patch-pooled Plücker rays ``(..., H/p, W/p, 6)``, equal to average-pooling :func:`plucker_rays`.
+    """Patch-pooled Plücker rays, equal to average-pooling :func:`plucker_rays` over ``p x p`` patches.
 
     The full per-pixel map is never built per frame: the pooled camera-frame directions are computed
     once per distinct K (cached) and each pose rotates them; the moment is ``o × mean(d)``.
+
+    Args:
+        K: ``(..., 3, 3)``, broadcasting with the poses.
+        cam_from_world: ``(..., 4, 4)``, validated (:func:`validate_transform`).
+        height, width: image size, both divisible by ``patch_size``.
+        patch_size: ``p``.
+        distortion: the lens model, or None for a pinhole.
+        dtype: of the result (float32, as stored).
+
+    Returns:
+        ``(..., H/p, W/p, 6)``.
+
+    >>> K, T = intrinsics_from_fovy(60, 32, 48), np.stack([np.eye(4)] * 5)
+    >>> pooled = patch_rays(K, T, 32, 48, 16)
+    >>> pooled.shape, pooled.dtype.name
+    ((5, 2, 3, 6), 'float32')
+    >>> full = plucker_rays(K, T[0], 32, 48).reshape(2, 16, 3, 16, 6).mean(axis=(1, 3))
+    >>> bool(np.allclose(pooled[0], full, atol=1e-6))
+    True
     """
     _check_patch(height, width, patch_size)
     rays = _per_camera(
         K, cam_from_world, lambda k: pooled_camera_directions(k, height, width, patch_size, distortion)
     )
     return rays.astype(dtype, copy=False)
+
+
+def look_at(eye: Any, target: Any, up: Any = (0.0, 0.0, 1.0), roll_rad: float = 0.0) -> np.ndarray:
+    """``cam_from_world`` (4, 4) of an OpenCV camera at ``eye`` looking at ``target`` (metres).
+
+    Args:
+        eye, target: ``(3,)`` world points, the camera centre and a point on its optical axis.
+        up: ``(3,)`` world direction that appears up in the image (image x is perpendicular to it).
+        roll_rad: then turns the camera about its optical axis.
+
+    Returns:
+        ``(4, 4)`` float64 rigid ``cam_from_world``. Raises :class:`GeometryError` when ``eye`` equals
+        ``target`` or the view direction is parallel to ``up`` (the roll is undefined).
+
+    >>> T = look_at([1.0, 0.0, 0.5], [0.0, 0.0, 0.5])
+    >>> bool(np.allclose(T @ [0.0, 0.0, 0.5, 1.0], [0.0, 0.0, 1.0, 1.0]))  # the target, 1 m ahead on +z
+    True
+    >>> bool(np.allclose(T[:3, :3] @ [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]))  # world up is image up (-y)
+    True
+    """
+    eye_ = np.asarray(eye, dtype=np.float64)
+    forward = np.asarray(target, dtype=np.float64) - eye_
+    norm = np.linalg.norm(forward)
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise GeometryError(f"look_at: eye {eye_.tolist()} and target must be distinct finite points")
+    z = forward / norm
+    x = np.cross(z, np.asarray(up, dtype=np.float64))
+    if np.linalg.norm(x) < 1e-9:
+        raise GeometryError("look_at: the view direction is parallel to the up vector")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    cr, sr = np.cos(roll_rad), np.sin(roll_rad)
+    x, y = cr * x + sr * y, -sr * x + cr * y
+    R = np.column_stack([x, y, z])  # world_from_cam rotation
+    return make_transform(R.T, -R.T @ eye_)

@@ -8,7 +8,6 @@ for all time; a dynamic edge only between its first and last sample (plus a tole
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,15 +22,24 @@ class TFError(ConversionError):
 
 @dataclass
 class _Edge:
+    """One parent->child edge. Dynamic samples (``/tf``) and a static transform (``/tf_static``,
+    latest wins) are kept apart: an edge with any dynamic sample is dynamic, so a static message
+    for the same pair never replaces the recorded motion (nor does one dynamic sample at its time
+    turn a static edge into a one-instant edge)."""
+
     parent: str
     child: str
-    static: bool
     times: list[int] = field(default_factory=list)
     transforms: list[np.ndarray] = field(default_factory=list)
+    static_transform: np.ndarray | None = None
     _cache: tuple[np.ndarray, np.ndarray] | None = None
 
+    @property
+    def static(self) -> bool:
+        return not self.times
+
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
-        """Samples sorted by time with duplicate stamps collapsed (the last one published wins)."""
+        """Dynamic samples sorted by time with duplicate stamps collapsed (the last one published wins)."""
         if self._cache is None:
             t = np.asarray(self.times, dtype=np.int64)
             T = np.stack(self.transforms)
@@ -48,18 +56,19 @@ class TFBuffer:
     def __init__(self) -> None:
         self._edges: dict[str, _Edge] = {}  # keyed by child: TF is a tree, each frame has one parent
 
-    def add(self, parent: str, child: str, stamp_ns: int, parent_from_child: np.ndarray, *, static: bool = False) -> None:
+    def add(self, parent: str, child: str, stamp_ns: int, parent_from_child: np.ndarray, *,
+            static: bool = False) -> None:
         edge = self._edges.get(child)
         if edge is None or edge.parent != parent:
             # A re-parented frame keeps its latest parent (tf2 does the same).
-            edge = self._edges[child] = _Edge(parent, child, static)
-        edge.static = edge.static and static
+            edge = self._edges[child] = _Edge(parent, child)
+        T = np.asarray(parent_from_child, dtype=np.float64)
         if static:
-            edge.times, edge.transforms = [0], [np.asarray(parent_from_child, dtype=np.float64)]
+            edge.static_transform = T
         else:
             edge.times.append(int(stamp_ns))
-            edge.transforms.append(np.asarray(parent_from_child, dtype=np.float64))
-        edge._cache = None
+            edge.transforms.append(T)
+            edge._cache = None
 
     @property
     def frames(self) -> set[str]:
@@ -78,9 +87,9 @@ class TFBuffer:
     def roots(self) -> list[str]:
         return sorted({self.root_of(f) for f in self.frames})
 
-    def tree(self) -> dict[str, dict[str, str]]:
+    def tree(self) -> dict[str, dict[str, str | int]]:
         """``{child: {"parent": ..., "kind": "static"|"dynamic", "samples": n}}`` for ``inspect``."""
-        return {c: {"parent": e.parent, "kind": "static" if e.static else "dynamic", "samples": len(e.times)}
+        return {c: {"parent": e.parent, "kind": "static" if e.static else "dynamic", "samples": len(e.times) or 1}
                 for c, e in sorted(self._edges.items())}
 
     def _path(self, target: str, source: str) -> list[tuple[_Edge, bool]]:
@@ -102,11 +111,13 @@ class TFBuffer:
     def _no_path_message(self, target: str, source: str) -> str:
         missing = [f for f in (source, target) if f not in self]
         if missing:
-            return (f"TF has no frame {' or '.join(repr(m) for m in missing)} (frames: {', '.join(sorted(self.frames)) or 'none'})")
+            return (f"TF has no frame {' or '.join(repr(m) for m in missing)} (frames: "
+                    f"{', '.join(sorted(self.frames)) or 'none'})")
         return (f"TF has no path from {source!r} (tree root {self.root_of(source)!r}) to {target!r} "
                 f"(tree root {self.root_of(target)!r})")
 
-    def lookup(self, target: str, source: str, times_ns: np.ndarray, tolerance_ns: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def lookup(self, target: str, source: str, times_ns: np.ndarray,
+               tolerance_ns: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """``target_from_source`` at each time ``(N, 4, 4)`` and a mask of times every edge covers.
 
         A dynamic edge covers ``[first - tolerance, last + tolerance]``; outside it the transform is
@@ -118,12 +129,13 @@ class TFBuffer:
         if target == source:
             return out, ok
         for edge, upward in self._path(target, source):
-            t, T = edge.samples()
-            if edge.static:
-                parent_from_child = np.broadcast_to(T[-1], times.shape + (4, 4))
+            if edge.static_transform is not None and edge.static:
+                parent_from_child = np.broadcast_to(edge.static_transform, times.shape + (4, 4))
             else:
+                t, T = edge.samples()
                 # Interpolate relative to the first sample: float64 ns since 1970 lose sub-µs detail.
-                parent_from_child = interpolate_transforms((t - t[0]).astype(np.float64), T, (times - t[0]).astype(np.float64))
+                parent_from_child = interpolate_transforms((t - t[0]).astype(np.float64), T,
+                                                           (times - t[0]).astype(np.float64))
                 ok &= (times >= t[0] - tolerance_ns) & (times <= t[-1] + tolerance_ns)
             step = parent_from_child if upward else invert_transform(parent_from_child)
             # Walking from source towards target: accumulated = step @ accumulated.

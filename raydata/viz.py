@@ -52,10 +52,10 @@ def _draw_frustum(ax: Any, geometry: CameraGeometry, depth: float, color: str, l
     o = camera_center(pose)
     corners = frustum_corners(K, pose, h, w, depth)
     for p in corners:
-        ax.plot(*zip(o, p), color=color, lw=1, ls=ls, alpha=alpha)
+        ax.plot(*zip(o, p, strict=True), color=color, lw=1, ls=ls, alpha=alpha)
     loop = np.vstack([corners, corners[:1]])
     ax.plot(loop[:, 0], loop[:, 1], loop[:, 2], color=color, lw=1.2, ls=ls, alpha=alpha, label=label)
-    ax.plot(*zip(corners[0], corners[1]), color=color, lw=3, ls=ls, alpha=alpha)  # the image's top edge
+    ax.plot(*zip(corners[0], corners[1], strict=True), color=color, lw=3, ls=ls, alpha=alpha)  # the image's top edge
     ax.scatter(*o, color=color, s=14, alpha=alpha, depthshade=False)
     return corners
 
@@ -93,7 +93,8 @@ def plot_frustums(ax: Any, cameras: dict[str, CameraGeometry], trail: dict[str, 
     axis_len = 0.6 * depth
     for k, c in enumerate(("tab:red", "tab:green", "tab:blue")):
         tip = np.eye(3)[k] * axis_len
-        ax.plot(*zip(np.zeros(3), tip), color=c, lw=2.5, label=f"{world_name} axes (x y z)" if k == 0 else None)
+        ax.plot(*zip(np.zeros(3), tip, strict=True), color=c, lw=2.5,
+                label=f"{world_name} axes (x y z)" if k == 0 else None)
         ax.text(*(tip * 1.15), "xyz"[k], color=c, fontsize=7)
     pts = np.concatenate(points)  # centres, paths and frustum corners
     mid, half = (pts.max(0) + pts.min(0)) / 2, (pts.max(0) - pts.min(0)).max() / 2 * 1.05 + 1e-3
@@ -141,25 +142,96 @@ def save_figure(fig: Any, out: str | Path, dpi: int = 110) -> Path:
     return out
 
 
+#: State keys taken as an end-effector position (the first 3 values), in this order of preference.
+EEF_KEYS = ("robot0_eef_pos", "eef_pos", "ee_pos", "tcp_pos", "eef")
+AXIS_SAMPLES = 24  # points per projected world axis, so lens distortion bends the drawn line
+
+
+def eef_state_key(reader: StoreReader) -> str | None:
+    """The state array holding end-effector positions in the world frame, if the store has one."""
+    dims = {k: int(v.get("dim", 0)) for k, v in reader.info.get("state", {}).items()}
+    for key in EEF_KEYS:
+        if dims.get(key, 0) >= 3:
+            return key
+    return next((k for k in sorted(dims) if "eef_pos" in k and dims[k] >= 3), None)
+
+
+def projection_panel(ax: Any, image: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                     distortion: Any, axis_length: float, eef: np.ndarray | None = None,
+                     eef_now: int = 0, world_name: str = "world", title: str = "projection check") -> None:
+    """Draw ``image`` with the world axes and end-effector path projected through ``K`` and the pose.
+
+    A correct calibration puts the axes' origin on the robot base and the marked end-effector point
+    on the gripper; a wrong K or pose shows as overlays off the objects. ``eef`` is ``(T, 3)`` in
+    the world frame; the point of frame ``eef_now`` (the frame shown) is ringed.
+    """
+    from raydata.geometry import project_points
+
+    h, w = image.shape[:2]
+    ax.imshow(image)
+    origin, depth0 = project_points(K, cam_from_world, np.zeros((1, 3)), distortion)
+    (u0, v0), inside = origin[0], depth0[0] > 0 and -0.5 <= origin[0, 0] <= w - 0.5 and -0.5 <= origin[0, 1] <= h - 0.5
+    if not inside:  # say so, or an empty panel reads as "no overlay drawn"
+        where = "behind the camera" if depth0[0] <= 0 else f"off-image at ({u0:.0f}, {v0:.0f})"
+        ax.text(0.5, 0.96, f"{world_name} origin {where}", transform=ax.transAxes, ha="center", va="top",
+                fontsize=5, color="white", bbox={"facecolor": "black", "alpha": 0.5, "pad": 1})
+    for k, color in enumerate(("tab:red", "tab:green", "tab:blue")):
+        pts = np.outer(np.linspace(0, axis_length, AXIS_SAMPLES), np.eye(3)[k])
+        uv, depth = project_points(K, cam_from_world, pts, distortion)
+        uv = np.where(depth[:, None] > 1e-6, uv, np.nan)
+        ax.plot(uv[:, 0], uv[:, 1], color=color, lw=2.2,
+                label=f"{world_name} axes ({axis_length:.2f} m)" if k == 0 else None)
+    if eef is not None and len(eef):
+        uv, depth = project_points(K, cam_from_world, eef, distortion)
+        uv = np.where(depth[:, None] > 1e-6, uv, np.nan)
+        ax.plot(uv[:, 0], uv[:, 1], color="yellow", lw=1.2, marker=".", ms=3, label="end effector path")
+        ax.scatter(uv[eef_now, 0], uv[eef_now, 1], s=90, facecolors="none", edgecolors="magenta", lw=1.8,
+                   label=f"end effector t={eef_now}")
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize=7)
+    ax.legend(loc="lower left", fontsize=5, framealpha=0.7)
+
+
 def contact_sheet(url: str | Path, out: str | Path, episode: int = 0, frames_per_camera: int = 3) -> Path:
-    """Write a PNG: per camera, frames of ``episode`` beside the colour-coded ray map of the first,
-    and a 3D plot of every camera's frustum (first frame) in the world frame. Returns ``out``."""
-    reader = StoreReader(str(url))
+    """Write a PNG: per camera, frames of ``episode``, the colour-coded ray map of the first and a
+    projection check (world axes at the robot base and, where the store has them, end-effector
+    positions projected with the camera's K and pose), beside a 3D plot of every camera's frustum
+    (first frame) in the world frame. Returns ``out``."""
+    from raydata.dataset import open_store
+
+    reader = open_store(str(url))  # a store or a dataset of shards
+    if reader.num_episodes == 0:
+        from raydata.errors import StoreError
+
+        raise StoreError(f"{url}: the store has no committed episodes to draw")
     start, stop = reader.episode_range(episode)
     picks = np.linspace(start, stop - 1, frames_per_camera).round().astype(int)
     cams = list(reader.cameras)
     rows = max(len(cams), 2)
-    fig = new_figure((2.0 * (frames_per_camera + 1) + 2.3 * rows, 2.1 * rows))
-    grid = fig.add_gridspec(rows, frames_per_camera + 1 + rows)
+    cols = frames_per_camera + 2
+    fig = new_figure((2.0 * cols + 2.3 * rows, 2.1 * rows))
+    grid = fig.add_gridspec(rows, cols + rows)
     geometry: dict[str, CameraGeometry] = {}
     trail: dict[str, np.ndarray] = {}
+    world = reader.info.get("world_frame") or "world"
+    eef_key = eef_state_key(reader)
+    eef = reader.lowdim(fmt.state_array(eef_key))[start:stop, :3].astype(np.float64) if eef_key else None
+    calibrated = [c for c in cams if reader.cameras[c].get("calibrated")]
+    poses0 = {c: reader.read(fmt.camera_array(c, "cam_from_world"), start, start + 1)[0] for c in calibrated}
+    distances = [float(np.linalg.norm(camera_center(p))) for p in poses0.values()]
+    axis_length = 0.2 * float(np.median(distances)) if distances else 0.1
     for row, cam in enumerate(cams):
         info = reader.cameras[cam]
         h, w = info["height"], info["width"]
+        first = None
         for col, f in enumerate(picks):
-            image_panel(fig, grid[row, col], reader.read(fmt.camera_array(cam, "rgb"), int(f), int(f) + 1)[0],
-                        f"{cam} t={f - start}" if col == 0 else f"t={f - start}")
-        if info.get("calibrated"):
+            image = reader.read(fmt.camera_array(cam, "rgb"), int(f), int(f) + 1)[0]
+            first = image if first is None else first
+            image_panel(fig, grid[row, col], image, f"{cam} t={f - start}" if col == 0 else f"t={f - start}")
+        if cam in calibrated:
             image_panel(fig, grid[row, frames_per_camera], ray_map_rgb(reader.rays(cam, start, start + 1)[0], (h, w)),
                         "ray directions")
             K = reader.read(fmt.camera_array(cam, "intrinsics"), start, start + 1)[0]
@@ -167,9 +239,16 @@ def contact_sheet(url: str | Path, out: str | Path, episode: int = 0, frames_per
             geometry[cam] = (K, poses[0], h, w)
             if info.get("mount") == "eye_in_hand":
                 trail[cam] = poses
+            assert first is not None  # picks is never empty
+            projection_panel(fig.add_subplot(grid[row, frames_per_camera + 1]), first, K, poses[0],
+                             reader.camera_info(cam).distortion, axis_length, eef, 0, world,
+                             f"projection check ({eef_key or 'no end-effector state'})")
+        else:
+            ax = fig.add_subplot(grid[row, frames_per_camera])
+            ax.axis("off")
+            ax.text(0.5, 0.5, "uncalibrated:\nno rays, no projection", ha="center", va="center", fontsize=7)
     if geometry:
-        world = reader.info.get("world_frame", "world")
-        ax3 = fig.add_subplot(grid[:, frames_per_camera + 1 :], projection="3d")
+        ax3 = fig.add_subplot(grid[:, cols:], projection="3d")
         plot_frustums(ax3, geometry, trail=trail, world_name=world)
         ax3.set_title(f"cameras at t=0, world frame {world}", fontsize=8)
     task = reader.episode_task(episode)

@@ -42,7 +42,8 @@ def rgb(gray: np.ndarray) -> np.ndarray:
 
 
 def board_args(spec: BoardSpec, extra: list[str]) -> list[str]:
-    return ["--board", spec.kind, "--cols", str(spec.cols), "--rows", str(spec.rows), "--spacing", str(spec.spacing), *extra]
+    return ["--board", spec.kind, "--cols", str(spec.cols), "--rows", str(spec.rows), "--spacing", str(spec.spacing),
+            *extra]
 
 
 def board_views(spec: BoardSpec, n: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -51,7 +52,8 @@ def board_views(spec: BoardSpec, n: int, rng: np.random.Generator) -> list[np.nd
     texture, size = board_texture(spec)
     images = []
     for _ in range(n):
-        R = Rotation.from_rotvec(np.r_[rng.uniform(-0.6, 0.6, 2), rng.uniform(-0.3, 0.3)]).as_matrix() @ np.diag([1, -1, -1.0])
+        rotvec = np.r_[rng.uniform(-0.6, 0.6, 2), rng.uniform(-0.3, 0.3)]
+        R = Rotation.from_rotvec(rotvec).as_matrix() @ np.diag([1, -1, -1.0])
         cam_from_board = make_transform(R, [rng.uniform(-0.04, 0.04), rng.uniform(-0.03, 0.03), rng.uniform(0.5, 0.65)])
         images.append(render_planar(K_TRUE, SIZE, [(texture, cam_from_board, size)], noise_std=2.0, rng=rng))
     return images
@@ -64,8 +66,9 @@ def gripper_tag_views(n: int, rng: np.random.Generator, *, tag_id: int = 3,
     each view's ``base_from_ee (n, 4, 4)``."""
     images, base_from_ee = [], []
     for _ in range(n):
-        cam_from_target = make_transform(Rotation.from_rotvec(rng.normal(scale=0.3, size=3)).as_matrix() @ np.diag([1, -1, -1.0]),
-                                         [rng.normal(scale=0.04), rng.normal(scale=0.03), 0.4 + rng.normal(scale=0.04)])
+        R = Rotation.from_rotvec(rng.normal(scale=0.3, size=3)).as_matrix() @ np.diag([1, -1, -1.0])
+        cam_from_target = make_transform(R, [rng.normal(scale=0.04), rng.normal(scale=0.03),
+                                             0.4 + rng.normal(scale=0.04)])
         images.append(render_planar(K, SIZE, [(tag_texture("tag36h11", tag_id)[0], cam_from_target, 0.06)],
                                     noise_std=noise_std, rng=rng))
         base_from_ee.append(invert_transform(CAM_FROM_WORLD) @ cam_from_target @ invert_transform(EE_FROM_TARGET))

@@ -22,3 +22,4 @@ if __name__ == "__main__":
             with writer.episode(episode.source_id, episode.task, episode.cameras) as ep:
                 for start in range(0, LENGTH, BATCH):
                     ep.append(slice_frames(episode.frames, start, start + BATCH))
+            print("committed", i, flush=True)  # lets a slow store's test kill within a later episode

@@ -10,9 +10,10 @@ exact and the wrist's cam_from_world at any time is known in closed form. A lead
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -91,22 +92,28 @@ def scene_events(*, include: set[str] | None = None, camera_info_size: tuple[int
                  wrist_distortion: tuple[str, list[float]] = D_WRIST) -> list[Event]:
     """The recording as time-ordered events (``include`` limits the kinds; bad-input knobs too)."""
     ev: list[Event] = []
-    for k, t in enumerate(range(T0, T0 + int(1.3e9), 20_000_000)):  # TF and joints at 50 Hz
+    for t in range(T0, T0 + int(1.3e9), 20_000_000):  # TF and joints at 50 Hz
         ts = (t - T0) / 1e9
         ev.append(Event("/tf", "tf", t, {"transforms": [("base", "ee", t, base_from_ee(ts))]}))
         ev.append(Event("/leader/joint_states", "joints", t, {"names": JOINTS, "position": leader(ts)}))
-        ev.append(Event("/follower/joint_states", "joints", t + 1000, {"names": JOINTS, "position": follower((t + 1000 - T0) / 1e9)}))
+        ev.append(Event("/follower/joint_states", "joints", t + 1000,
+                        {"names": JOINTS, "position": follower((t + 1000 - T0) / 1e9)}))
         ev.append(Event("/leader/gripper", "float", t, {"value": float(gripper(ts))}))
     ev.append(Event("/tf_static", "tf", T0, {"transforms": [("base", "front_optical", T0, BASE_FROM_FRONT),
                                                              ("ee", "wrist_optical", T0, EE_FROM_WRIST)]}))
     for i, t in enumerate(image_times_ns()):
         stamp = int(t) if not (swap_stamps and i == 5) else int(t) - 300_000_000
-        ev.append(Event("/front/image/compressed", "png", int(t), {"frame_id": "front_optical", "stamp": stamp, "rgb": picture("front", i)}))
-        ev.append(Event("/wrist/image_raw", "raw", int(t) + 2_000_000, {"frame_id": "wrist_optical", "stamp": int(t) + 2_000_000, "rgb": picture("wrist", i),
+        ev.append(Event("/front/image/compressed", "png", int(t),
+                        {"frame_id": "front_optical", "stamp": stamp, "rgb": picture("front", i)}))
+        ev.append(Event("/wrist/image_raw", "raw", int(t) + 2_000_000,
+                        {"frame_id": "wrist_optical", "stamp": int(t) + 2_000_000, "rgb": picture("wrist", i),
                                                                          "encoding": wrist_encoding}))
         if i == 0:
-            ev.append(Event("/front/camera_info", "info", int(t), {"frame_id": "front_optical", "K": K_FRONT, "D": ("plumb_bob", [0.0] * 5), "hw": camera_info_size}))
-            ev.append(Event("/wrist/camera_info", "info", int(t), {"frame_id": "wrist_optical", "K": K_WRIST, "D": wrist_distortion, "hw": (H, W)}))
+            ev.append(Event("/front/camera_info", "info", int(t),
+                            {"frame_id": "front_optical", "K": K_FRONT, "D": ("plumb_bob", [0.0] * 5),
+                             "hw": camera_info_size}))
+            ev.append(Event("/wrist/camera_info", "info", int(t),
+                            {"frame_id": "wrist_optical", "K": K_WRIST, "D": wrist_distortion, "hw": (H, W)}))
     ev.sort(key=lambda e: e.t_ns)
     return [e for e in ev if include is None or e.kind in include]
 
@@ -268,7 +275,8 @@ def write_ros1_mcap(path: Path, events: list[Event]) -> Path:
         for e in events:
             msgtype, msg = ros_message(ts, e, ros1=True)
             if e.topic not in channels:
-                sid = w.register_schema(msgtype.replace("/msg/", "/"), "ros1msg", ts.generate_msgdef(msgtype)[0].encode())
+                sid = w.register_schema(msgtype.replace("/msg/", "/"), "ros1msg",
+                                        ts.generate_msgdef(msgtype)[0].encode())
                 channels[e.topic] = w.register_channel(e.topic, "ros1", sid)
             w.add_message(channels[e.topic], e.t_ns, ts.serialize_ros1(msg, msgtype), e.t_ns)
         w.finish()
@@ -334,7 +342,8 @@ def foxglove_message(e: Event) -> Any | None:
         return CompressedImage(timestamp=stamp(d["stamp"]), frame_id=d["frame_id"], format="png", data=png(d["rgb"]))
     if e.kind == "raw":
         data, step, _ = encode_raw(d["rgb"], d["encoding"])
-        return RawImage(timestamp=stamp(d["stamp"]), frame_id=d["frame_id"], width=W, height=H, encoding=d["encoding"], step=step, data=data)
+        return RawImage(timestamp=stamp(d["stamp"]), frame_id=d["frame_id"], width=W, height=H, encoding=d["encoding"],
+                        step=step, data=data)
     if e.kind == "info":
         h, w = d["hw"]
         return CameraCalibration(timestamp=stamp(e.t_ns), frame_id=d["frame_id"], width=w, height=h,
@@ -384,7 +393,7 @@ def _json_timestamps(msg: Any, body: dict[str, Any]) -> None:
     """
     if "timestamp" in body:
         body["timestamp"] = {"sec": msg.timestamp.seconds, "nsec": msg.timestamp.nanos}
-    for sub, item in zip(body.get("transforms", []), getattr(msg, "transforms", [])):
+    for sub, item in zip(body.get("transforms", []), getattr(msg, "transforms", []), strict=True):
         _json_timestamps(item, sub)
 
 

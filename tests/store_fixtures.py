@@ -57,5 +57,6 @@ def slice_frames(frames: Frames, start: int, stop: int) -> Frames:
         timestamp=frames.timestamp[start:stop],
         action=frames.action[start:stop],
         state={k: v[start:stop] for k, v in frames.state.items()},
-        cameras={c: CameraFrames(f.rgb[start:stop], cut(f.intrinsics), cut(f.cam_from_world)) for c, f in frames.cameras.items()},
+        cameras={c: CameraFrames(f.rgb[start:stop], cut(f.intrinsics), cut(f.cam_from_world))
+                 for c, f in frames.cameras.items()},
     )

@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import yaml
+from calib_fixtures import CAM_FROM_WORLD, LAYOUT, SIZE, K, intrinsics_file, layout_file, pose_errors
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from calib_fixtures import CAM_FROM_WORLD, LAYOUT, SIZE, K, intrinsics_file, layout_file, pose_errors
-from conftest import corpus_path
 from raydata.calib import CalibrationError, CalibrationFileError, DetectionError
 from raydata.calib.apriltag import Tag, TagLayout, detect_tags, load_tag_layout, tag_corners, tag_pose_candidates
 from raydata.calib.static import calibrate_static_camera
@@ -33,7 +34,8 @@ def _errors(T: np.ndarray) -> tuple[float, float]:
 
 
 def test_detected_corners_match_projection_subpixel() -> None:
-    cam_from_tag = make_transform(Rotation.from_rotvec([0.3, -0.2, 0.4]).as_matrix() @ np.diag([1, -1, -1.0]), [0.01, -0.02, 0.45])
+    cam_from_tag = make_transform(Rotation.from_rotvec([0.3, -0.2, 0.4]).as_matrix() @ np.diag([1, -1, -1.0]),
+                                  [0.01, -0.02, 0.45])
     image = render_planar(K, SIZE, [(tag_texture("tag36h11", 7)[0], cam_from_tag, 0.1)])
     (det,) = detect_tags(image)
     truth, _ = project_points(K, cam_from_tag, tag_corners(0.1))
@@ -88,7 +90,8 @@ def test_cli_simplest_call_as_written(tmp_path) -> None:
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     cam = out["cameras"]["images"]
-    for key in ("K", "distortion_model", "distortion", "cam_from_world", "reprojection_rms_px", "frames_used", "frames_rejected"):
+    for key in ("K", "distortion_model", "distortion", "cam_from_world", "reprojection_rms_px", "frames_used",
+                "frames_rejected"):
         assert key in cam
     assert cam["frames_used"] == 2 and cam["frames_rejected"] == 0 and cam["distortion_model"] == "none"
     assert _errors(np.asarray(cam["cam_from_world"]))[0] < 1.0
@@ -98,8 +101,9 @@ def test_report_png_shows_the_calibrations_own_residuals(tmp_path) -> None:
     frames = _frames(3)
     frames[2] = ("shifted.png", np.roll(frames[2][1], 2, axis=1))  # 2 px off: its residuals must show in the report
     folder = _write_inputs(tmp_path, frames)
-    res = CliRunner().invoke(main, ["calibrate", "--apriltag", "--images", str(folder), "--tags", str(tmp_path / "layout.yaml"),
-                                    "--intrinsics", str(tmp_path / "camera_info.yaml"), "--report", str(tmp_path / "rep")])
+    res = CliRunner().invoke(main, ["calibrate", "--apriltag", "--images", str(folder), "--tags",
+                                    str(tmp_path / "layout.yaml"), "--intrinsics", str(tmp_path / "camera_info.yaml"),
+                                    "--report", str(tmp_path / "rep")])
     assert res.exit_code == 0, res.output
     png = cv2.imread(str(tmp_path / "rep" / "images_calibration.png"))
     assert png is not None and png.shape[0] > 600 and png.shape[1] > 900
@@ -114,8 +118,9 @@ def test_report_png_shows_the_calibrations_own_residuals(tmp_path) -> None:
 def test_cli_no_tag_detected_names_the_frames(tmp_path) -> None:
     blank = [(f"empty{k}.png", np.full((480, 640), 128, np.uint8)) for k in range(2)]
     folder = _write_inputs(tmp_path, blank)
-    res = CliRunner().invoke(main, ["calibrate", "--apriltag", "--images", str(folder), "--tags", str(tmp_path / "layout.yaml"),
-                                    "--intrinsics", str(tmp_path / "camera_info.yaml"), "--json"])
+    res = CliRunner().invoke(main, ["calibrate", "--apriltag", "--images", str(folder), "--tags",
+                                    str(tmp_path / "layout.yaml"), "--intrinsics", str(tmp_path / "camera_info.yaml"),
+                                    "--json"])
     assert res.exit_code == 1
     assert "empty0.png" in res.output and "empty1.png" in res.output and "no tag36h11 tag" in res.output
 
@@ -133,10 +138,12 @@ def test_inconsistent_image_sizes() -> None:
 
 
 @pytest.mark.parametrize("text,match", [
-    ("family: tag36h11\ntags: {0: {world_from_tag: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n", "tag 0: size missing"),
+    ("family: tag36h11\ntags: {0: {world_from_tag: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n",
+     "tag 0: size missing"),
     ("family: tag36h11\ntags: {600: {size: 0.05}}\n", "unknown tag id 600: family tag36h11 has ids 0..586"),
     ("family: tag99h1\ntags: {0: {size: 0.05}}\n", "unknown tag family"),
-    ("family: tag36h11\ntags: {0: {size: 0.05, world_from_tag: [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n", "world_from_tag"),
+    ("family: tag36h11\ntags: {0: {size: 0.05, world_from_tag: [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n",
+     "world_from_tag"),
     ("tags: {}\n", "non-empty 'tags'"),
 ])
 def test_bad_layouts(tmp_path, text: str, match: str) -> None:
@@ -183,7 +190,7 @@ def _cv2_baseline(gray: np.ndarray, K: np.ndarray, size: float) -> np.ndarray | 
 
 
 @pytest.mark.corpus
-def test_pupil_labs_rotation_set_against_its_ground_truth() -> None:
+def test_pupil_labs_rotation_set_against_its_ground_truth(corpus_path: Callable[[str], Path]) -> None:
     """Measured (ours; cv2 baseline within 2.4 mm and 2.7 deg of it in every view it detects, 14/15):
     x 0.287-0.298 m, y -0.015..0 m, z 0.023 m in all 15 views (a constant 27 mm below the stated
     0.05: the mount height in the authors' code does not match the recording); the tag normal's
@@ -216,3 +223,85 @@ def test_pupil_labs_rotation_set_against_its_ground_truth() -> None:
     # Our detector and corner convention are not the cause of the shortfall: plain cv2 agrees.
     gaps = np.asarray(baseline_gap)
     assert gaps[:, 0].max() < 0.005 and gaps[:, 1].max() < 4.0, gaps
+
+
+def _small_tag_views(size_px: float, n: int, seed: int):
+    """Grey images of one tilted tag whose black square is about ``size_px`` wide (blur 0.8, noise 3)."""
+    rng = np.random.default_rng(seed)
+    views = []
+    for _ in range(n):
+        tag_id = int(rng.integers(0, 500))
+        depth = K[0, 0] * 0.05 / size_px
+        R = Rotation.from_rotvec(rng.normal(scale=0.35, size=3)).as_matrix() @ np.diag([1, -1, -1.0])
+        cam_from_tag = make_transform(R, [rng.uniform(-0.25, 0.25) * depth, rng.uniform(-0.2, 0.2) * depth, depth])
+        image = render_planar(K, SIZE, [(tag_texture("tag36h11", tag_id)[0], cam_from_tag, 0.05)],
+                              noise_std=3.0, blur_sigma=0.8, rng=rng)
+        views.append((image, project_points(K, cam_from_tag, tag_corners(0.05))[0], tag_id))
+    return views
+
+
+def test_small_tags_are_found_at_least_as_often_as_plain_cv2_and_more_precisely() -> None:
+    """16-18 px tags: the default detector used to find 4-14 of 30 where plain cv2.aruco finds 14-23
+    (benchmarks/bench_apriltag.py); now it finds more than cv2, with sub-0.4 px median corners."""
+    plain = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11),
+                                    cv2.aruco.DetectorParameters())
+    ours = theirs = 0
+    errors = []
+    views = _small_tag_views(16, 12, seed=160) + _small_tag_views(18, 12, seed=180)
+    for image, truth, tag_id in views:
+        found = {d.id: d.corners for d in detect_tags(image)}
+        _, ids, _ = plain.detectMarkers(image)
+        theirs += ids is not None and tag_id in ids.ravel()
+        if tag_id in found:
+            ours += 1
+            errors.extend(np.linalg.norm(found[tag_id] - truth, axis=1))
+    assert ours >= theirs and ours >= 0.6 * len(views), (ours, theirs)
+    assert np.median(errors) < 0.4, np.median(errors)
+
+
+@pytest.mark.corpus
+def test_every_decodable_tag_in_the_apriltag_projects_photos_is_found(corpus_path: Callable[[str], Path]) -> None:
+    """The pupil-labs/apriltags test photos hold 20 tags cv2.aruco can decode (the union over its
+    settings); plain cv2.aruco finds 19, raydata's detector before this one 19 (it lost the 17 px tag 328)."""
+    root = corpus_path("apriltag/pupil-labs_apriltags/test")
+    found = {p.name: sorted(d.id for d in detect_tags(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)))
+             for p in sorted(root.glob("*.png"))}
+    assert found.pop("test_image.png") == [60, 82, 318, 328, 387]
+    assert len(found) == 15 and all(ids == [76] for ids in found.values()), found
+
+
+def test_two_frames_that_disagree_use_the_better_one() -> None:
+    """A frame from where the camera was and a noisier one after it moved: each explains only itself,
+    so the consensus is the one that fits best, and the other is rejected with its number."""
+    rng = np.random.default_rng(5)
+    good = ("good.png", render_tags(K, SIZE, LAYOUT, CAM_FROM_WORLD))
+    moved = ("moved.png", render_tags(K, SIZE, LAYOUT, look_at([0.05, -0.4, 0.4], [0.1, 0.1, 0.0]),
+                                      noise_std=12.0, blur_sigma=1.5, rng=rng))
+    for frames in ([good, moved], [moved, good]):
+        result = calibrate_static_camera(frames, LAYOUT, K, None)
+        assert result.frames_used == ["good.png"] and "moved.png" in result.frames_rejected
+        assert _errors(result.cam_from_world)[0] < 1.0
+
+
+@pytest.mark.parametrize("max_rms", [0.2, 0.25, 0.3, 0.35])
+def test_no_frame_used_is_above_max_rms(max_rms: float) -> None:
+    """Frames of rising noise: every frame kept is within --max-rms after the final refinement."""
+    rng = np.random.default_rng(0)
+    frames = [(f"n{k}.png",
+               render_tags(K, SIZE, LAYOUT, CAM_FROM_WORLD, noise_std=12.0 * (1 + k), blur_sigma=1.5, rng=rng))
+              for k in range(4)]
+    result = calibrate_static_camera(frames, LAYOUT, K, None, max_rms_px=max_rms)
+    assert result.frames_used and max(result.per_frame_rms_px.values()) <= max_rms, result.per_frame_rms_px
+    assert set(result.frames_used) | set(result.frames_rejected) == {name for name, _ in frames}
+
+
+def test_cli_fails_when_no_frame_is_within_max_rms(tmp_path) -> None:
+    rng = np.random.default_rng(1)
+    frames = [(f"f{k}.png", render_tags(K, SIZE, LAYOUT, CAM_FROM_WORLD, noise_std=20.0, blur_sigma=1.5, rng=rng))
+              for k in range(2)]
+    folder = _write_inputs(tmp_path, frames)
+    result = CliRunner().invoke(main, ["calibrate", "--apriltag", "--images", str(folder), "--tags",
+                                       str(tmp_path / "layout.yaml"), "--intrinsics",
+                                       str(tmp_path / "camera_info.yaml"), "--max-rms", "0.01", "--json"])
+    assert result.exit_code == 1 and "--max-rms 0.01" in result.output and "Traceback" not in result.output
+    assert "f0.png" in result.output and "f1.png" in result.output

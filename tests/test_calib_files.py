@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
+
 import numpy as np
 import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from conftest import corpus_path
-from raydata.calib import CalibrationFileError, CameraCalibration, detect_format, load_calibration_file, save_calibration_file
+from raydata.calib import (
+    CalibrationFileError,
+    CameraCalibration,
+    detect_format,
+    load_calibration_file,
+    save_calibration_file,
+)
 from raydata.calib.files import FORMATS
 from raydata.geometry import Distortion, make_transform
 
@@ -16,7 +24,7 @@ KALIBR = "calib_yaml/ethz-asl_kalibr_PR-merge/working_directory"
 
 
 @pytest.mark.corpus
-def test_ros_camera_info_yaml_real_file() -> None:
+def test_ros_camera_info_yaml_real_file(corpus_path: Callable[[str], Path]) -> None:
     path = corpus_path("calib_yaml/UbiquityRobotics_raspicam_node/camera_info/camerav2_1280x960.yaml")
     assert detect_format(path) == "ros"
     (cal,) = load_calibration_file(path)
@@ -31,7 +39,7 @@ def test_ros_camera_info_yaml_real_file() -> None:
 
 @pytest.mark.corpus
 @pytest.mark.parametrize("name,n", [("calib5.ini", 5), ("calib8.ini", 8)])
-def test_ros_ini_real_files(name: str, n: int) -> None:
+def test_ros_ini_real_files(name: str, n: int, corpus_path: Callable[[str], Path]) -> None:
     path = corpus_path(f"calib_yaml/ros-perception_image_common/camera_calibration_parsers/test/{name}")
     (cal,) = load_calibration_file(path)
     assert (cal.name, cal.height, cal.width) == ("mono_left", 480, 640)
@@ -42,7 +50,7 @@ def test_ros_ini_real_files(name: str, n: int) -> None:
 
 
 @pytest.mark.corpus
-def test_kalibr_camchain_real_file() -> None:
+def test_kalibr_camchain_real_file(corpus_path: Callable[[str], Path]) -> None:
     (cal,) = load_calibration_file(corpus_path(f"{KALIBR}/camchain-camera.yaml"))
     assert detect_format(corpus_path(f"{KALIBR}/camchain-camera.yaml")) == "kalibr"
     assert (cal.name, cal.height, cal.width) == ("cam0", 480, 640)
@@ -55,23 +63,25 @@ def test_kalibr_camchain_real_file() -> None:
 
 
 @pytest.mark.corpus
-def test_kalibr_camchain_imucam_real_file() -> None:
+def test_kalibr_camchain_imucam_real_file(corpus_path: Callable[[str], Path]) -> None:
     (cal,) = load_calibration_file(corpus_path(f"{KALIBR}/camchain-imucam-camera_imu.yaml"))
     assert cal.extra["world_frame"] == "imu"
     assert cal.cam_from_world[0, 0] == pytest.approx(-0.9995184472361309)
-    np.testing.assert_allclose(cal.cam_from_world[:3, 3], [0.04246317973602691, 0.0005184030993907625, -0.015973750407470507])
+    np.testing.assert_allclose(cal.cam_from_world[:3, 3],
+                               [0.04246317973602691, 0.0005184030993907625, -0.015973750407470507])
     assert cal.extra["timeshift_cam_imu"] == pytest.approx(-0.005869528576852833)
     assert cal.K[0, 0] == pytest.approx(274.51623038381354)
 
 
 @pytest.mark.corpus
-def test_non_camera_kalibr_files_are_refused_by_name() -> None:
+def test_non_camera_kalibr_files_are_refused_by_name(corpus_path: Callable[[str], Path]) -> None:
     path = corpus_path(f"{KALIBR}/imu.yaml")
     with pytest.raises(CalibrationFileError, match="imu.yaml: not a known calibration file"):
         load_calibration_file(path)
 
 
-def _camera(model: str | None = "plumb_bob", coeffs=(0.1, -0.2, 0.001, 0.002, 0.0), pose: bool = True) -> CameraCalibration:
+def _camera(model: str | None = "plumb_bob", coeffs=(0.1, -0.2, 0.001, 0.002, 0.0),
+            pose: bool = True) -> CameraCalibration:
     rng = np.random.default_rng(0)
     T = make_transform(Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), rng.normal(size=3))
     return CameraCalibration(
@@ -134,7 +144,7 @@ def test_kalibr_chain_round_trip(tmp_path) -> None:
     data = yaml.safe_load(path.read_text())
     np.testing.assert_allclose(np.asarray(data["cam1"]["T_cn_cnm1"])[:3, 3], [-0.12, 0, 0], atol=1e-12)
     back = load_calibration_file(path)
-    for a, b in zip(cams, back):
+    for a, b in zip(cams, back, strict=True):
         np.testing.assert_allclose(a.cam_from_world, b.cam_from_world, atol=1e-12)
     # Without T_cam_imu the chain is rooted at cam0 and T_cn_cnm1 still gives the relative pose.
     for c in data.values():
@@ -214,4 +224,4 @@ def test_missing_file_and_unknown_format(tmp_path) -> None:
         load_calibration_file(tmp_path / "nope.yaml")
     with pytest.raises(CalibrationFileError, match="unknown calibration format"):
         save_calibration_file(tmp_path / "x.yaml", _camera(), format="matlab")
-    assert set(FORMATS) == {"raydata", "ros", "ros_ini", "kalibr", "opencv", "easy_handeye"}
+    assert set(FORMATS) == {"raydata", "ros", "ros_ini", "kalibr", "opencv", "easy_handeye", "droid"}

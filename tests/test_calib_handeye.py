@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from conftest import corpus_path
 from raydata.calib import HandEyeError
 from raydata.calib.boards import BoardSpec, calibrate_intrinsics
 from raydata.calib.handeye import calibrate_eye_in_hand, calibrate_eye_to_hand, check_motion, load_robot_poses
@@ -32,7 +34,8 @@ def _views(n: int, rng, cam_from_target_of):
         base_from_ee = cam_from_target_of(cam_from_target)
         uv, _ = project_points(K, cam_from_target, BOARD, DIST)
         poses[f"{i}"] = base_from_ee
-        obs.append(FrameObservation(f"{i}.png", uv + rng.normal(scale=0.2, size=uv.shape), BOARD, np.arange(len(BOARD))))
+        obs.append(FrameObservation(f"{i}.png", uv + rng.normal(scale=0.2, size=uv.shape), BOARD,
+                                    np.arange(len(BOARD))))
     return obs, poses
 
 
@@ -75,7 +78,7 @@ def test_degenerate_motion_is_refused_with_the_spread() -> None:
 
 
 @pytest.mark.corpus
-def test_ros_industrial_wrist_camera_set() -> None:
+def test_ros_industrial_wrist_camera_set(corpus_path: Callable[[str], Path]) -> None:
     root = corpus_path("handeye/ros-industrial_industrial_calibration/examples/data/test_set_10x10")
     intr = calibrate_intrinsics(load_image_folder(root / "images"), BoardSpec("circles", 10, 10, 0.0254))
     # Published (robot_cal_tools camera_intr_calibrated.yaml): fx 542.324, fy 543.515, cx 320.474, cy 226.039.

@@ -13,9 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
-from scipy.spatial.transform import Rotation, Slerp
-
 from calib_fixtures import (
     BOARDS,
     CAM_FROM_EE,
@@ -33,10 +30,13 @@ from calib_fixtures import (
     pose_errors,
     rgb,
 )
+from click.testing import CliRunner
+from ros_fixtures import WRITERS, Event
+from scipy.spatial.transform import Rotation, Slerp
+
 from raydata.calib.synthetic import look_at, render_tags
 from raydata.cli import main
 from raydata.geometry import invert_transform, make_transform
-from ros_fixtures import WRITERS, Event
 
 T0 = 1_700_000_000_000_000_000
 SUFFIX = {"ros2_mcap": ".mcap", "ros1_bag": ".bag", "ros2_bag_sqlite3": "", "ros2_bag_mcap": ""}
@@ -134,12 +134,12 @@ def _wrist_scene(n_views: int = 12) -> tuple[list[Event], dict[str, np.ndarray]]
 
     tf_t = np.arange(0, times[-1] + 1, TF_STEP_NS)
     ev = [Event("/tf", "tf", T0 + int(t), {"transforms": [("base_link", "flange", T0 + int(t), T)]})
-          for t, T in zip(tf_t, flange_at(tf_t))]
+          for t, T in zip(tf_t, flange_at(tf_t), strict=True)]
     ev.append(Event("/tf_static", "tf", T0, {"transforms": [("flange", "tool0", T0, FLANGE_FROM_TOOL),
                                                              ("map", "table", T0, np.eye(4))]}))
     truth = {}
     image_t = times + IMAGE_DELAY_NS
-    for i, (t, flange) in enumerate(zip(image_t, flange_at(image_t))):
+    for i, (t, flange) in enumerate(zip(image_t, flange_at(image_t), strict=True)):
         cam_from_world = CAM_FROM_EE @ invert_transform(flange @ FLANGE_FROM_TOOL)
         truth[f"image {i}"] = cam_from_world
         ev.append(_image(WRIST, T0 + int(t), render_tags(K, SIZE, LAYOUT, cam_from_world)))
@@ -157,7 +157,8 @@ def test_eye_in_hand_with_robot_poses_from_recorded_tf(tmp_path: Path) -> None:
     assert cam["camera"] == "wrist" and cam["method"] == "handeye-eye-in-hand" and "cam_from_world" not in cam
     # The last image is 125 ms after the last TF sample: no pose rather than an extrapolated one.
     assert cam["frames_used"] == 11 and cam["rejected"] == {"image 11": f"TF base_link -> tool0 not recorded at "
-                                                                        f"t = {T0 + 11 * SEGMENT_NS + IMAGE_DELAY_NS} ns"}
+                                                                        f"t = {T0 + 11 * SEGMENT_NS + IMAGE_DELAY_NS} "
+                                                                        "ns"}
     got = np.asarray(cam["cam_from_ee"])
     mm = np.linalg.norm(got[:3, 3] - CAM_FROM_EE[:3, 3]) * 1000
     deg = pose_errors(invert_transform(got), invert_transform(CAM_FROM_EE))[1]
@@ -169,7 +170,7 @@ def test_eye_to_hand_with_a_tag_on_the_gripper_and_tf_poses(tmp_path: Path) -> N
     """The arm stops for each view (two equal TF samples around the image), as in a scripted calibration."""
     images, base_from_ee = gripper_tag_views(12, np.random.default_rng(3), noise_std=3.0)
     events = [_info("/front/camera_info", T0)]
-    for i, (gray, T) in enumerate(zip(images, base_from_ee)):
+    for i, (gray, T) in enumerate(zip(images, base_from_ee, strict=True)):
         t = T0 + i * SEGMENT_NS
         events += [Event("/tf", "tf", t + dt, {"transforms": [("base_link", "tool0", t + dt, T)]})
                    for dt in (-20_000_000, 20_000_000)]
@@ -177,7 +178,8 @@ def test_eye_to_hand_with_a_tag_on_the_gripper_and_tf_poses(tmp_path: Path) -> N
     rec = _write(tmp_path, "ros2_bag_sqlite3", events)
     (tmp_path / "tag.yaml").write_text("family: tag36h11\ntags: {3: {size: 0.06}}\n")
     code, out, err = _invoke("--apriltag", "--mount", "eye-to-hand", "--recording", rec, "--topic", FRONT,
-                             "--tags", str(tmp_path / "tag.yaml"), "--base-frame", "base_link", "--ee-frame", "tool0", "--json")
+                             "--tags", str(tmp_path / "tag.yaml"), "--base-frame", "base_link", "--ee-frame", "tool0",
+                             "--json")
     assert code == 0, err
     cam = _json(out)
     assert cam["method"] == "handeye-eye-to-hand" and cam["frames_used"] == 12 and cam["frames_rejected"] == 0
@@ -188,7 +190,8 @@ def test_eye_to_hand_with_a_tag_on_the_gripper_and_tf_poses(tmp_path: Path) -> N
 
 def test_board_intrinsics_from_a_recording_topic(tmp_path: Path) -> None:
     spec, extra = BOARDS["checkerboard"]
-    events = [_image(FRONT, T0 + i * 100_000_000, gray) for i, gray in enumerate(board_views(spec, 10, np.random.default_rng(1)))]
+    events = [_image(FRONT, T0 + i * 100_000_000,
+                     gray) for i, gray in enumerate(board_views(spec, 10, np.random.default_rng(1)))]
     rec = _write(tmp_path, "ros2_bag_mcap", events)
     code, out, err = _invoke(*board_args(spec, extra), "--recording", rec, "--topic", FRONT, "--json")
     assert code == 0, err
@@ -216,7 +219,8 @@ def test_bad_recording_input_gives_one_clear_error(tmp_path: Path, case: str) ->
             args = ["--apriltag", "--tags", layout, "--topic", "/front/camera_info"]
     else:
         events = [e for e in _wrist_scene(3)[0] if case != "no TF at all" or e.kind != "tf"]
-        frames = {"no TF path": ("map", "tool0"), "no TF frame": ("base_link", "gripper")}.get(case, ("base_link", "tool0"))
+        frames = {"no TF path": ("map", "tool0"),
+                  "no TF frame": ("base_link", "gripper")}.get(case, ("base_link", "tool0"))
         args = ["--apriltag", "--tags", layout, "--topic", WRIST, "--base-frame", frames[0], "--ee-frame", frames[1]]
     rec = _write(tmp_path, "ros2_mcap", events)
     code, out, err = _invoke("--recording", rec, *args, "--json")
@@ -226,7 +230,8 @@ def test_bad_recording_input_gives_one_clear_error(tmp_path: Path, case: str) ->
     message = " ".join(err.split())
     expected = {
         "topic missing": f"topic /cam/image_raw is not in the recording; image topics: {FRONT}",
-        "not an image topic": f"topic /front/camera_info has type sensor_msgs/msg/CameraInfo, not an image; image topics: {FRONT}",
+        "not an image topic": "topic /front/camera_info has type sensor_msgs/msg/CameraInfo, not an image; image "
+                              f"topics: {FRONT}",
         "no camera_info": f"no camera_info topic for {FRONT}",
         "camera_info size": f"camera_info is for 320x240 images but {FRONT} images are 640x480",
         "no TF path": "TF has no path from 'tool0' (tree root 'base_link') to 'map' (tree root 'map')",

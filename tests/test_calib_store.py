@@ -15,8 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from click.testing import CliRunner
-
 from calib_fixtures import (
     CAM_FROM_EE,
     CAM_FROM_WORLD,
@@ -29,6 +27,8 @@ from calib_fixtures import (
     pose_errors,
     rgb,
 )
+from click.testing import CliRunner
+
 from raydata.calib.synthetic import look_at, render_tags
 from raydata.cli import main
 from raydata.geometry import invert_transform, xyz_quat_from_transform
@@ -41,14 +41,16 @@ def _make_store(url: str, images: list[np.ndarray], state: dict[str, np.ndarray]
     frames = Frames(timestamp=np.arange(n, dtype=np.int64) * 100_000_000, action=np.zeros((n, 2), np.float32),
                     state=state or {}, cameras={"front": CameraFrames(rgb=np.stack([rgb(i) for i in images]))})
     with StoreWriter(url, fps=10.0) as writer:
-        writer.append_episode(Episode("synthetic", frames, {"front": CameraInfo(*SIZE, patch_size=16)}, task="calibrate"))
+        writer.append_episode(Episode("synthetic", frames, {"front": CameraInfo(*SIZE, patch_size=16)},
+                                      task="calibrate"))
     return url
 
 
 def _snapshot(url: str) -> dict[str, str]:
     """sha256 of every file in the store: arrays, chunks and attrs."""
     root = Path(url)
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def _calibrate(url: str, *args: str) -> tuple[int, str]:
@@ -69,7 +71,8 @@ def test_static_apriltag_into_store(tmp_path: Path) -> None:
     reader = StoreReader(url)
     info = reader.cameras["front"]
     assert info["calibrated"] and info["has_intrinsics"] and info["has_extrinsics"]
-    np.testing.assert_allclose(reader.lowdim(fmt.camera_array("front", "intrinsics")), np.broadcast_to(K, (3, 3, 3)), atol=1e-4)
+    np.testing.assert_allclose(reader.lowdim(fmt.camera_array("front", "intrinsics")), np.broadcast_to(K, (3, 3, 3)),
+                               atol=1e-4)
     poses = reader.lowdim(fmt.camera_array("front", "cam_from_world"))
     assert poses.shape == (3, 4, 4)
     mm, deg = pose_errors(poses, CAM_FROM_WORLD)
@@ -90,16 +93,19 @@ def test_bad_input_leaves_the_store_unchanged(tmp_path: Path, case: str) -> None
     url = _make_store(str(tmp_path / "s.zarr"), images)
     layout = layout_file(tmp_path)
     if case == "unknown tag id":
-        layout.write_text("family: tag36h11\ntags: {600: {size: 0.08, world_from_tag: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n")
+        layout.write_text("family: tag36h11\ntags: "
+                          "{600: {size: 0.08, world_from_tag: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n")
     elif case == "tag size missing":
         layout.write_text("family: tag36h11\ntags: {0: {world_from_tag: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n")
     elif case == "no frames show the layout":
-        layout.write_text("family: tag36h11\ntags: {42: {size: 0.08, world_from_tag: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n")
+        layout.write_text("family: tag36h11\ntags: "
+                          "{42: {size: 0.08, world_from_tag: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}\n")
     before = _snapshot(url)
     code, out = _calibrate(url, "--apriltag", "--tags", str(layout), "--intrinsics", str(intrinsics_file(tmp_path)))
     assert code == 1
     expected = {"no tag detected": r"frame 0, frame 1", "unknown tag id": "unknown tag id 600",
-                "tag size missing": "tag 0: size missing", "no frames show the layout": r"detected only ids \[0, 1, 2, 3\]"}[case]
+                "tag size missing": "tag 0: size missing",
+                "no frames show the layout": r"detected only ids \[0, 1, 2, 3\]"}[case]
     assert re.search(expected, " ".join(out.split())), out
     assert _snapshot(url) == before
     assert StoreReader(url).cameras["front"]["calibrated"] is False
@@ -114,13 +120,15 @@ def _state(world_from_ee: np.ndarray, layout: int) -> np.ndarray:
     return world_from_ee.reshape(-1, 16).astype(np.float32)
 
 
-def _wrist_views(n: int, rng: np.random.Generator, cam_from_ee: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+def _wrist_views(n: int, rng: np.random.Generator,
+                 cam_from_ee: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     """A wrist camera circling the (fixed) tag board: images, world_from_ee (N, 4, 4) and true cam_from_world."""
     centre = np.array([0.1, 0.1, 0.0])
     truth = []
     for _ in range(n):
         azimuth, elevation = rng.uniform(0, 2 * np.pi), rng.uniform(np.radians(50), np.radians(75))
-        eye = centre + 0.5 * np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
+        eye = centre + 0.5 * np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation),
+                                       np.sin(elevation)])
         truth.append(look_at(eye, centre + rng.normal(scale=0.02, size=3), roll_rad=rng.uniform(-0.5, 0.5)))
     truth = np.stack(truth)
     world_from_ee = invert_transform(truth) @ cam_from_ee  # world_from_cam @ cam_from_ee

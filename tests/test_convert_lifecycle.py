@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).parent))
-import ros_fixtures as F  # noqa: E402
+import ros_fixtures as F
 
 import converters.registry as registry
 import converters.ros.converter as ros_converter
@@ -78,7 +77,8 @@ def test_failed_planning_closes_the_recording(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("fail_at", [0, 5], ids=["before-first-batch", "mid-stream"])
-def test_runner_closes_recordings_whatever_happens(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fail_at: int) -> None:
+def test_runner_closes_recordings_whatever_happens(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                   fail_at: int) -> None:
     """A consumer failing after ``fail_at`` frames (here the progress callback: the episode was
     planned but never read, or read partly) still leaves no recording open; the next one converts."""
     monkeypatch.setattr("converters.ros.converter.BATCH_FRAMES", 5)
@@ -206,7 +206,8 @@ def test_converters_are_built_once_entry_points_included(tmp_path: Path, monkeyp
         assert [c.name for c in first][:2] == ["ros", "robosuite"] and "xyz" in [c.name for c in first]
         (tmp_path / "a.xyz").write_bytes(b"")
         assert [id(c) for c in available_converters()] == [id(c) for c in first]
-        assert converter_for(tmp_path / "a.xyz") is converter_named("xyz") is first[[c.name for c in first].index("xyz")]
+        xyz = first[[c.name for c in first].index("xyz")]
+        assert converter_for(tmp_path / "a.xyz") is converter_named("xyz") is xyz
         assert converter_for(F.write_recording("ros2_mcap", tmp_path)) is first[0]
         import xyz_plugin
 
@@ -235,7 +236,8 @@ def test_convert_accepts_a_plan_and_lists_nothing_again(tmp_path: Path, monkeypa
 
     monkeypatch.setattr(ros_converter.RosConverter, "sources", no_listing)
     seen: list[str] = []
-    summary = convert(plan, str(tmp_path / "o.zarr"), ConvertOptions(size=SIZE), on_source=lambda r: seen.append(r.status))
+    summary = convert(plan, str(tmp_path / "o.zarr"), ConvertOptions(size=SIZE),
+                      on_source=lambda r: seen.append(r.status))
     assert sorted(seen) == ["converted", "failed"] and len(summary.results) == len(plan)
 
 
@@ -258,7 +260,8 @@ def test_cli_sources_bar_has_a_total(tmp_path: Path) -> None:
     mp = pytest.MonkeyPatch()
     mp.setattr(Progress, "update", update)
     try:
-        result = CliRunner().invoke(main, ["convert", *map(str, recs), "-o", str(tmp_path / "o.zarr"), "--size", "32x32"])
+        result = CliRunner().invoke(main,
+                                    ["convert", *map(str, recs), "-o", str(tmp_path / "o.zarr"), "--size", "32x32"])
     finally:
         mp.undo()
     assert result.exit_code == 0, result.output

@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+import ros_fixtures as F
 import yaml
 from click.testing import CliRunner
-
-sys.path.insert(0, str(Path(__file__).parent))
-import ros_fixtures as F  # noqa: E402
-from conftest import corpus_path  # noqa: E402
 
 from converters import ConvertOptions
 from raydata.cli import main
@@ -47,14 +46,16 @@ def expected_K(K: np.ndarray) -> np.ndarray:
     return out
 
 
-def pooled_rays_by_hand(K: np.ndarray, cam_from_world: np.ndarray, distortion: tuple[str, list[float]] | None, p: int = 16) -> np.ndarray:
+def pooled_rays_by_hand(K: np.ndarray, cam_from_world: np.ndarray, distortion: tuple[str, list[float]] | None,
+                        p: int = 16) -> np.ndarray:
     """Per-pixel Plücker rays averaged over p x p patches, from the DESIGN formulas (pinhole case)."""
     v, u = np.mgrid[0 : SIZE[0], 0 : SIZE[1]].astype(np.float64)
     pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1)
     if distortion:  # undistortion is OpenCV's iterative solve: use the geometry module on ground-truth inputs
         from raydata.geometry import Distortion, patch_rays
 
-        return patch_rays(K.astype(np.float32)[None], cam_from_world[None], SIZE[0], SIZE[1], p, Distortion.parse(*distortion))[0]
+        return patch_rays(K.astype(np.float32)[None], cam_from_world[None], SIZE[0], SIZE[1], p,
+                          Distortion.parse(*distortion))[0]
     xy = (np.linalg.inv(K) @ pix.T).T[:, :2]
     R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
     d = (R.T @ np.concatenate([xy, np.ones((len(xy), 1))], 1).T).T
@@ -78,7 +79,8 @@ def test_converted_geometry_equals_ground_truth(tmp_path: Path, fmt_name: str, r
     if foxglove:  # no joint topics in the Foxglove fixture
         recipe.write_text(RECIPE.split("action:")[0])
     out = str(tmp_path / "out.zarr")
-    summary = convert([rec], out, ConvertOptions(size=SIZE, recipe=recipe))
+    # Lossless images: the pixels are compared with the sent ones below.
+    summary = convert([rec], out, ConvertOptions(size=SIZE, recipe=recipe, image_codec="raw"))
     assert not summary.failed, summary.failed[0].error
     assert validate_store(out) == []
     r = StoreReader(out)
@@ -88,7 +90,8 @@ def test_converted_geometry_equals_ground_truth(tmp_path: Path, fmt_name: str, r
     t_s = (t - F.T0) / 1e9
     for cam, K, pose, dist in (("front", F.K_FRONT, np.broadcast_to(F.front_cam_from_world(), (len(t), 4, 4)), None),
                                ("wrist", F.K_WRIST, F.wrist_cam_from_world(t_s + 0.002), F.D_WRIST)):
-        np.testing.assert_allclose(r.lowdim(fmt.camera_array(cam, "intrinsics")), np.broadcast_to(expected_K(K), (len(t), 3, 3)), rtol=1e-6)
+        np.testing.assert_allclose(r.lowdim(fmt.camera_array(cam, "intrinsics")),
+                                   np.broadcast_to(expected_K(K), (len(t), 3, 3)), rtol=1e-6)
         np.testing.assert_allclose(r.lowdim(fmt.camera_array(cam, "cam_from_world")), pose, atol=1e-6)
         rays = r.rays(cam, 0, len(t))
         for i in (0, len(t) - 1):
@@ -129,6 +132,18 @@ def test_auto_detection_and_fixed_fps(tmp_path: Path) -> None:
     assert report["action_names"] == list(F.JOINTS)
 
 
+def test_action_and_state_names_are_stored(tmp_path: Path, recipe: Path) -> None:
+    """The store records the joint names (they were only in the report), in the recipe's order and subset."""
+    rec = F.write_recording("ros2_mcap", tmp_path)
+    out = str(tmp_path / "o.zarr")
+    summary = convert([rec], out, ConvertOptions(size=SIZE, recipe=recipe))
+    assert not summary.failed, summary.failed[0].error
+    info = StoreReader(out).info
+    assert info["action"]["names"] == [*F.JOINTS, "leader_gripper"]
+    assert info["action"]["dim"] == len(F.JOINTS) + 1
+    assert info["state"]["follower"] == {"dim": 2, "names": ["j3", "j1"]}
+
+
 def test_uncalibrated_camera_is_stored_without_geometry(tmp_path: Path) -> None:
     events = [e for e in F.scene_events() if e.kind != "info" and e.topic != "/tf_static"]
     rec = F.write_ros2_mcap(tmp_path / "r.mcap", events)
@@ -153,7 +168,8 @@ def test_static_extrinsics_from_recipe(tmp_path: Path) -> None:
     out = str(tmp_path / "o.zarr")
     summary = convert([rec], out, ConvertOptions(size=SIZE, recipe=recipe))
     assert not summary.failed, summary.failed[0].error
-    np.testing.assert_allclose(StoreReader(out).lowdim(fmt.camera_array("front", "cam_from_world"))[0], F.front_cam_from_world(), atol=1e-9)
+    np.testing.assert_allclose(StoreReader(out).lowdim(fmt.camera_array("front", "cam_from_world"))[0],
+                               F.front_cam_from_world(), atol=1e-9)
 
 
 def test_progress_reports_each_recordings_frames(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -177,7 +193,7 @@ def test_recipe_mistakes_name_file_and_key(tmp_path: Path) -> None:
     rec = F.write_recording("ros2_mcap", tmp_path)
     recipe = tmp_path / "r.yaml"
     for text, want in (
-        ("fps: fast\n", "recipe key fps: expected a positive number, got 'fast'"),
+        ("fps: fast\n", "recipe key fps: expected a positive number of at most 1000, got 'fast'"),
         ("sync_tolerance_ms: -5\n", "recipe key sync_tolerance_ms"),
         ("episodes: {split_gap: 2}\n", "recipe key episodes: unknown keys ['split_gap']"),
         ("cameras:\n  front: {topic: /front/image/compressed, camera_inf: /front/camera_info}\n",
@@ -262,7 +278,8 @@ def test_many_recordings_failure_isolated_and_resume(tmp_path: Path) -> None:
     assert validate_store(out) == [] and StoreReader(out).num_episodes == 2
     F.write_recording("ros2_mcap", d, "b")  # the broken recording, fixed
     second = convert([d], out, ConvertOptions(size=SIZE))
-    assert {Path(r.source.id).name: r.status for r in second.results} == {"a.mcap": "skipped", "b.mcap": "converted", "c.bag": "skipped"}
+    assert {Path(r.source.id).name: r.status for r in second.results} == {"a.mcap": "skipped", "b.mcap": "converted",
+                                                                          "c.bag": "skipped"}
     assert StoreReader(out).num_episodes == 3
 
 
@@ -289,6 +306,22 @@ def test_cli_convert_and_inspect(tmp_path: Path) -> None:
     assert res.exit_code == 1
 
 
+def test_inspect_prints_yaml_with_a_pasteable_recipe(tmp_path: Path) -> None:
+    """Without --json, inspect printed a Python dict with the recipe as one escaped string."""
+    rec = F.write_recording("ros2_mcap", tmp_path)
+    as_json = json.loads(CliRunner().invoke(main, ["inspect", str(rec), "--json"]).output)
+    res = CliRunner().invoke(main, ["inspect", str(rec)])
+    assert res.exit_code == 0, res.output
+    summary, recipe = res.output.split("# Suggested recipe", 1)
+    described = yaml.safe_load(summary)
+    assert described["tf"] == as_json["tf"] and described["cameras"] == as_json["cameras"]
+    pasted = tmp_path / "recipe.yaml"
+    pasted.write_text(recipe.split("\n", 1)[1])  # everything after the comment line, as a user would copy it
+    assert yaml.safe_load(pasted.read_text()) == yaml.safe_load(as_json["suggested_recipe"])
+    out = str(tmp_path / "o.zarr")
+    assert not convert([rec], out, ConvertOptions(size=SIZE, recipe=pasted)).failed
+
+
 # -- real corpus ---------------------------------------------------------------------------------------
 
 
@@ -298,10 +331,12 @@ def test_cli_convert_and_inspect(tmp_path: Path) -> None:
      [1014.3431, 637.2464, 1011.6937, 469.5664]),
     ("rosbag/UbiquityRobotics_fiducials/fiducial_slam/test/fiducial_board_611.bag", (360, 640), "camera",
      [1276.7046, 634.8877, 1274.3428, 379.8318]),
-    ("mcap/rerun-io_rerun/crates/store/re_data_loader/tests/assets/rosbag2_2025_09_10-13_03_56_0.mcap", (240, 320), "image",
+    ("mcap/rerun-io_rerun/crates/store/re_data_loader/tests/assets/rosbag2_2025_09_10-13_03_56_0.mcap", (240, 320),
+     "image",
      [500.0, 320.0, 500.0, 240.0]),
 ])
-def test_corpus_real_intrinsics(tmp_path: Path, rel: str, size: tuple[int, int], camera: str, K: list[float]) -> None:
+def test_corpus_real_intrinsics(tmp_path: Path, rel: str, size: tuple[int, int], camera: str, K: list[float],
+                                corpus_path: Callable[[str], Path]) -> None:
     path = corpus_path(rel)
     out = str(tmp_path / "o.zarr")
     summary = convert([path], out, ConvertOptions(size=size))
@@ -316,7 +351,7 @@ def test_corpus_real_intrinsics(tmp_path: Path, rel: str, size: tuple[int, int],
 
 
 @pytest.mark.corpus
-def test_corpus_rosbag2_dir_and_failures(tmp_path: Path) -> None:
+def test_corpus_rosbag2_dir_and_failures(tmp_path: Path, corpus_path: Callable[[str], Path]) -> None:
     out = str(tmp_path / "o.zarr")
     summary = convert([corpus_path("rosbag/AIT_ros2bag_tools/ros2bag_tools/test/images.bag")], out, ConvertOptions())
     assert not summary.failed, summary.failed[0].error

@@ -3,18 +3,15 @@ calibration files from the recipe, stable source ids, and the MCAP conformance c
 
 from __future__ import annotations
 
-import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import ros_fixtures as F
 import yaml
-
-sys.path.insert(0, str(Path(__file__).parent))
-import ros_fixtures as F  # noqa: E402
-from conftest import corpus_path  # noqa: E402
-from test_convert_ros import SIZE, expected_K  # noqa: E402
+from test_convert_ros import SIZE, expected_K
 
 from converters import ConvertOptions
 from raydata.convert import convert
@@ -45,7 +42,7 @@ def _convert(tmp_path: Path, rec: Path, recipe: str | None = None, **options: ob
 def test_raw_image_encodings(tmp_path: Path, encoding: str, writer: str) -> None:
     rec = F.WRITERS[writer](tmp_path / f"r{F.SUFFIX[writer]}", F.scene_events(wrist_encoding=encoding))
     # Full size (no resize), so the stored pixels must equal the sent ones exactly; 80x60 = 4x3 patches of 20.
-    r, _ = _convert(tmp_path, rec, WRIST_ONLY, patch_size=20)
+    r, _ = _convert(tmp_path, rec, WRIST_ONLY, patch_size=20, image_codec="raw")
     rgb = r.read(fmt.camera_array("wrist", "rgb"), 0, r.num_frames)
     for i in (0, 7):
         np.testing.assert_array_equal(rgb[i], F.stored_rgb(F.picture("wrist", i), encoding))
@@ -55,7 +52,8 @@ def test_raw_image_encodings(tmp_path: Path, encoding: str, writer: str) -> None
 # -- CameraInfo distortion models -----------------------------------------------------------------------
 
 
-def _rays_by_opencv(K: np.ndarray, model: str, coeffs: list[float], cam_from_world: np.ndarray, p: int = 16) -> np.ndarray:
+def _rays_by_opencv(K: np.ndarray, model: str, coeffs: list[float], cam_from_world: np.ndarray,
+                    p: int = 16) -> np.ndarray:
     """Pooled Plücker rays with pixels undistorted by OpenCV directly (not via raydata.geometry)."""
     v, u = np.mgrid[0 : SIZE[0], 0 : SIZE[1]].astype(np.float64)
     pix = np.stack([u.ravel(), v.ravel()], 1)[:, None, :]
@@ -123,13 +121,14 @@ def test_split_gap_makes_episodes_with_stable_ids(tmp_path: Path) -> None:
 
 def _front_only_recording(tmp_path: Path, hw: tuple[int, int]) -> Path:
     """The front camera at ``hw``, with no camera_info (its calibration comes from a file)."""
-    events = [F.Event(e.topic, e.kind, e.t_ns, {**e.data, "rgb": cv2.resize(e.data["rgb"], hw[::-1])}) if e.kind == "png" else e
+    events = [F.Event(e.topic, e.kind, e.t_ns,
+                      {**e.data, "rgb": cv2.resize(e.data["rgb"], hw[::-1])}) if e.kind == "png" else e
               for e in F.scene_events(include={"png", "tf"}) if e.topic.startswith("/front") or e.topic == "/tf_static"]
     return F.write_ros2_mcap(tmp_path / "front.mcap", events)
 
 
 @pytest.mark.corpus
-def test_ros_camera_info_yaml_from_corpus(tmp_path: Path) -> None:
+def test_ros_camera_info_yaml_from_corpus(tmp_path: Path, corpus_path: Callable[[str], Path]) -> None:
     path = corpus_path("calib_yaml/UbiquityRobotics_raspicam_node/camera_info/camerav2_410x308.yaml")
     raw = yaml.safe_load(path.read_text())
     K = np.asarray(raw["camera_matrix"]["data"], np.float64).reshape(3, 3)
@@ -144,7 +143,8 @@ def test_ros_camera_info_yaml_from_corpus(tmp_path: Path) -> None:
     want[:2, 2] = (want[:2, 2] + 0.5) * s - 0.5
     np.testing.assert_allclose(r.lowdim(fmt.camera_array("front", "intrinsics"))[0], want, rtol=1e-6)
     assert r.cameras["front"]["distortion"]["coeffs"][:4] == pytest.approx(raw["distortion_coefficients"]["data"][:4])
-    np.testing.assert_allclose(r.lowdim(fmt.camera_array("front", "cam_from_world"))[0], F.front_cam_from_world(), atol=1e-9)
+    np.testing.assert_allclose(r.lowdim(fmt.camera_array("front", "cam_from_world"))[0], F.front_cam_from_world(),
+                               atol=1e-9)
     assert summary.results[0].report["calibration"]["front"].startswith("K: file camerav2_410x308.yaml")
     # The same file for images of another size is refused, naming both sizes.
     bad = convert([F.write_recording("ros2_mcap", tmp_path, "small")], str(tmp_path / "bad.zarr"),
@@ -218,3 +218,14 @@ def test_mcap_conformance_files(tmp_path: Path, name: str) -> None:
         assert "Git LFS pointer" in err
     else:
         assert "no image topics" in err and "example (Example)" in err
+
+
+def test_ros2_bag_directory_named_like_a_ros1_bag(tmp_path: Path) -> None:
+    """ROS 2 bag directories are often called ``x.bag``; rosbags' ``AnyReader`` picks ROS 1 by that
+    suffix, so they are read with ``rosbag2.Reader`` (its public API) instead."""
+    for storage in ("sqlite3", "mcap"):
+        bag = F.write_ros2_bag(tmp_path / f"take_{storage}.bag", F.scene_events(), storage=storage)
+        assert bag.is_dir()
+        (tmp_path / storage).mkdir()
+        r, _ = _convert(tmp_path / storage, bag, WRIST_ONLY, patch_size=20)
+        assert r.num_frames == F.N_IMAGES

@@ -20,6 +20,7 @@ from raydata.geometry import camera_center, patch_rays, project_points  # noqa: 
 from raydata.sim.collect import collect  # noqa: E402
 from raydata.sim.perturb import azimuth_elevation_distance  # noqa: E402
 from raydata.store import StoreReader  # noqa: E402
+from raydata.store import format as fmt  # noqa: E402
 from raydata.train.config import preset  # noqa: E402
 from raydata.train.loop import train  # noqa: E402
 from raydata.train.rollout import Policy  # noqa: E402
@@ -149,12 +150,14 @@ def test_checkpoint_and_expert_are_exclusive(tmp_path):
 
 @pytest.mark.slow
 def test_checkpoint_camera_the_env_lacks_is_one_clear_error(run_dir, tmp_path):
-    ckpt = torch.load(run_dir / "run" / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+    from raydata.train.checkpoint import load_checkpoint, save_checkpoint
+
+    ckpt = load_checkpoint(run_dir / "run" / "checkpoints" / "last.pt")
     meta = ckpt["meta"]
     meta["cameras"] = ["agentview", "wrist_cam"]
     meta["camera_info"]["wrist_cam"] = meta["camera_info"].pop("robot0_eye_in_hand")
     meta["anchor"] = "wrist_cam" if meta["anchor"] else None
-    torch.save(ckpt, tmp_path / "renamed.pt")
+    save_checkpoint(tmp_path / "renamed.pt", ckpt)
     res = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path / "renamed.pt"), "--episodes", "1",
                                     "--device", "cpu"])
     assert res.exit_code == 1
@@ -175,3 +178,104 @@ def test_world_frame_the_env_lacks_is_one_clear_error():
 
     with pytest.raises(EvalError, match=r"world frame 'ground_station', which Lift lacks"):
         evaluate(ExpertPolicy(["agentview"], (32, 32), world_frame="ground_station"), "Lift", episodes=1, conditions=["default"])
+
+
+@pytest.fixture(scope="module")
+def second_run(run_dir):
+    """A second tiny checkpoint (rgb encoder) on the same demo, with two kept epoch checkpoints."""
+    cfg = preset("tiny")
+    cfg.encoder.name = "rgb"
+    cfg.data.store, cfg.run.out = str(run_dir / "lift.zarr"), str(run_dir / "run_rgb")
+    cfg.optim.steps, cfg.optim.batch_size = 2, 4
+    train(cfg)
+    return run_dir / "run_rgb"
+
+
+@pytest.mark.slow
+def test_ray_ablation_feeds_the_training_cameras_rays_with_variant_images(run_dir, monkeypatch):
+    from raydata.evaluate import TrainedPolicy
+
+    seen = []
+    original = Policy.rays
+
+    def spy(self, intrinsics, cam_from_world):
+        seen.append({c: np.copy(t) for c, t in cam_from_world.items()})
+        return original(self, intrinsics, cam_from_world)
+
+    monkeypatch.setattr(Policy, "rays", spy)
+    policy = TrainedPolicy.load(run_dir / "run", device="cpu")
+    observed = evaluate(policy, "Lift", episodes=1, conditions=["variant"], seed=1, max_steps=10)
+    ablated = evaluate(policy, "Lift", episodes=1, conditions=["variant"], seed=1, max_steps=10, rays="training")
+    (T_obs,), (T_abl,) = seen[:1], seen[1:]
+    obs_v, abl_v = observed.first_observation["variant"], ablated.first_observation["variant"]
+    np.testing.assert_array_equal(obs_v.images["agentview"], abl_v.images["agentview"])  # same perturbed picture
+    np.testing.assert_allclose(T_obs["agentview"], obs_v.cam_from_world["agentview"])
+    reader = StoreReader(run_dir / "lift.zarr")
+    trained_pose = reader.lowdim(fmt.camera_array("agentview", "cam_from_world"))[0]
+    np.testing.assert_allclose(T_abl["agentview"], trained_pose, atol=1e-9)  # the training camera's geometry
+    assert np.abs(T_obs["agentview"] - trained_pose).max() > 1e-3
+    np.testing.assert_allclose(T_abl["robot0_eye_in_hand"], T_obs["robot0_eye_in_hand"], atol=1e-12)  # not perturbed
+    assert ablated.to_dict()["rays"] == "training"
+
+
+@pytest.mark.slow
+def test_select_best_of_evaluates_each_kept_checkpoint(second_run, tmp_path):
+    import shutil
+
+    ckpts = second_run / "checkpoints"
+    for e in (1, 2):  # two kept epochs with equal weights: a tie, which the rule gives to the later epoch
+        shutil.copy(ckpts / "last.pt", ckpts / f"epoch_{e:03d}.pt")
+    res = CliRunner().invoke(main, ["eval", "--checkpoint", str(second_run), "--select", "best-of", "--episodes", "1",
+                                    "--max-steps", "10", "--conditions", "default", "--device", "cpu", "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output[res.output.index("{"):])
+    sel = report["selection"]
+    assert [c["checkpoint"].rsplit("/", 1)[1] for c in sel["candidates"]] == ["epoch_001.pt", "epoch_002.pt"]
+    assert sel["selected"].endswith("epoch_002.pt") and "Default" in sel["rule"]
+    res = CliRunner().invoke(main, ["eval", "--checkpoint", str(second_run), "--select", "epoch:7", "--device", "cpu"])
+    assert res.exit_code == 1 and "no checkpoint epoch_007.pt" in res.output and "epoch_001.pt" in res.output
+
+
+@pytest.mark.slow
+def test_compare_writes_table_one_with_expert_and_two_checkpoints(run_dir, second_run, tmp_path):
+    out = tmp_path / "table"
+    res = CliRunner().invoke(main, ["eval", "--compare", str(run_dir / "run"), str(second_run), "--expert",
+                                    "--task", "Lift", "--seeds", "0,1", "--episodes", "1", "--max-steps", "100",
+                                    "--size", "32x32", "--rays", "observed,training", "--workers", "2",
+                                    "--device", "cpu", "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads((out / "table.json").read_text())
+    assert report["runs"] == ["run", "run_rgb", "expert"] and report["seeds"] == [0, 1]
+    for run in report["runs"]:
+        for row in ("Lift", "average"):
+            cells = report["table"][run][row]
+            assert {"default", "variant", "drop"} <= set(cells)
+            assert len(cells["default"]["per_seed"]) == 2 and cells["default"]["episodes"] == 2
+            assert cells["default"]["std"] == pytest.approx(np.std(cells["default"]["per_seed"], ddof=1))
+    expert = report["table"]["expert"]["Lift"]
+    assert expert["default"]["mean"] == expert["variant"]["mean"] == 1.0 and expert["drop"]["mean"] == 0.0
+    assert "variant_training_rays" not in expert  # the expert sees no rays
+    assert "variant_training_rays" in report["table"]["run"]["Lift"]
+    table = (out / "table.md").read_text()
+    assert "| Lift | expert | 100.0 ± 0.0 [0.0] | 100.0 ± 0.0 [0.0] | 0.0 ± 0.0 [0.0] | n/a | n/a |" in table
+    assert table.count("**Average**") == 3
+    assert (out / "table.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, code, message", [
+    (["--compare", "--out", "t"], 2, "needs run folders"),
+    (["--compare", "--expert"], 2, "needs --out"),
+    (["somewhere", "--expert"], 2, "go with --compare"),
+    (["--expert", "--task", "Lift,Stack"], 2, "one task without --compare"),
+    (["--compare", "--expert", "--rays", "sideways", "--out", "t"], 1, "--rays ['sideways']: choose observed, training"),
+    (["--compare", "nope", "--out", "t"], 1, "not found"),
+    (["--checkpoint", "nope", "--select", "worst"], 1, "choose last, best-of or epoch:N"),
+])
+def test_compare_and_select_bad_input_is_one_clear_line(tmp_path, monkeypatch, args, code, message):
+    monkeypatch.chdir(tmp_path)
+    if "--select" in args:
+        (tmp_path / "nope").mkdir()
+        (tmp_path / "nope" / "last.pt").write_bytes(b"")  # never loaded: the selection is refused first
+    res = CliRunner().invoke(main, ["eval", *args])
+    assert res.exit_code == code, res.output
+    assert message in res.output and "Traceback" not in res.output

@@ -229,7 +229,8 @@ def test_xyz_quat_round_trip_and_interpolation() -> None:
     np.testing.assert_allclose(transform_from_xyz_quat(xyz, q), T, atol=1e-12)
     T0 = np.eye(4)
     mid = interpolate_transforms(np.array([0.0, 1.0]), np.stack([T0, T]), np.array([0.5, 2.0]))
-    np.testing.assert_allclose(Rotation.from_matrix(mid[0, :3, :3]).as_euler("xyz", degrees=True), [0, 0, 45], atol=1e-9)
+    np.testing.assert_allclose(Rotation.from_matrix(mid[0, :3, :3]).as_euler("xyz", degrees=True), [0, 0, 45],
+                               atol=1e-9)
     np.testing.assert_allclose(mid[0, :3, 3], [0.5, 1.0, 1.5])
     np.testing.assert_allclose(mid[1], T)  # clamped past the end
     with pytest.raises(GeometryError, match="non-zero"):
@@ -245,3 +246,18 @@ def test_torch_rays_match_numpy() -> None:
     got = rays_from_camera_directions(torch.from_numpy(dirs), torch.from_numpy(T))
     np.testing.assert_allclose(got.numpy(), expected, atol=1e-12)
     np.testing.assert_allclose(expected, patch_rays(K, T, 64, 64, 8, dtype=np.float64), atol=1e-12)
+
+
+def test_geometry_doctests_run_and_every_public_function_has_one() -> None:
+    """The docstring examples of raydata.geometry run here (pytest collects no module's doctests)."""
+    import doctest
+    import inspect
+
+    import raydata.geometry as geometry
+
+    result = doctest.testmod(geometry, optionflags=doctest.NORMALIZE_WHITESPACE)
+    assert result.failed == 0 and result.attempted > 0
+    for name in geometry.__all__:
+        obj = getattr(geometry, name)
+        if inspect.isfunction(obj):
+            assert ">>>" in (obj.__doc__ or "") and "Args:" in (obj.__doc__ or ""), f"{name}: no Args/doctest"

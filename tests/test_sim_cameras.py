@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 mujoco = pytest.importorskip("mujoco")
 pytest.importorskip("robosuite")
 
@@ -36,7 +33,8 @@ def _quat_wxyz(world_from_cam: np.ndarray) -> tuple[float, ...]:
 def scene():
     """Lift's model with a marker sphere and an added camera; one renderer for all cameras."""
     added = look_at_pose(np.array([0.9, -0.6, 1.4]), np.array([0.0, 0.0, 0.85]))
-    xml = add_cameras(default_model_xml("Lift"), [CameraSpec("added_cam", tuple(added[:3, 3]), _quat_wxyz(added), fovy=50.0)])
+    xml = add_cameras(default_model_xml("Lift"),
+                      [CameraSpec("added_cam", tuple(added[:3, 3]), _quat_wxyz(added), fovy=50.0)])
     xml = xml.replace("<worldbody>", "<worldbody>" + MARKER, 1).replace("<asset>", "<asset>" + MARKER_MATERIAL, 1)
     model = compile_model(xml)
     data = mujoco.MjData(model)
@@ -138,8 +136,10 @@ def test_poses_are_in_the_robot_base_frame(scene):
     finally:
         mujoco_rig.close()
     for cam in rig.names:
-        np.testing.assert_allclose(in_world[cam].cam_from_world, cam_from_world(data, camera_id(model, cam)), atol=1e-12)
-        np.testing.assert_allclose(in_base[cam].cam_from_world, in_world[cam].cam_from_world @ world_from_base, atol=1e-12)
+        np.testing.assert_allclose(in_world[cam].cam_from_world, cam_from_world(data, camera_id(model, cam)),
+                                   atol=1e-12)
+        np.testing.assert_allclose(in_base[cam].cam_from_world, in_world[cam].cam_from_world @ world_from_base,
+                                   atol=1e-12)
 
 
 def test_mounts(scene):

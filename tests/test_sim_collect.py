@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import pytest
 import zarr
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 mujoco = pytest.importorskip("mujoco")
 pytest.importorskip("robosuite")
 h5py = pytest.importorskip("h5py")
@@ -94,9 +92,10 @@ def test_replaying_the_hdf5_reproduces_the_store(collected):
     assert a.num_frames == b.num_frames
     for cam in CAMS:
         for name in ("intrinsics", "cam_from_world", "rays"):
-            np.testing.assert_allclose(b.lowdim(fmt.camera_array(cam, name)) if name != "rays" else b.rays(cam, 0, b.num_frames),
-                                       a.lowdim(fmt.camera_array(cam, name)) if name != "rays" else a.rays(cam, 0, a.num_frames),
-                                       atol=1e-9, err_msg=f"{cam} {name}")
+            def values(r: StoreReader, cam: str = cam, name: str = name) -> np.ndarray:
+                return r.rays(cam, 0, r.num_frames) if name == "rays" else r.lowdim(fmt.camera_array(cam, name))
+
+            np.testing.assert_allclose(values(b), values(a), atol=1e-9, err_msg=f"{cam} {name}")
         ia = a.read(fmt.camera_array(cam, "rgb"), 0, a.num_frames).astype(int)
         ib = b.read(fmt.camera_array(cam, "rgb"), 0, b.num_frames).astype(int)
         assert np.abs(ia - ib).mean() < 0.05, cam
@@ -129,9 +128,9 @@ def test_convert_perturb_renders_the_requested_variant(collected):
 
     d, _ = collected
     out = d / "variant.zarr"
-    result = CliRunner().invoke(main, ["convert", str(d / "lift.hdf5"), "-o", str(out), "--cameras", "agentview,robot0_eye_in_hand",
-                                       "--size", "64x64", "--perturb", "--azimuth", "15", "--elevation", "5",
-                                       "--distance", "0.05", "--seed", "7", "--json"])
+    result = CliRunner().invoke(main, ["convert", str(d / "lift.hdf5"), "-o", str(out), "--cameras",
+                                       "agentview,robot0_eye_in_hand", "--size", "64x64", "--perturb", "--azimuth",
+                                       "15", "--elevation", "5", "--distance", "0.05", "--seed", "7", "--json"])
     assert result.exit_code == 0, result.output
     assert validate_store(out) == []
     with h5py.File(d / "lift.hdf5") as f:
@@ -143,7 +142,8 @@ def test_convert_perturb_renders_the_requested_variant(collected):
     # Demo 0 draws from (seed, 0): the same draw as collection's sampler with these ranges.
     want = sample_perturbation(np.random.default_rng([7, 0]), PerturbRanges(15.0, 5.0, 0.05))
     world_from_base = world_from_body(model, data, ROBOT_BASE)
-    expected = CV_FROM_GL @ invert_transform(orbit_camera(bases["agentview"], look_at["agentview"], want)) @ world_from_base
+    orbit = orbit_camera(bases["agentview"], look_at["agentview"], want)
+    expected = CV_FROM_GL @ invert_transform(orbit) @ world_from_base
     r = StoreReader(out)
     poses = r.lowdim(fmt.camera_array("agentview", "cam_from_world"))
     np.testing.assert_allclose(poses, np.broadcast_to(expected, poses.shape), atol=1e-9)

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import click
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from raydata.geometry import CV_FROM_GL, invert_transform, project_points
-from raydata.sim import PerturbRanges, Perturbation, SimError, orbit_camera, sample_perturbation
+from raydata.sim import Perturbation, PerturbRanges, SimError, orbit_camera, sample_perturbation
 from raydata.sim.perturb import aim_at, azimuth_elevation_distance, look_at_pose
 
 K = np.array([[150.0, 0.0, 63.5], [0.0, 150.0, 63.5], [0.0, 0.0, 1.0]])
@@ -71,9 +72,78 @@ def test_orbit_refuses_to_pass_over_the_pole():
 
 
 def test_cli_perturbation_defaults_are_the_library_defaults() -> None:
-    from raydata.cli.common import PERTURB_DEFAULTS
-    from raydata.sim.perturb import PerturbRanges
+    from click.testing import CliRunner
 
-    ranges = PerturbRanges()
-    assert PERTURB_DEFAULTS == {"azimuth": ranges.azimuth_deg, "elevation": ranges.elevation_deg,
-                                "distance": ranges.distance_frac}
+    from raydata.cli.common import perturb_range_options, perturb_ranges
+
+    @click.command()
+    @perturb_range_options
+    def show(azimuth: float, elevation: float, distance: float) -> None:
+        assert perturb_ranges(azimuth, elevation, distance) == PerturbRanges()
+
+    result = CliRunner().invoke(show, [])
+    assert result.exit_code == 0, result.output
+
+
+@pytest.mark.parametrize("args", [["--azimuth", "-1"], ["--elevation", "95"], ["--distance", "1.5"],
+                                  ["--azimuth", "inf"]])
+def test_cli_perturbation_ranges_out_of_bounds_are_usage_errors(args: list[str]) -> None:
+    from click.testing import CliRunner
+
+    from raydata.cli.common import perturb_range_options
+
+    @click.command()
+    @perturb_range_options
+    def show(azimuth: float, elevation: float, distance: float) -> None:
+        pass
+
+    result = CliRunner().invoke(show, args)
+    assert result.exit_code == 2 and "Traceback" not in result.output
+
+
+@pytest.mark.parametrize("bad", [{"azimuth_deg": float("nan")}, {"elevation_deg": -1.0}, {"distance_frac": 1.0}])
+def test_perturb_ranges_reject_values_outside_their_domain(bad: dict[str, float]) -> None:
+    with pytest.raises(SimError, match="half-range"):
+        PerturbRanges(**bad)
+
+
+def test_perturbation_settings_import_without_mujoco() -> None:
+    import subprocess
+    import sys
+
+    # The CLI and ConvertOptions name these; a core install (no MuJoCo) must still import them.
+    code = ("import sys; import converters.base, raydata.cli.common, raydata.sim.options; "
+            "assert 'mujoco' not in sys.modules, 'mujoco imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-2, 2), min_size=3, max_size=3), st.lists(st.floats(-2, 2), min_size=3, max_size=3),
+       st.floats(-3.1, 3.1))
+def test_look_at_centres_the_target_and_keeps_world_up_up(eye, target, roll):
+    """The one look-at (geometry.look_at) behind calibration views, synthetic stores and added sim cameras."""
+    from hypothesis import assume
+
+    from raydata.geometry import look_at
+
+    eye, target = np.array(eye), np.array(target)
+    offset = target - eye
+    assume(np.linalg.norm(offset[:2]) > 1e-2 * max(1.0, np.linalg.norm(offset)))
+    T = look_at(eye, target, roll_rad=roll)
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(project_points(K, T, target[None])[0][0], K[:2, 2], atol=1e-6)
+    ux, uy, _ = T[:3, :3] @ [0.0, 0.0, 1.0]  # world up in camera axes: image up (-y) turned by the roll
+    assert np.arctan2(-ux, -uy) == pytest.approx(roll, abs=1e-6)
+    # The MuJoCo-axes pose of an added simulator camera is the same camera.
+    np.testing.assert_allclose(_cv(look_at_pose(eye, target)), look_at(eye, target), atol=1e-9)
+
+
+@pytest.mark.parametrize("eye, target", [([0, 0, 1], [0, 0, 1]), ([0, 0, 2], [0, 0, 0]), ([0, 0, 0], [np.nan, 0, 0])])
+def test_look_at_refuses_degenerate_views(eye, target):
+    from raydata.geometry import GeometryError, look_at
+
+    with pytest.raises(GeometryError, match="look_at"):
+        look_at(eye, target)
+    with pytest.raises(SimError):
+        look_at_pose(np.array(eye, float), np.array(target, float))

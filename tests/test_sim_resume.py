@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import random
 import signal
 import subprocess
@@ -14,7 +13,6 @@ import numpy as np
 import pytest
 import zarr
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 pytest.importorskip("mujoco")
 pytest.importorskip("robosuite")
 h5py = pytest.importorskip("h5py")
@@ -80,8 +78,8 @@ def test_killed_collection_resumes_to_exactly_n_demos(tmp_path):
 
     # A rerun of the finished collection changes nothing and exits 0.
     before = _snapshot(store)
-    again = CliRunner().invoke(main, ["sim", "collect", "Lift", "--episodes", "2", "-o", str(store), "--hdf5", str(hdf5),
-                                      *ARGS, "--json"])
+    again = CliRunner().invoke(main, ["sim", "collect", "Lift", "--episodes", "2", "-o", str(store), "--hdf5",
+                                      str(hdf5), *ARGS, "--json"])
     assert again.exit_code == 0, again.output
     out = json.loads(again.stdout[again.stdout.index("{"):])
     assert out["already_stored"] == 2 and out["collected"] == 0 and out["run_attempts"] == 0

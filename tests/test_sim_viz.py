@@ -39,7 +39,8 @@ def test_ray_map_colours_unit_directions():
 
 
 def test_frustum_plot_has_one_scale_a_legend_and_a_visible_path(tmp_path):
-    cams = {"far": (K, _cam_from_world(0.0, [2.0, 0.0, 1.0]), H, W), "hand": (K, _cam_from_world(0.3, [0.2, 0.1, 0.3]), H, W)}
+    cams = {"far": (K, _cam_from_world(0.0, [2.0, 0.0, 1.0]), H, W),
+            "hand": (K, _cam_from_world(0.3, [0.2, 0.1, 0.3]), H, W)}
     trail = {"hand": np.stack([_cam_from_world(0.3, [0.2, 0.1, 0.3 + 0.01 * t]) for t in range(20)])}
     fig = new_figure((5, 5))
     ax = fig.add_subplot(projection="3d")

@@ -18,8 +18,8 @@ from store_fixtures import H, W, slice_frames, synthetic_episode
 from raydata.errors import StoreError, StoreInputError
 from raydata.geometry import Distortion, patch_rays
 from raydata.store import (
-    CameraInfo,
     CameraFrames,
+    CameraInfo,
     Episode,
     Frames,
     StoreReader,
@@ -106,10 +106,10 @@ def test_streamed_episode_equals_whole_episode(tmp_path: Path) -> None:
     _write_one = StoreWriter(str(tmp_path / "whole.zarr"))
     _write_one.append_episode(ep)
     _write_one.close()
-    with StoreWriter(str(tmp_path / "streamed.zarr")) as writer:
-        with writer.episode(ep.source_id, ep.task, ep.cameras) as epw:
-            for start in range(0, 23, 5):
-                epw.append(slice_frames(ep.frames, start, start + 5))
+    with (StoreWriter(str(tmp_path / "streamed.zarr")) as writer,
+          writer.episode(ep.source_id, ep.task, ep.cameras) as epw):
+        for start in range(0, 23, 5):
+            epw.append(slice_frames(ep.frames, start, start + 5))
     a, b = StoreReader(str(tmp_path / "whole.zarr")), StoreReader(str(tmp_path / "streamed.zarr"))
     _assert_episode_equal(b.load_episode(0), ep)
     np.testing.assert_array_equal(a.rays("wrist", 0, 23), b.rays("wrist", 0, 23))
@@ -154,15 +154,21 @@ def _bad(ep: Episode, **changes: object) -> Episode:
 @pytest.mark.parametrize(
     ("make_bad", "message"),
     [
-        (lambda ep: _bad(ep, wrist__cam_from_world=np.where(np.arange(len(ep.frames))[:, None, None] == 3, np.nan, ep.frames.cameras["wrist"].cam_from_world)),
+        (lambda ep: _bad(ep,
+                         wrist__cam_from_world=np.where(np.arange(len(ep.frames))[:, None, None] == 3, np.nan,
+                                                        ep.frames.cameras["wrist"].cam_from_world)),
          r"camera wrist cam_from_world: cam_from_world: contains NaN or inf at index \(3,\)"),
         (lambda ep: _bad(ep, front__cam_from_world=np.diag([1.0, 1.0, 1.2, 1.0])), "not orthonormal"),
         (lambda ep: _bad(ep, front__intrinsics=np.diag([-5.0, 5.0, 1.0])), "focal lengths must be positive"),
         (lambda ep: _bad(ep, front__rgb=np.zeros((len(ep.frames), H + 1, W, 3), np.uint8)), "camera info says 48x32"),
         (lambda ep: _bad(ep, raw__intrinsics=np.eye(3)), "calibrate all episodes alike"),
-        (lambda ep: Episode(ep.source_id, Frames(ep.frames.timestamp[::-1].copy(), ep.frames.action, ep.frames.state, ep.frames.cameras), ep.cameras),
+        (lambda ep: Episode(ep.source_id,
+                            Frames(ep.frames.timestamp[::-1].copy(), ep.frames.action, ep.frames.state,
+                                   ep.frames.cameras), ep.cameras),
          "timestamps go backwards"),
-        (lambda ep: Episode(ep.source_id, Frames(ep.frames.timestamp, np.full_like(ep.frames.action, np.nan), ep.frames.state, ep.frames.cameras), ep.cameras),
+        (lambda ep: Episode(ep.source_id,
+                            Frames(ep.frames.timestamp, np.full_like(ep.frames.action, np.nan), ep.frames.state,
+                                   ep.frames.cameras), ep.cameras),
          "action, frame 0: NaN or inf"),
     ],
 )
@@ -183,10 +189,10 @@ def test_bad_input_is_rejected_and_loses_nothing(store_url: str, make_bad, messa
 def test_exception_inside_episode_rolls_back(store_url: str) -> None:
     _write(store_url, 1)
     ep = synthetic_episode(5, length=20)
-    with StoreWriter(store_url) as writer, pytest.raises(RuntimeError):
-        with writer.episode(ep.source_id, ep.task, ep.cameras) as epw:
-            epw.append(slice_frames(ep.frames, 0, 10))
-            raise RuntimeError("source broke mid-episode")
+    with (StoreWriter(store_url) as writer, pytest.raises(RuntimeError),
+          writer.episode(ep.source_id, ep.task, ep.cameras) as epw):
+        epw.append(slice_frames(ep.frames, 0, 10))
+        raise RuntimeError("source broke mid-episode")
     reader = StoreReader(store_url)
     assert reader.num_episodes == 1
     assert reader.array(fmt.ACTION).shape[0] == reader.num_frames
@@ -194,9 +200,8 @@ def test_exception_inside_episode_rolls_back(store_url: str) -> None:
 
 
 def test_second_writer_is_refused(store_url: str) -> None:
-    with StoreWriter(store_url):
-        with pytest.raises(StoreError, match="another process is writing"):
-            StoreWriter(store_url)
+    with StoreWriter(store_url), pytest.raises(StoreError, match="another process is writing"):
+        StoreWriter(store_url)
 
 
 def test_not_a_store_is_a_clear_error(tmp_path: Path) -> None:
@@ -257,12 +262,14 @@ def _corrupt(url: str, path: str, index: tuple, value: object) -> None:
 @pytest.mark.parametrize(
     ("path", "index", "value", "expected"),
     [
-        ("data/cameras/wrist/cam_from_world", (17, 0, 0), 1.3, "data/cameras/wrist/cam_from_world: episode 1, frame {f17}"),
+        ("data/cameras/wrist/cam_from_world", (17, 0, 0), 1.3,
+         "data/cameras/wrist/cam_from_world: episode 1, frame {f17}"),
         ("data/cameras/front/intrinsics", (4, 0, 0), -10.0, "data/cameras/front/intrinsics: episode 0, frame 4"),
         ("data/cameras/front/rays", (9, 1, 1, 2), 5.0, "data/cameras/front/rays: episode 0, frame 9"),
         ("data/action", (2, 3), np.nan, "data/action: episode 0, frame 2"),
         ("data/timestamp", (6,), 0, "data/timestamp: episode 0, frame 6"),
-        ("data/cameras/wrist/cam_from_world", (2, 1, 3), np.inf, "data/cameras/wrist/cam_from_world: episode 0, frame 2"),
+        ("data/cameras/wrist/cam_from_world", (2, 1, 3), np.inf,
+         "data/cameras/wrist/cam_from_world: episode 0, frame 2"),
         ("data/cameras/front/intrinsics", (5, 1, 0), 0.5, "data/cameras/front/intrinsics: episode 0, frame 5"),
     ],
 )
@@ -399,16 +406,16 @@ def test_failed_commit_leaves_stats_of_committed_episodes_only(store_url: str, m
     from raydata.store import writer as writer_module
 
     _write(store_url, 1)
-    real = writer_module._append_then_grow
+    real = writer_module.append_then_grow
 
     def dies(*args: object) -> None:
         raise _Killed("before episode_ends")
 
     with StoreWriter(store_url) as writer:
-        monkeypatch.setattr(writer_module, "_append_then_grow", dies)
+        monkeypatch.setattr(writer_module, "append_then_grow", dies)
         with pytest.raises(_Killed):
             writer.append_episode(synthetic_episode(5, length=30))
-        monkeypatch.setattr(writer_module, "_append_then_grow", real)
+        monkeypatch.setattr(writer_module, "append_then_grow", real)
         assert writer.info["stats"]["episodes"] == 1 or reopen
         if not reopen:
             writer.append_episode(synthetic_episode(6))
@@ -432,10 +439,10 @@ def test_streamed_batches_must_carry_the_same_fields(store_url: str) -> None:
     second = slice_frames(ep.frames, 6, 12)
     del second.state["eef"]
     with StoreWriter(store_url) as writer:
-        with pytest.raises(StoreInputError, match=r"episode 0 \(synthetic-0\), frames.*frame 6.*state/eef"):
-            with writer.episode(ep.source_id, ep.task, ep.cameras) as epw:
-                epw.append(slice_frames(ep.frames, 0, 6))
-                epw.append(second)
+        with (pytest.raises(StoreInputError, match=r"episode 0 \(synthetic-0\), frames.*frame 6.*state/eef"),
+              writer.episode(ep.source_id, ep.task, ep.cameras) as epw):
+            epw.append(slice_frames(ep.frames, 0, 6))
+            epw.append(second)
         assert writer.num_episodes == 0
         writer.append_episode(ep)
     assert validate_store(store_url) == []
@@ -445,7 +452,8 @@ def test_streamed_batches_must_carry_the_same_fields(store_url: str) -> None:
 def test_per_frame_intrinsics_of_the_wrong_length_name_the_field(store_url: str) -> None:
     ep = synthetic_episode(0, length=8)
     bad = _bad(ep, wrist__intrinsics=np.broadcast_to(np.eye(3), (5, 3, 3)))
-    with StoreWriter(store_url) as writer, pytest.raises(StoreInputError, match=r"camera wrist intrinsics: expected \(3, 3\) or \(8, 3, 3\), got \(5, 3, 3\)"):
+    want = r"camera wrist intrinsics: expected \(3, 3\) or \(8, 3, 3\), got \(5, 3, 3\)"
+    with StoreWriter(store_url) as writer, pytest.raises(StoreInputError, match=want):
         writer.append_episode(bad)
 
 
@@ -457,7 +465,8 @@ def test_camera_model_must_match_the_store(store_url: str) -> None:
     with StoreWriter(store_url) as writer:
         with pytest.raises(StoreInputError, match=r"episode 1 \(synthetic-1\), camera wrist: distortion"):
             writer.append_episode(ep)
-        ep.cameras["wrist"] = CameraInfo(H, W, patch_size=8, distortion=synthetic_episode(0).cameras["wrist"].distortion)
+        ep.cameras["wrist"] = CameraInfo(H, W, patch_size=8,
+                                         distortion=synthetic_episode(0).cameras["wrist"].distortion)
         with pytest.raises(StoreInputError, match=r"camera wrist: patch_size 8, but the store's is 16"):
             writer.append_episode(ep)
         writer.append_episode(synthetic_episode(1))
@@ -491,17 +500,16 @@ def test_small_shards_partial_tail_and_rollback_after_flush(tmp_path: Path, leng
     assert validate_store(url) == []
 
 
-def test_first_commit_dying_after_its_attrs_leaves_no_schema(store_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_first_commit_dying_after_its_attrs_leaves_no_schema(store_url: str) -> None:
     """The attrs of a first episode that never committed (cameras, state) must not bind the next one."""
-    from raydata.store import writer as writer_module
-
-    def dies(*args: object) -> None:
-        raise _Killed("before episode_ends")
-
-    monkeypatch.setattr(writer_module, "_append_then_grow", dies)
-    with StoreWriter(store_url) as writer, pytest.raises(_Killed):
-        writer.append_episode(synthetic_episode(0))
-    monkeypatch.undo()
+    # A real death: a writer that closes removes a store it created without committing anything.
+    dies = ("import os, signal, sys\n"
+            "from store_fixtures import synthetic_episode\n"
+            "from raydata.store import StoreWriter, writer\n"
+            "writer.append_then_grow = lambda *args: os.kill(os.getpid(), signal.SIGKILL)\n"
+            "StoreWriter(sys.argv[1]).append_episode(synthetic_episode(0))\n")
+    env = {**os.environ, "PYTHONPATH": f"{TESTS}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    assert subprocess.run([sys.executable, "-c", dies, store_url], env=env).returncode == -signal.SIGKILL
     assert "raw" in zarr.open_group(store_url, mode="r").attrs["raydata"]["cameras"]  # the dead commit's attrs
     ep = synthetic_episode(1, with_uncalibrated=False)
     del ep.frames.state["eef"]

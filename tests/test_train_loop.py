@@ -142,10 +142,11 @@ def test_cli_dry_run_json(store: str, tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     report = json.loads(res.stdout[res.stdout.index("{"):])
     counts = report["parameters"]
-    assert set(counts) == {"backbone", "ray_patch_mlp", "ray_cls", "policy", "total"}
+    assert set(counts) == {"backbone", "ray_patch_mlp", "ray_cls", "policy", "decoder", "total"}
     assert counts["ray_cls"] > 0 and report["config"]["encoder"]["name"] == "rayvit-cls"
     assert report["anchor_camera"] == HAND_CAMERA and "RANDOM INIT" in report["backbone_weights"]
-    res = runner.invoke(main, ["train", "rayvit", "--store", store, "--encoder", "rgb", "--dry-run", "--json"])
+    res = runner.invoke(main, ["train", "rayvit", "--store", store, "--encoder", "rgb", "--dry-run", "--json",
+                               "--allow-random-init", "--allow-placeholder-language"])
     assert res.exit_code == 0, res.output
     paper = json.loads(res.stdout[res.stdout.index("{"):])["parameters"]
     assert paper["ray_cls"] == paper["ray_patch_mlp"] == 0 and abs(paper["backbone"] / 1e6 - 21.6) < 0.2
@@ -198,3 +199,22 @@ def test_cache_is_rebuilt_when_camera_geometry_changes(store: str, tmp_path: Pat
     set_camera_geometry(str(target), "agentview", intrinsics=K, cam_from_world=poses, distortion=None,
                         calibration=reader.cameras["agentview"].get("calibration") or {})
     assert DecodedCache(StoreReader(target), tmp_path / "cache").folder != before
+
+
+def test_nan_in_the_data_stops_training_with_one_line(tmp_path: Path) -> None:
+    """A damaged store (NaN rays written behind the writer's back) must not train to `final_loss: NaN`."""
+    import zarr
+
+    from raydata.train.synthetic import make_store
+
+    url = make_store(tmp_path / "nan.zarr", episodes=2, frames=24, size=32)
+    reader = StoreReader(url)
+    cam = sorted(reader.cameras)[0]
+    rays = zarr.open_array(str(Path(url) / fmt.camera_array(cam, "rays")), mode="r+")
+    values = rays[:]
+    values[:, 0, 0, 0] = np.nan
+    rays[:] = values
+    res = CliRunner().invoke(main, ["train", "rayvit", "--store", url, "--preset", "tiny", "--steps", "3",
+                                    "--out", str(tmp_path / "run"), "--device", "cpu", "--json"])
+    assert res.exit_code == 1, res.output
+    assert "loss is nan" in res.output and "raydata validate" in res.output and "Traceback" not in res.output

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from raydata.train.config import EncoderConfig, preset
 from raydata.train.diffusion import (ddim_sample, edm_loss, edm_scalings, exponential_sigmas, precondition,
@@ -38,8 +39,11 @@ def within(value: int, paper_millions: float, tol: float = 0.01) -> bool:
 
 
 def test_paper_parameter_counts() -> None:
-    counts = RayViTPolicy(preset("paper"), (256, 256), ["agentview", "robot0_eye_in_hand"], 7,
+    cfg = preset("paper")
+    cfg.encoder.allow_random_init = True
+    counts = RayViTPolicy(cfg, (256, 256), ["agentview", "robot0_eye_in_hand"], 7,
                           "robot0_eye_in_hand").param_counts()
+    assert within(counts["decoder"], 56.7), counts          # 8 xLSTM-large blocks at 768, ~7.09M each
     assert within(counts["ray_patch_mlp"], 0.15), counts
     assert within(counts["ray_cls"], 3.85), counts
     assert within(counts["backbone"], 21.6), counts
@@ -116,7 +120,8 @@ def test_gate_scales_attention_output_elementwise() -> None:
 
 
 def test_plain_timm_vit_backbone_works() -> None:
-    cfg = EncoderConfig(name="rayvit", backbone="vit_tiny_patch16_224", backbone_kwargs={"depth": 2}, cos_layer=2)
+    cfg = EncoderConfig(name="rayvit", backbone="vit_tiny_patch16_224", backbone_kwargs={"depth": 2}, cos_layer=2,
+                        allow_random_init=True)
     enc = ViewEncoder(cfg, (64, 64), 3).eval()
     images, rays = inputs()
     with torch.no_grad():
@@ -207,3 +212,108 @@ def test_weight_decay_only_on_weight_matrices() -> None:
     decayed = {names[id(p)] for p in decay["params"]}
     assert {bb + "patch_embed.proj.weight", "encoder.ray_mlp.fc1.weight", "denoiser.head.weight"} <= decayed
     assert len(decayed) + len(no_decay) == len(names)
+
+
+def test_paper_preset_dry_run_reports_the_papers_decoder_and_refuses_scratch(tmp_path) -> None:
+    """--preset paper is the paper: xLSTM-large decoder (56.7M), rgb without the cosine loss, and no
+    silent random init or placeholder language (each one flag away, as the scratch ablation)."""
+    import json
+
+    from click.testing import CliRunner
+
+    from raydata.cli import main
+    from raydata.train.synthetic import make_store
+
+    store = make_store(tmp_path / "s.zarr", episodes=1, frames=12, size=32)
+    runner = CliRunner()
+    base = ["train", "rayvit", "--store", store, "--preset", "paper", "--dry-run", "--json"]
+    res = runner.invoke(main, base)
+    assert res.exit_code == 1 and "--weights" in res.output and "--allow-random-init" in res.output, res.output
+    assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
+    res = runner.invoke(main, base + ["--allow-random-init"])
+    assert res.exit_code == 1 and "embed-tasks" in res.output and "--allow-placeholder-language" in res.output
+    ok = base + ["--allow-random-init", "--allow-placeholder-language"]
+    res = runner.invoke(main, ok + ["--encoder", "rgb"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output)
+    assert within(report["parameters"]["decoder"], 56.7)
+    assert report["config"]["encoder"]["cos_weight"] == 0.0 and report["config"]["policy"]["decoder"] == "xlstm-large"
+    rayvit = json.loads(runner.invoke(main, ok).output)
+    assert rayvit["config"]["encoder"]["cos_weight"] == 0.01
+    assert within(rayvit["parameters"]["ray_cls"], 3.85) and within(rayvit["parameters"]["backbone"], 21.6)
+    assert json.loads(runner.invoke(main, ok + ["--encoder", "rgb", "--cos-weight", "0.02"]).output)["config"]["encoder"]["cos_weight"] == 0.02
+    mlstm = json.loads(runner.invoke(main, ok + ["--decoder", "mlstm"]).output)
+    assert within(mlstm["parameters"]["decoder"], 29.1, tol=0.02)
+
+
+@pytest.mark.parametrize("backbone, kwargs", [("vit_small_patch16_dinov3", {"embed_dim": 64, "depth": 2, "num_heads": 2}),
+                                              ("vit_tiny_patch16_224", {"depth": 2})])
+def test_rgb_encoder_is_timms_own_forward(backbone: str, kwargs: dict) -> None:
+    """Our unrolled forward (needed to inject rays before block 1) equals timm's public
+    ``forward_features`` class token: a timm change to the forward path fails here, not silently."""
+    cfg = EncoderConfig(name="rgb", backbone=backbone, backbone_kwargs=kwargs, cos_layer=1, allow_random_init=True)
+    enc = ViewEncoder(cfg, (64, 64), 3).eval()
+    images, _ = inputs()
+    with torch.no_grad():
+        ours = enc(images, None).tokens
+        x = (images.flatten(0, 1).permute(0, 3, 1, 2).float() - enc.mean) / enc.std
+        theirs = enc.backbones[0].forward_features(x)[:, 0].view(2, 3, -1)
+    torch.testing.assert_close(ours, theirs)
+
+
+def test_campose_fuses_rays_late() -> None:
+    enc = tiny_encoder("campose")
+    images, rays = inputs()
+    with torch.no_grad():
+        a = enc(images, rays).tokens
+        b = enc(images, rays + torch.randn_like(rays)).tokens
+        plain = enc.backbones[0].forward_features(
+            ((images.flatten(0, 1).permute(0, 3, 1, 2).float() - enc.mean) / enc.std))[:, 0]
+    assert a.shape == (2, 3, enc.dim) and not torch.allclose(a, b)
+    assert enc.uses_rays and "late_fusion" in enc.param_counts() and enc.ray_cls is None
+    # the image stream itself never sees the rays: fusing the plain class token reproduces the output
+    ray_token = enc.ray_mlp(rays.flatten(0, 1).flatten(1, 2)).mean(1)
+    torch.testing.assert_close(enc.late_fuse(torch.cat([plain, ray_token], -1)).view(2, 3, -1), a)
+
+
+def test_a_third_party_encoder_registers_and_trains(tmp_path) -> None:
+    """The registry is the one list: a plugin's encoder passes config validation, the CLI's --encoder
+    and trains, with no edit to raydata."""
+    from click.testing import CliRunner
+
+    from raydata.cli import main
+    from raydata.train.encoder import EncoderOutput
+    from raydata.train.registry import _REGISTRY, list_encoders, register_encoder
+    from raydata.train.synthetic import make_store
+
+    class MeanColour(nn.Module):
+        """A toy encoder: per-view mean colour through a linear layer."""
+
+        dim = 16
+        uses_rays = False
+        weights_info = "random init (toy)"
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.proj = nn.Linear(3, self.dim)
+
+        def param_counts(self) -> dict[str, int]:
+            return {"backbone": sum(p.numel() for p in self.parameters())}
+
+        def forward(self, images: torch.Tensor, rays: torch.Tensor | None) -> EncoderOutput:
+            return EncoderOutput(self.proj(images.float().mean(dim=(2, 3)) / 255), None)
+
+    @register_encoder("mean-colour", description="toy")
+    def build(cfg, image_size, num_views):
+        return MeanColour()
+
+    try:
+        assert "mean-colour" in list_encoders()
+        store = make_store(tmp_path / "s.zarr", episodes=1, frames=24, size=32)
+        res = CliRunner().invoke(main, ["train", "rayvit", "--store", store, "--preset", "tiny", "--encoder",
+                                        "mean-colour", "--steps", "2", "--out", str(tmp_path / "run"), "--json"])
+        assert res.exit_code == 0, res.output
+        bad = CliRunner().invoke(main, ["train", "rayvit", "--store", store, "--encoder", "nope", "--dry-run"])
+        assert bad.exit_code == 2 and "mean-colour" in bad.output and "campose" in bad.output
+    finally:
+        _REGISTRY.pop("mean-colour", None)

@@ -1,10 +1,16 @@
 """Teleoperation recordings (MCAP, ROS 1 bags, ROS 2 bag directories) -> raydata episodes.
 
-A recording is read twice. Pass 1 reads everything small (TF, camera_info, joint states) and only
-the timestamps of images; from it the frame clock, the image chosen per camera per frame, camera
-poses (TF interpolated at each frame) and low-dimensional signals are fixed, and frames that some
-stream cannot serve are dropped. Pass 2 streams the chosen images, decoding them on a small thread
-pool (OpenCV releases the GIL), and yields batches of frames, so memory stays bounded.
+A recording is read twice, in three steps that each only read what the one before made:
+
+1. **Pass 1** (:func:`_read_pass_one`) reads everything small (TF, camera_info, joint states) and
+   only the timestamps of images, into a frozen :class:`_PassOne`.
+2. **Planning** (:func:`_plan`) fixes, for one episode's time window, the frame clock, the image
+   chosen per camera per frame, camera poses (TF interpolated at each image's time), intrinsics
+   and low-dimensional signals, and drops frames some stream cannot serve: a frozen :class:`_Plan`.
+   It never writes to pass 1's TF buffer (recipe extrinsics are composed onto TF lookups), so
+   episodes of one recording can plan from the same pass 1.
+3. **Pass 2** (:meth:`_Plan.batches`) streams the chosen images, decoding them on a small thread
+   pool (OpenCV releases the GIL), and yields batches of frames, so memory stays bounded.
 
 A recording split into episodes (``episodes.split_gap_s``) is still read by pass 1 once: listing
 its sources keeps what pass 1 learnt (per file path and modification time, in this process) and
@@ -16,19 +22,32 @@ from __future__ import annotations
 import concurrent.futures as cf
 import functools
 from collections import OrderedDict
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from converters.base import ConvertOptions, FrameStream, Source
 from converters.ros import messages as M
 from converters.ros.cameras import detect_cameras, image_topic_problem
-from converters.ros.recipe import CameraRecipe, Recipe, Signal, load_recipe
+from converters.ros.recipe import (
+    MAX_RECIPE_BYTES,
+    SIGNAL_FIELDS,
+    CameraRecipe,
+    Recipe,
+    Signal,
+    default_signal_topics,
+    load_recipe,
+    name_problem,
+    signal_key,
+)
 from converters.ros.sources import Recording, is_recording, open_recording
-from raydata.errors import ConversionError
-from raydata.imageops import crop_resize, stored_intrinsics
+from raydata.errors import ConversionError, RaydataError
+from raydata.geometry import invert_transform
+from raydata.imageops import crop_resize, crop_warning, stored_intrinsics
+from raydata.inputs import check_input, read_small
 from raydata.store import CameraFrames, CameraInfo, Episode, Frames
 from raydata.store.format import StoreLayout
 from raydata.sync import check_monotonic, fixed_rate_clock, interpolate, nearest
@@ -36,11 +55,64 @@ from raydata.tf_tree import TFBuffer, TFError
 
 BATCH_FRAMES = StoreLayout().frames_per_shard  # whole shards per store write
 DEFAULT_TOLERANCE_NS = 50_000_000
+_POSE_AXES = ("x", "y", "z", "qx", "qy", "qz", "qw")
+
+
+# -- pass 1 --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _SeenCamera:
+    """One camera as pass 1 found it: its topic, image times and size, frame id and camera_info."""
+
+    name: str
+    topic: str
+    kind: str
+    info_topic: str | None
+    frame_id: str | None
+    recipe: CameraRecipe | None
+    times: np.ndarray  # (n,) int64 ns, one per image message, in message order
+    src_hw: tuple[int, int]
+    info: M.CameraInfoRecord | None
+
+
+@dataclass(frozen=True)
+class _SeenSignal:
+    """One action/state signal as sampled in pass 1: ``values`` ``(n, D)`` at ``times``, ``names`` of the D."""
+
+    spec: Signal
+    times: np.ndarray
+    values: np.ndarray
+    names: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class _PassOne:
+    """What pass 1 learnt from a whole recording. Planning only reads it (the TF buffer included),
+    so the episodes of a split recording share one."""
+
+    path: Path
+    cameras: tuple[_SeenCamera, ...]
+    tf: TFBuffer
+    action: tuple[_SeenSignal, ...]
+    state: dict[str, tuple[_SeenSignal, ...]]
+    time_source: str
+
+    def segments(self, gap_ns: int) -> list[tuple[int, int]]:
+        """``[start, end]`` ns of each stretch of images with no pause longer than ``gap_ns``.
+
+        Images of all cameras count (in the recipe's time source), so a pause means no camera
+        published; each stretch then becomes an episode with its own frame clock.
+        """
+        t = np.sort(np.concatenate([c.times for c in self.cameras]))
+        cuts = np.flatnonzero(np.diff(t) > gap_ns)
+        starts, ends = np.concatenate([[0], cuts + 1]), np.concatenate([cuts, [len(t) - 1]])
+        return [(int(t[a]), int(t[b])) for a, b in zip(starts, ends, strict=True)]
 
 
 @dataclass
-class _Camera:
-    """One camera's plan: its topic, what pass 1 learnt, and its calibration."""
+class _CameraReader:
+    """Collects one camera's image times during pass 1 (then frozen into a :class:`_SeenCamera`)."""
 
     name: str
     topic: str
@@ -51,48 +123,501 @@ class _Camera:
     times: list[int] = field(default_factory=list)
     src_hw: tuple[int, int] | None = None
     info: M.CameraInfoRecord | None = None
-    K: np.ndarray | None = None  # of the source image
-    distortion: Any = None
-    k_source: str = ""
-    cam_from_world: np.ndarray | None = None  # (N, 4, 4) at the clock
-    pose_source: str = ""
-    cam_from_ee: np.ndarray | None = None
-    pick: np.ndarray | None = None  # image index per clock tick
+
+    def seen(self, where: str, time_source: str) -> _SeenCamera:
+        if not self.times or self.src_hw is None:
+            raise ConversionError(f"{where}: no image messages")
+        times = np.asarray(self.times, dtype=np.int64)
+        check_monotonic(times, f"{where} ({time_source} time)")
+        return _SeenCamera(self.name, self.topic, self.kind, self.info_topic, self.frame_id, self.recipe, times,
+                           self.src_hw, self.info)
 
 
 @dataclass
-class _Signal:
+class _SignalReader:
+    """Samples one signal during pass 1, checking every message has the joints the first one had."""
+
     spec: Signal
     times: list[int] = field(default_factory=list)
     values: list[np.ndarray] = field(default_factory=list)
     names: tuple[str, ...] | None = None
 
+    def add(self, kind: str | None, m: Any, stamp: int, where: str) -> None:
+        fields = SIGNAL_FIELDS.get(kind or "")
+        if fields is None:
+            raise ConversionError(f"{where}: type {m.msgtype} cannot be used as an action/state signal "
+                                  "(use JointState, PoseStamped, Float32/Float64)")
+        name = self.spec.field or fields[0]
+        if name not in fields:
+            raise ConversionError(f"{where}: recipe field {name!r} does not exist in {m.msgtype} "
+                                  f"(fields: {', '.join(fields)})")
+        if kind == M.JOINTS:
+            value = self._joints(M.joint_state(m.msg), name, stamp, where)
+        elif kind == M.SCALAR:
+            value, self.names = np.array([M.scalar(m.msg)]), (signal_key(m.topic),)
+        else:
+            value, self.names = M.pose_vector(m.msg), tuple(f"{signal_key(m.topic)}.{k}" for k in _POSE_AXES)
+        self.times.append(stamp)
+        self.values.append(np.asarray(value, dtype=np.float64))
 
-# The fields a recipe signal may name per message kind; the first is the default.
-_SIGNAL_FIELDS = {M.JOINTS: ("position", "velocity", "effort"), M.SCALAR: ("data",), M.POSE: ("pose",)}
+    def _joints(self, js: M.JointSample, name: str, stamp: int, where: str) -> np.ndarray:
+        vec = getattr(js, name)
+        # Unnamed joints (an empty ``name`` list) are known by position only.
+        have = js.names or tuple(f"joint_{i}" for i in range(len(vec)))
+        if self.names is None:
+            self.names = tuple(self.spec.joints or have)
+        elif not self.spec.joints and set(have) != set(self.names):
+            raise ConversionError(
+                f"{where}: the joints changed at {stamp} ns (message {len(self.times)}): {len(self.names)} joints "
+                f"{list(self.names)[:8]} before, {len(have)} {list(have)[:8]} now; a signal must keep its joints "
+                "(list the ones to keep under joints: in the recipe)")
+        index = {n: i for i, n in enumerate(have)}
+        missing = [n for n in self.names if n not in index]
+        if missing or len(vec) < len(have):
+            raise ConversionError(f"{where}: joint state at {stamp} ns (message {len(self.times)}) lacks {name} of "
+                                  f"joints {missing or list(self.names)}")
+        return vec[[index[n] for n in self.names]]
+
+    def seen(self, where: str, time_source: str) -> _SeenSignal:
+        times = np.asarray(self.times, dtype=np.int64)
+        if times.size:
+            check_monotonic(times, f"{where} ({time_source} time)")
+        values = np.stack(self.values) if self.values else np.zeros((0, 0))
+        return _SeenSignal(self.spec, times, values, self.names or ())
 
 
-def signal_key(topic: str) -> str:
-    return topic.strip("/").replace("/", "_") or "signal"
+def _select_cameras(rec: Recording, recipe: Recipe, options: ConvertOptions) -> list[_CameraReader]:
+    path, topics = rec.path, rec.topics
+    detected = {d.topic: d for d in detect_cameras(topics)}
+    if recipe.cameras:
+        cams = []
+        for c in recipe.cameras:
+            problem = image_topic_problem(topics, c.topic)
+            if problem:
+                raise ConversionError(f"{path}: recipe camera {c.name}: {problem}")
+            if c.camera_info and rec.topic(c.camera_info) is None:
+                infos = M.topics_of(topics, M.CAMERA_INFO)
+                raise ConversionError(f"{path}: recipe camera {c.name}: camera_info topic {c.camera_info} "
+                                      f"is not in the recording; camera_info topics: {', '.join(infos) or 'none'}")
+            d = detected[c.topic]
+            cams.append(_CameraReader(c.name, c.topic, d.kind, c.camera_info or d.camera_info, c.frame_id, c))
+    else:
+        cams = [_CameraReader(d.name, d.topic, d.kind, d.camera_info) for d in detected.values()]
+        for cam in cams:  # names from topics become store array paths: "/a/../image" must not
+            problem = name_problem(cam.name)
+            if problem:
+                raise ConversionError(f"{path}: camera name {cam.name!r} from topic {cam.topic!r} cannot name store "
+                                      f"arrays ({problem}); name the camera in a recipe "
+                                      "(cameras: {name: {topic: ...}})")
+    if not cams:
+        listed = ", ".join(f"{t.topic} ({t.msgtype})" for t in topics) or "none"
+        raise ConversionError(f"{path}: no image topics (sensor_msgs Image/CompressedImage or Foxglove "
+                              f"RawImage/CompressedImage); topics: {listed}")
+    if options.cameras:
+        unknown = set(options.cameras) - {c.name for c in cams}
+        if unknown:
+            raise ConversionError(f"{path}: --cameras {sorted(unknown)} not found; cameras: {[c.name for c in cams]}")
+        cams = [c for c in cams if c.name in options.cameras]
+    if recipe.reference_camera and recipe.reference_camera not in {c.name for c in cams}:
+        raise ConversionError(f"{path}: the recipe's reference_camera {recipe.reference_camera!r} is not among the "
+                              f"cameras converted ({', '.join(c.name for c in cams)}): add it to --cameras, or "
+                              "set another reference_camera")
+    return cams
 
 
-def default_signal_topics(joint_topics: list[str]) -> tuple[str | None, list[str]]:
-    """Without a recipe: the first JointState topic named like a command (leader/action/command)
-    is the action, every other JointState topic is state. ``inspect``'s suggested recipe uses it too."""
-    leader = [t for t in joint_topics if any(w in t.lower() for w in ("leader", "action", "command"))]
-    return (leader[0] if leader else None), [t for t in joint_topics if t not in leader]
+def _select_signals(rec: Recording, recipe: Recipe) -> tuple[list[_SignalReader], dict[str, list[_SignalReader]]]:
+    for sig in [*recipe.action, *(s for v in recipe.state.values() for s in v)]:
+        if rec.topic(sig.topic) is None:
+            raise ConversionError(f"{rec.path}: recipe signal topic {sig.topic} is not in the recording; "
+                                  f"topics: {', '.join(t.topic for t in rec.topics)}")
+    if recipe.action or recipe.state:
+        return ([_SignalReader(s) for s in recipe.action],
+                {k: [_SignalReader(s) for s in v] for k, v in recipe.state.items()})
+    action, state = default_signal_topics(M.topics_of(rec.topics, M.JOINTS))
+    keys = {signal_key(t): t for t in state}
+    for key, topic in keys.items():
+        problem = name_problem(key)
+        if problem:
+            raise ConversionError(f"{rec.path}: state name {key!r} from topic {topic!r} cannot name store arrays "
+                                  f"({problem}); name the state in a recipe")
+    return ([_SignalReader(Signal(action))] if action else []), {k: [_SignalReader(Signal(t))] for k, t in keys.items()}
 
 
-@dataclass
-class _PassOne:
-    """What pass 1 learnt from a whole recording: the cameras' image times, sizes, frame ids and
-    camera_info, the TF buffer and the sampled signals. Planning an episode only reads it (each
-    conversion copies the camera records it fills in), so episodes of one recording share it."""
+def _read_pass_one(rec: Recording, recipe: Recipe, options: ConvertOptions) -> _PassOne:
+    """Pass 1 over ``rec``: TF, camera_info, signals, and image times (the first image of each camera decoded)."""
+    def where(topic: str) -> str:
+        return f"{rec.path}: topic {topic}"
 
-    cameras: list[_Camera]
-    tf: TFBuffer
-    action: list[_Signal]
-    state: dict[str, list[_Signal]]
+    def stamp(msg: Any, log_time: int) -> int:
+        return log_time if recipe.time_source == "log" else (M.header_stamp_ns(msg) or log_time)
+
+    cameras = _select_cameras(rec, recipe, options)
+    action, state = _select_signals(rec, recipe)
+    tf = TFBuffer()
+    by_image = {c.topic: c for c in cameras}
+    by_info: dict[str, list[_CameraReader]] = {}
+    for c in cameras:
+        if c.info_topic:
+            by_info.setdefault(c.info_topic, []).append(c)
+    signals: dict[str, list[_SignalReader]] = {}
+    for s in [*action, *(s for v in state.values() for s in v)]:
+        signals.setdefault(s.spec.topic, []).append(s)
+    tf_topics = set(M.topics_of(rec.topics, M.TF))
+    for m in rec.messages(set(by_image) | set(by_info) | set(signals) | tf_topics):
+        if m.topic in by_image:
+            cam = by_image[m.topic]
+            cam.times.append(stamp(m.msg, m.log_time))
+            if cam.src_hw is None:
+                image = M.decode_image(cam.kind, m.msg, where(m.topic))
+                cam.src_hw = (int(image.shape[0]), int(image.shape[1]))
+                cam.frame_id = cam.frame_id or M.frame_id(m.msg) or None
+        for cam in by_info.get(m.topic, ()):
+            if cam.info is None:
+                cam.info = M.camera_info(m.msg, where(m.topic))
+        if m.topic in tf_topics:
+            M.add_transforms(tf, m, where(m.topic))
+        for sig in signals.get(m.topic, ()):
+            sig.add(M.kind_of(m.msgtype), m, stamp(m.msg, m.log_time), where(m.topic))
+    ts = recipe.time_source
+    return _PassOne(rec.path, tuple(c.seen(where(c.topic), ts) for c in cameras), tf,
+                    tuple(s.seen(where(s.spec.topic), ts) for s in action),
+                    {k: tuple(s.seen(where(s.spec.topic), ts) for s in v) for k, v in state.items()}, ts)
+
+
+# -- planning ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Calibration:
+    """A camera's intrinsics and where its pose comes from, before the clock is known."""
+
+    frame_id: str | None
+    K: np.ndarray | None  # of the source image
+    distortion: Any
+    k_source: str
+    static_pose: np.ndarray | None = None  # cam_from_world from a calibration file
+    static_source: str = ""
+    cam_from_ee: np.ndarray | None = None  # hand-eye: cam_from_world = cam_from_ee @ ee_from_world
+    cam_from_parent: np.ndarray | None = None  # recipe extrinsics, composed onto TF at lookup
+    parent: str | None = None
+
+
+def _calibrate(path: Path, cam: _SeenCamera) -> _Calibration:
+    r = cam.recipe
+    K = distortion = None
+    k_source = ""
+    frame_id = cam.frame_id
+    static_pose = cam_from_ee = None
+    static_source = ""
+    if r is not None and r.calibration_file is not None:
+        from raydata.calib.files import load_calibration_file
+
+        cal_file = r.calibration_file
+        try:
+            check_input(cal_file, directory_ok=False)  # a FIFO would block the calibration reader
+        except RaydataError as exc:
+            raise ConversionError(f"recipe camera {cam.name}: calibration_file {exc}") from None
+        cals = load_calibration_file(cal_file)
+        pick = [c for c in cals if c.name == r.calibration_camera] if r.calibration_camera else cals[:1]
+        if not pick:
+            raise ConversionError(f"{cal_file}: no camera {r.calibration_camera!r} "
+                                  f"(cameras: {[c.name for c in cals]}) for recipe camera {cam.name}")
+        cal = pick[0]
+        if cal.K is not None:
+            if cal.height and cal.width and (cal.height, cal.width) != cam.src_hw:
+                raise ConversionError(f"{cal_file}: calibration of {cal.name} is for {cal.width}x{cal.height} "
+                                      f"images but {cam.topic} images are {cam.src_hw[1]}x{cam.src_hw[0]}")
+            K, distortion, k_source = cal.K, cal.distortion, f"file {cal_file.name}"
+        cam_from_ee = cal.cam_from_ee if r.ee_frame else None
+        if cal.cam_from_world is not None and r.parent_from_camera is None and not r.ee_frame:
+            static_pose, static_source = cal.cam_from_world, f"file {cal_file.name}"
+    elif cam.info is not None:
+        info = cam.info
+        if cam.src_hw != (info.height, info.width):
+            raise ConversionError(
+                f"{path}: topic {cam.info_topic}: camera_info is for {info.width}x{info.height} images "
+                f"but {cam.topic} images are {cam.src_hw[1]}x{cam.src_hw[0]}")
+        K, distortion, k_source = info.K, info.distortion, f"camera_info {cam.info_topic}"
+        frame_id = frame_id or M.strip_frame(info.frame_id) or None
+    frame_id = M.strip_frame(frame_id) if frame_id else None
+    cam_from_parent = parent = None
+    if r is not None and r.parent_from_camera is not None:
+        frame_id = frame_id or f"{cam.name}_optical_frame"
+        cam_from_parent, parent = invert_transform(r.parent_from_camera), M.strip_frame(r.extrinsics_parent or "")
+    return _Calibration(frame_id, K, distortion, k_source, static_pose, static_source, cam_from_ee,
+                        cam_from_parent, parent)
+
+
+@dataclass(frozen=True)
+class _CameraPlan:
+    """One camera of a planned episode: the image index per kept frame and its calibration."""
+
+    seen: _SeenCamera
+    calib: _Calibration
+    pick: np.ndarray  # (N,) image index per clock tick
+    cam_from_world: np.ndarray | None  # (N, 4, 4) per clock tick
+    pose_source: str
+
+    @property
+    def name(self) -> str:
+        return self.seen.name
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """One episode, fixed before a single image is decoded: what pass 2 streams and what the store records."""
+
+    path: Path
+    cameras: tuple[_CameraPlan, ...]
+    clock: np.ndarray  # (N,) ns
+    keep: np.ndarray  # (N,) bool: frames every stream serves
+    action: np.ndarray  # (N, A)
+    action_names: list[str]
+    state: dict[str, np.ndarray]
+    state_names: dict[str, list[str]]
+    dropped: dict[str, int]
+    world: str
+    fps: float | None
+    skipped_state: list[str]
+    size: tuple[int, int] | None
+    warnings: list[str]
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.keep.sum())
+
+    def camera_infos(self, patch_size: int) -> dict[str, CameraInfo]:
+        out = {}
+        for cam in self.cameras:
+            h, w = self.size or cam.seen.src_hw
+            pose = cam.cam_from_world
+            moving = pose is not None and not np.allclose(pose[self.keep], pose[self.keep][:1])
+            calibration = {"intrinsics": cam.calib.k_source or "none", "extrinsics": cam.pose_source or "none",
+                           "topic": cam.seen.topic, "world_frame": self.world}
+            out[cam.name] = CameraInfo(h, w, patch_size, cam.calib.distortion, calibration, cam.calib.frame_id,
+                                       "eye_in_hand" if moving else ("static" if pose is not None else None))
+        return out
+
+    def report(self) -> dict[str, Any]:
+        def describe(cam: _CameraPlan) -> str:
+            if cam.calib.K is None:
+                return "uncalibrated (no camera_info or calibration file)"
+            return f"K: {cam.calib.k_source}; pose: {cam.pose_source or 'none'}"
+
+        out = {"dropped_frames": int((~self.keep).sum()),
+               "dropped_reasons": {k: v for k, v in self.dropped.items() if v},
+               "calibration": {c.name: describe(c) for c in self.cameras},
+               "uncalibrated": [c.name for c in self.cameras if c.calib.K is None or c.cam_from_world is None],
+               "skipped_state": [f"{k}: its messages cover none of the frames" for k in self.skipped_state],
+               "world_frame": self.world, "fps": self.fps, "action_names": self.action_names}
+        if self.warnings:
+            out["warnings"] = list(self.warnings)
+        return out
+
+    # -- pass 2 --------------------------------------------------------------------------------------------
+    def batches(self, rec: Recording, decode_threads: int) -> Iterator[Frames]:
+        """Pass 2: decode the chosen images and yield frames in batches (the recording stays open:
+        the episode's :class:`FrameStream` closes it).
+
+        Decoding runs one batch ahead of the batch handed out, so the thread pool keeps decoding
+        while the caller writes the store; that overlap is what brings conversion near the
+        decode-only rate.
+        """
+        frames = np.flatnonzero(self.keep)
+        picks = {c.name: c.pick[frames] for c in self.cameras}
+        Ks = {c.name: None if c.calib.K is None else stored_intrinsics(c.calib.K, c.seen.src_hw, self.size)
+              for c in self.cameras}
+        by_topic = {c.seen.topic: c for c in self.cameras}
+        needed = {c.name: set(picks[c.name].tolist()) for c in self.cameras}
+        counters = {c.name: 0 for c in self.cameras}  # messages read per camera
+        decoded: dict[str, dict[int, cf.Future[np.ndarray]]] = {c.name: {} for c in self.cameras}
+        messages = rec.messages(by_topic)
+        batch = BATCH_FRAMES
+        try:
+            with cf.ThreadPoolExecutor(max_workers=decode_threads) as pool:
+                for start in range(0, len(frames), batch):
+                    stop = min(start + batch, len(frames))
+                    ahead = min(stop + batch, len(frames))
+                    while any(counters[c] <= int(picks[c][ahead - 1]) for c in picks):
+                        m = next(messages, None)
+                        if m is None:
+                            raise ConversionError(f"{self.path}: images ended before frame {start} (file changed while "
+                                                  "reading?)")
+                        cam = by_topic[m.topic]
+                        i = counters[cam.name]
+                        counters[cam.name] += 1
+                        if i in needed[cam.name]:
+                            decoded[cam.name][i] = pool.submit(self._decode, cam.seen, m.msg)
+                    yield self._batch(frames, picks, Ks, decoded, start, stop)
+        finally:
+            close = getattr(messages, "close", None)
+            if close is not None:
+                close()
+
+    def _decode(self, cam: _SeenCamera, msg: Any) -> np.ndarray:
+        where = f"{self.path}: topic {cam.topic}"
+
+        def prepare(image: np.ndarray) -> np.ndarray:
+            if image.shape[:2] != cam.src_hw:
+                raise ConversionError(f"{where}: image size changed from {cam.src_hw[1]}x{cam.src_hw[0]} "
+                                      f"to {image.shape[1]}x{image.shape[0]} within the recording")
+            return crop_resize(image, self.size)
+
+        return M.decode_image(cam.kind, msg, where, prepare)
+
+    def _batch(self, frames: np.ndarray, picks: dict[str, np.ndarray], Ks: dict[str, np.ndarray | None],
+               decoded: dict[str, dict[int, cf.Future[np.ndarray]]], start: int, stop: int) -> Frames:
+        idx = frames[start:stop]
+        cams = {}
+        for cam in self.cameras:
+            pick = picks[cam.name][start:stop]
+            rgb = np.stack([decoded[cam.name][int(i)].result() for i in pick])
+            if stop < len(frames):  # images before the next batch's first are no longer needed
+                first_next = int(picks[cam.name][stop])
+                for i in [k for k in decoded[cam.name] if k < first_next]:
+                    del decoded[cam.name][i]
+            pose = cam.cam_from_world[idx] if cam.cam_from_world is not None else None
+            cams[cam.name] = CameraFrames(rgb, Ks[cam.name], pose)
+        return Frames(timestamp=self.clock[idx], action=self.action[idx].astype(np.float32),
+                      state={k: v[idx].astype(np.float32) for k, v in self.state.items()}, cameras=cams)
+
+
+def _window_times(times: np.ndarray, window: tuple[int, int] | None) -> np.ndarray:
+    """Image times that may define frames: those inside the episode's window."""
+    return times if window is None else times[(times >= window[0]) & (times <= window[1])]
+
+
+def _clock(index: _PassOne, recipe: Recipe, options: ConvertOptions,
+           window: tuple[int, int] | None) -> tuple[np.ndarray, int, float | None]:
+    """The frame clock, the sync tolerance (ns) and the frame rate of one episode."""
+    fps = options.fps or recipe.fps
+    times = [_window_times(c.times, window) for c in index.cameras]
+    if fps:
+        covered = all(len(t) for t in times)
+        start = max(int(t[0]) for t in times) if covered else 0
+        end = min(int(t[-1]) for t in times) if covered else -1
+        try:
+            clock = fixed_rate_clock(start, end, fps) if end >= start else np.zeros(0, dtype=np.int64)
+        except ConversionError as exc:
+            raise ConversionError(f"{index.path}: {exc}") from None
+        period = 1e9 / fps
+    else:
+        ref = (next(i for i, c in enumerate(index.cameras) if c.name == recipe.reference_camera)
+               if recipe.reference_camera else 0)
+        clock = times[ref]
+        period = float(np.median(np.diff(clock))) if len(clock) > 1 else 2 * DEFAULT_TOLERANCE_NS
+        if period <= 0:
+            cam = index.cameras[ref]
+            raise ConversionError(
+                f"{index.path}: topic {cam.topic}: {int((np.diff(clock) == 0).sum()) + 1} of its {len(clock)} images "
+                f"share one timestamp ({index.time_source} time), so they cannot define frames; use time_source: log, "
+                "or --fps")
+    tolerance = recipe.sync_tolerance_ns if recipe.sync_tolerance_ns is not None else int(period / 2)
+    return clock, tolerance, fps or (1e9 / period if len(clock) > 1 else None)
+
+
+def _world_frame(index: _PassOne, calibs: list[_Calibration], recipe: Recipe, options: ConvertOptions) -> str | None:
+    explicit = options.world_frame or recipe.world_frame
+    if explicit:
+        return explicit
+    for calib in calibs:
+        frame = calib.parent if calib.cam_from_parent is not None else calib.frame_id
+        if frame and frame in index.tf:
+            return index.tf.root_of(frame)
+        if calib.cam_from_parent is not None and frame:
+            return frame  # extrinsics on a frame TF does not know: that frame is the world
+    return None
+
+
+def _camera_pose(index: _PassOne, cam: _SeenCamera, calib: _Calibration, pick: np.ndarray, world: str | None,
+                 explicit_world: bool, tolerance: int) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+    """``cam_from_world`` per clock tick, the ticks TF covers, and where the pose comes from."""
+    n = len(pick)
+    if calib.static_pose is not None:
+        return np.broadcast_to(calib.static_pose, (n, 4, 4)), None, calib.static_source
+    if calib.cam_from_parent is not None:
+        frame, last = calib.parent or "", calib.cam_from_parent
+    elif cam.recipe is not None and calib.cam_from_ee is not None:
+        frame, last = cam.recipe.ee_frame or "", calib.cam_from_ee
+    else:
+        frame, last = calib.frame_id or "", None
+    if world is None or not frame:
+        return None, None, "none (no TF for its frame)" if frame else "none (no frame_id)"
+    if frame != world and frame not in index.tf and not explicit_world:
+        return None, None, f"none (frame {frame} not in TF)"
+    try:
+        # The camera's pose when its chosen image was taken, not at the clock tick.
+        pose, ok = index.tf.lookup(frame, world, cam.times[pick], tolerance)
+    except TFError as exc:
+        raise ConversionError(f"{index.path}: camera {cam.name} (topic {cam.topic}, frame {frame}): {exc}") from None
+    if last is not None:
+        pose = last @ pose
+    edges = "static" if np.allclose(pose[ok], pose[ok][:1]) else "per frame"
+    target = calib.frame_id if calib.cam_from_parent is not None else frame  # the camera's frame, as recipes name it
+    return pose, ok, f"TF {world}->{target} ({edges})"
+
+
+def _signal_values(index: _PassOne, signals: tuple[_SeenSignal, ...], what: str, clock: np.ndarray,
+                   tolerance: int, drop: Callable[[str, np.ndarray], None]) -> tuple[np.ndarray, list[str]]:
+    parts: list[np.ndarray] = []
+    names: list[str] = []
+    for s in signals:
+        if not s.times.size:
+            raise ConversionError(f"{index.path}: topic {s.spec.topic}: no messages for {what}")
+        values, ok = interpolate(s.times, s.values, clock, tolerance)
+        drop(f"{s.spec.topic} not covering the frame", ok)
+        parts.append(values)
+        names.extend(s.names)
+    return (np.concatenate(parts, axis=1) if parts else np.zeros((len(clock), 0))), names
+
+
+def _plan(index: _PassOne, recipe: Recipe, options: ConvertOptions, window: tuple[int, int] | None) -> _Plan:
+    """Fix one episode (``window``: its ``[start, end]`` ns within the recording, ``None`` for all)."""
+    calibs = [_calibrate(index.path, c) for c in index.cameras]
+    clock, tolerance, fps = _clock(index, recipe, options, window)
+    n = len(clock)
+    keep = np.ones(n, dtype=bool)
+    dropped: dict[str, int] = {}
+
+    def drop(reason: str, ok: np.ndarray) -> None:
+        nonlocal keep
+        dropped[reason] = int((keep & ~ok).sum())
+        keep = keep & ok
+
+    picks = []
+    for cam in index.cameras:
+        pick, ok = nearest(cam.times, clock, tolerance)
+        drop(f"no {cam.name} image within {tolerance / 1e6:g} ms", ok)
+        picks.append(pick)
+    world = _world_frame(index, calibs, recipe, options)
+    explicit_world = bool(options.world_frame or recipe.world_frame)
+    cameras = []
+    for cam, calib, pick in zip(index.cameras, calibs, picks, strict=True):
+        pose, covered, source = _camera_pose(index, cam, calib, pick, world, explicit_world, tolerance)
+        if covered is not None:
+            drop(f"{source.split(' (')[0]} not covering the frame", covered)
+        cameras.append(_CameraPlan(cam, calib, pick, pose, source))
+    action, action_names = _signal_values(index, index.action, "action", clock, tolerance, drop)
+    auto = not (recipe.action or recipe.state)
+    skipped = [k for k, v in index.state.items() if auto and not _covers_any(v, clock, tolerance)]
+    state, state_names = {}, {}
+    for key, signals in index.state.items():
+        if key not in skipped:
+            state[key], state_names[key] = _signal_values(index, signals, f"state {key}", clock, tolerance, drop)
+    if not keep.any():
+        reasons = "; ".join(f"{r}: {c}" for r, c in dropped.items() if c)
+        raise ConversionError(f"{index.path}: no frame can be synchronised ({n} clock ticks; {reasons or 'no frames'})")
+    warnings = [f"camera {c.name}: {w}" for c in index.cameras if (w := crop_warning(c.src_hw, options.size))]
+    return _Plan(index.path, tuple(cameras), clock, keep, action, action_names, state, state_names, dropped,
+                 world or "world", fps, skipped, options.size, warnings)
+
+
+def _covers_any(signals: tuple[_SeenSignal, ...], clock: np.ndarray, tolerance: int) -> bool:
+    """Whether auto-detected signals overlap the clock at all (else they are left out, not fatal)."""
+    return all(s.times.size and interpolate(s.times, s.values, clock, tolerance)[1].any() for s in signals)
+
+
+# -- caches ----------------------------------------------------------------------------------------------
 
 
 def _file_stamp(path: Path) -> tuple[Any, ...] | None:
@@ -113,13 +638,14 @@ def _parsed_recipe(path: Path, text: bytes | None) -> Recipe:
 
 def _recipe_key(options: ConvertOptions) -> tuple[Path, bytes | None] | None:
     """The recipe file and its contents: a recipe is tiny, and file times are too coarse (ms) to
-    notice a quick rewrite. ``None`` contents (unreadable) let :func:`load_recipe` say why."""
+    notice a quick rewrite. ``None`` contents (unreadable, a FIFO, too large) let
+    :func:`load_recipe` say why."""
     if not options.recipe:
         return None
     path = Path(options.recipe)
     try:
-        return path, path.read_bytes()
-    except OSError:
+        return path, read_small(path, MAX_RECIPE_BYTES, "recipe")
+    except RaydataError:
         return path, None
 
 
@@ -135,22 +661,29 @@ _PASS_ONE: OrderedDict[tuple[Any, ...], _PassOne] = OrderedDict()
 _PASS_ONE_SIZE = 2
 
 
-def _conversion(recording: Recording, recipe: Recipe, options: ConvertOptions) -> _Conversion:
-    """A conversion of ``recording``; a split recording reuses pass 1 from when its sources were listed."""
+def _pass_one(recording: Recording, recipe: Recipe, options: ConvertOptions) -> _PassOne:
+    """Pass 1 of ``recording``; a split recording reuses the one from when its sources were listed."""
     if not recipe.split_gap_ns:
-        return _Conversion(recording, recipe, options)  # one episode: pass 1 is needed once anyway
+        return _read_pass_one(recording, recipe, options)  # one episode: pass 1 is needed once anyway
     path = Path(recording.path)
     key = (str(path.resolve()), _file_stamp(path), _recipe_key(options), tuple(options.cameras or ()))
-    index = _PASS_ONE.get(key)
-    job = _Conversion(recording, recipe, options, index)
-    _PASS_ONE[key] = job.index
+    index = _PASS_ONE.get(key) or _read_pass_one(recording, recipe, options)
+    _PASS_ONE[key] = index
     _PASS_ONE.move_to_end(key)
     while len(_PASS_ONE) > _PASS_ONE_SIZE:
         _PASS_ONE.popitem(last=False)
-    return job
+    return index
 
 
 class RosConverter:
+    """MCAP (ROS 1/2 schemas, Foxglove protobuf/JSON), ROS 1 bags and ROS 2 bag directories.
+
+    ``claims`` looks at the name only (``.mcap``, ``.bag``, a directory with ``metadata.yaml``);
+    ``sources`` lists one source per recording, or per stretch of a split recording; ``convert``
+    runs pass 1 and planning and returns the episode with pass 2 still to stream. Every problem
+    with a recording or recipe is a :class:`ConversionError` naming the file (and topic).
+    """
+
     name = "ros"
     description = "MCAP (ROS 1/2, Foxglove), ROS 1 .bag, ROS 2 bag directories"
 
@@ -169,10 +702,11 @@ class RosConverter:
         if not recipe.split_gap_ns:
             return [Source(source_id, path, self.name)]
         with open_recording(path) as recording:
-            windows = _conversion(recording, recipe, options).segments(recipe.split_gap_ns)
+            windows = _pass_one(recording, recipe, options).segments(recipe.split_gap_ns)
         if len(windows) == 1:
             return [Source(source_id, path, self.name)]
-        return [Source(f"{source_id}#episode_{k}", path, self.name, key=f"{a}:{b}") for k, (a, b) in enumerate(windows, 1)]
+        return [Source(f"{source_id}#episode_{k}", path, self.name,
+                       key=f"{a}:{b}") for k, (a, b) in enumerate(windows, 1)]
 
     def convert(self, source: Source, options: ConvertOptions) -> Episode:
         """Plan ``source`` (pass 1) and return its episode with pass 2 still to stream.
@@ -183,16 +717,19 @@ class RosConverter:
         recipe = _recipe(options)
         recording = open_recording(source.path)
         try:
-            job = _conversion(recording, recipe, options)
+            window = None
             if source.key:
                 start, end = (int(x) for x in source.key.split(":"))
-                job.window = (start, end)
-            job.plan()
+                window = (start, end)
+            plan = _plan(_pass_one(recording, recipe, options), recipe, options, window)
             # The store records the frame poses map from; poses from calibration files have their own.
-            from_tf = any(c.pose_source.startswith("TF") for c in job.cameras)
-            return Episode(source.id, FrameStream(job.batches(), int(job.keep.sum()), on_close=recording.close),
-                           job.camera_infos(), task=options.task or recipe.task or "",
-                           report=job.report(), world_frame=job.world if from_tf else None)
+            from_tf = any(c.pose_source.startswith("TF") for c in plan.cameras)
+            stream = FrameStream(plan.batches(recording, options.decode_threads), plan.num_frames,
+                                 on_close=recording.close)
+            return Episode(source.id, stream, plan.camera_infos(options.patch_size),
+                           task=options.task or recipe.task or "",
+                           report=plan.report(), world_frame=plan.world if from_tf else None,
+                           action_names=plan.action_names or None, state_names=plan.state_names)
         except BaseException:
             recording.close()
             raise
@@ -201,379 +738,3 @@ class RosConverter:
         from converters.ros.inspect import describe
 
         return describe(Path(path))
-
-
-class _Conversion:
-    def __init__(self, recording: Recording, recipe: Recipe, options: ConvertOptions,
-                 index: _PassOne | None = None) -> None:
-        """Runs pass 1 over ``recording`` unless ``index`` holds its result already."""
-        self.rec = recording
-        self.recipe = recipe
-        self.options = options
-        self.path = recording.path
-        self.index = index or self._pass_one()
-        self.tf = self.index.tf
-        self.cameras = [replace(c) for c in self.index.cameras]  # planning fills these in per episode
-        self.action, self.state = self.index.action, self.index.state
-        self.clock = np.zeros(0, dtype=np.int64)
-        self.keep = np.zeros(0, dtype=bool)
-        self.dropped: dict[str, int] = {}
-        self.action_names: list[str] = []
-        self.static_pose: dict[str, np.ndarray] = {}  # cam_from_world from calibration files
-        self.window: tuple[int, int] | None = None  # [start, end] ns of this episode within the recording
-
-    # -- planning ----------------------------------------------------------------------------------
-    def _where(self, topic: str) -> str:
-        return f"{self.path}: topic {topic}"
-
-    def _cameras(self) -> list[_Camera]:
-        topics = self.rec.topics
-        detected = {d.topic: d for d in detect_cameras(topics)}
-        if self.recipe.cameras:
-            cams = []
-            for c in self.recipe.cameras:
-                problem = image_topic_problem(topics, c.topic)
-                if problem:
-                    raise ConversionError(f"{self.path}: recipe camera {c.name}: {problem}")
-                if c.camera_info and self.rec.topic(c.camera_info) is None:
-                    infos = M.topics_of(topics, M.CAMERA_INFO)
-                    raise ConversionError(f"{self.path}: recipe camera {c.name}: camera_info topic {c.camera_info} "
-                                          f"is not in the recording; camera_info topics: {', '.join(infos) or 'none'}")
-                d = detected[c.topic]
-                cams.append(_Camera(c.name, c.topic, d.kind, c.camera_info or d.camera_info, c.frame_id, c))
-        else:
-            cams = [_Camera(d.name, d.topic, d.kind, d.camera_info) for d in detected.values()]
-        if not cams:
-            listed = ", ".join(f"{t.topic} ({t.msgtype})" for t in topics) or "none"
-            raise ConversionError(f"{self.path}: no image topics (sensor_msgs Image/CompressedImage or Foxglove "
-                                  f"RawImage/CompressedImage); topics: {listed}")
-        if self.options.cameras:
-            unknown = set(self.options.cameras) - {c.name for c in cams}
-            if unknown:
-                raise ConversionError(f"{self.path}: --cameras {sorted(unknown)} not found; cameras: {[c.name for c in cams]}")
-            cams = [c for c in cams if c.name in self.options.cameras]
-        return cams
-
-    def _signals(self) -> tuple[list[_Signal], dict[str, list[_Signal]]]:
-        recipe = self.recipe
-        for sig in [*recipe.action, *(s for v in recipe.state.values() for s in v)]:
-            if self.rec.topic(sig.topic) is None:
-                raise ConversionError(f"{self.path}: recipe signal topic {sig.topic} is not in the recording; "
-                                      f"topics: {', '.join(t.topic for t in self.rec.topics)}")
-        if recipe.action or recipe.state:
-            return [_Signal(s) for s in recipe.action], {k: [_Signal(s) for s in v] for k, v in recipe.state.items()}
-        joints = M.topics_of(self.rec.topics, M.JOINTS)
-        action, state = default_signal_topics(joints)
-        return ([_Signal(Signal(action))] if action else []), {signal_key(t): [_Signal(Signal(t))] for t in state}
-
-    def _stamp(self, msg: Any, log_time: int) -> int:
-        if self.recipe.time_source == "log":
-            return log_time
-        return M.header_stamp_ns(msg) or log_time
-
-    def segments(self, gap_ns: int) -> list[tuple[int, int]]:
-        """``[start, end]`` ns of each stretch of images with no pause longer than ``gap_ns``.
-
-        Images of all cameras count (in the recipe's time source), so a pause means no camera
-        published; each stretch then becomes an episode with its own frame clock.
-        """
-        t = np.sort(np.concatenate([np.asarray(c.times, dtype=np.int64) for c in self.cameras]))
-        cuts = np.flatnonzero(np.diff(t) > gap_ns)
-        starts, ends = np.concatenate([[0], cuts + 1]), np.concatenate([cuts, [len(t) - 1]])
-        return [(int(t[a]), int(t[b])) for a, b in zip(starts, ends)]
-
-    def _clock_times(self, cam: _Camera) -> np.ndarray:
-        """The camera's image times that may define frames: those inside this episode's window."""
-        t = np.asarray(cam.times, dtype=np.int64)
-        if self.window is None:
-            return t
-        return t[(t >= self.window[0]) & (t <= self.window[1])]
-
-    def _pass_one(self) -> _PassOne:
-        cameras = self._cameras()
-        action, state = self._signals()
-        tf = TFBuffer()
-        by_image = {c.topic: c for c in cameras}
-        by_info: dict[str, list[_Camera]] = {}
-        for c in cameras:
-            if c.info_topic:
-                by_info.setdefault(c.info_topic, []).append(c)
-        signals: dict[str, list[_Signal]] = {}
-        for s in [*action, *(s for v in state.values() for s in v)]:
-            signals.setdefault(s.spec.topic, []).append(s)
-        tf_topics = set(M.topics_of(self.rec.topics, M.TF))
-        wanted = set(by_image) | set(by_info) | set(signals) | tf_topics
-        for m in self.rec.messages(wanted):
-            kind = M.kind_of(m.msgtype)
-            if m.topic in by_image:
-                cam = by_image[m.topic]
-                cam.times.append(self._stamp(m.msg, m.log_time))
-                if cam.src_hw is None:
-                    image = M.decode_image(cam.kind, m.msg, self._where(m.topic))
-                    cam.src_hw = image.shape[:2]
-                    cam.frame_id = cam.frame_id or M.frame_id(m.msg) or None
-            if m.topic in by_info:
-                for cam in by_info[m.topic]:
-                    if cam.info is None:
-                        cam.info = M.camera_info(m.msg, self._where(m.topic))
-            if m.topic in tf_topics:
-                M.add_transforms(tf, m, self._where(m.topic))
-            for sig in signals.get(m.topic, ()):
-                self._sample(sig, kind, m)
-        for cam in cameras:
-            if not cam.times:
-                raise ConversionError(f"{self._where(cam.topic)}: no image messages")
-            check_monotonic(np.asarray(cam.times), f"{self._where(cam.topic)} ({self.recipe.time_source} time)")
-        return _PassOne(cameras, tf, action, state)
-
-    def plan(self) -> None:
-        """Fix this episode's frames from pass 1: calibration, clock (within ``window``), sync."""
-        self._calibrate()
-        self._make_clock()
-        self._sync()
-
-    def _sample(self, sig: _Signal, kind: str | None, m: Any) -> None:
-        where = self._where(m.topic)
-        fields = _SIGNAL_FIELDS.get(kind or "")
-        if fields is None:
-            raise ConversionError(f"{where}: type {m.msgtype} cannot be used as an action/state signal "
-                                  "(use JointState, PoseStamped, Float32/Float64)")
-        field = sig.spec.field or fields[0]
-        if field not in fields:
-            raise ConversionError(f"{where}: recipe field {field!r} does not exist in {m.msgtype} "
-                                  f"(fields: {', '.join(fields)})")
-        if kind == M.JOINTS:
-            js = M.joint_state(m.msg)
-            vec = getattr(js, field)
-            names = sig.spec.joints or js.names
-            if sig.names is None:
-                sig.names = tuple(names)
-            index = {n: i for i, n in enumerate(js.names)}
-            missing = [n for n in sig.names if n not in index]
-            if missing or len(vec) < len(js.names):
-                raise ConversionError(f"{where}: joint state lacks {field} of joints {missing or list(sig.names)}")
-            value = vec[[index[n] for n in sig.names]]
-        elif kind == M.SCALAR:
-            value, sig.names = np.array([M.scalar(m.msg)]), sig.names or (signal_key(m.topic),)
-        else:
-            value = M.pose_vector(m.msg)
-            sig.names = sig.names or tuple(f"{signal_key(m.topic)}.{k}" for k in ("x", "y", "z", "qx", "qy", "qz", "qw"))
-        sig.times.append(self._stamp(m.msg, m.log_time))
-        sig.values.append(np.asarray(value, dtype=np.float64))
-
-    def _world_frame(self) -> str | None:
-        explicit = self.options.world_frame or self.recipe.world_frame
-        if explicit:
-            return explicit
-        for cam in self.cameras:
-            frame = cam.frame_id
-            if frame and frame in self.tf:
-                return self.tf.root_of(frame)
-        return None
-
-    def _calibrate(self) -> None:
-        for cam in self.cameras:
-            r = cam.recipe
-            if r is not None and r.calibration_file is not None:
-                self._from_calibration_file(cam, r)
-            elif cam.info is not None:
-                info = cam.info
-                if cam.src_hw != (info.height, info.width):
-                    raise ConversionError(
-                        f"{self._where(cam.info_topic or '?')}: camera_info is for {info.width}x{info.height} images "
-                        f"but {cam.topic} images are {cam.src_hw[1]}x{cam.src_hw[0]}")  # type: ignore[index]
-                cam.K, cam.distortion, cam.k_source = info.K, info.distortion, f"camera_info {cam.info_topic}"
-                cam.frame_id = cam.frame_id or M.strip_frame(info.frame_id) or None
-            if cam.frame_id:
-                cam.frame_id = M.strip_frame(cam.frame_id)
-            if r is not None and r.parent_from_camera is not None:
-                if not cam.frame_id:
-                    cam.frame_id = f"{cam.name}_optical_frame"
-                self.tf.add(M.strip_frame(r.extrinsics_parent or ""), cam.frame_id, 0, r.parent_from_camera, static=True)
-
-    def _from_calibration_file(self, cam: _Camera, r: CameraRecipe) -> None:
-        from raydata.calib.files import load_calibration_file
-
-        cals = load_calibration_file(r.calibration_file)  # type: ignore[arg-type]
-        pick = [c for c in cals if c.name == r.calibration_camera] if r.calibration_camera else cals[:1]
-        if not pick:
-            raise ConversionError(f"{r.calibration_file}: no camera {r.calibration_camera!r} "
-                                  f"(cameras: {[c.name for c in cals]}) for recipe camera {cam.name}")
-        cal = pick[0]
-        if cal.K is not None:
-            if cal.height and cal.width and (cal.height, cal.width) != cam.src_hw:
-                raise ConversionError(f"{r.calibration_file}: calibration of {cal.name} is for {cal.width}x{cal.height} "
-                                      f"images but {cam.topic} images are {cam.src_hw[1]}x{cam.src_hw[0]}")  # type: ignore[index]
-            cam.K, cam.distortion, cam.k_source = cal.K, cal.distortion, f"file {r.calibration_file.name}"  # type: ignore[union-attr]
-        cam.cam_from_ee = cal.cam_from_ee if r.ee_frame else None
-        if cal.cam_from_world is not None and r.parent_from_camera is None and not r.ee_frame:
-            self.static_pose[cam.name] = cal.cam_from_world
-
-    def _make_clock(self) -> None:
-        fps = self.options.fps or self.recipe.fps
-        ref_name = self.recipe.reference_camera
-        times = [self._clock_times(c) for c in self.cameras]
-        if fps:
-            covered = all(len(t) for t in times)
-            start = max(int(t[0]) for t in times) if covered else 0
-            end = min(int(t[-1]) for t in times) if covered else -1
-            self.clock = fixed_rate_clock(start, end, fps) if end >= start else np.zeros(0, dtype=np.int64)
-            period = 1e9 / fps
-        else:
-            ref = next(i for i, c in enumerate(self.cameras) if c.name == ref_name) if ref_name else 0
-            self.clock = times[ref]
-            period = float(np.median(np.diff(self.clock))) if len(self.clock) > 1 else 2 * DEFAULT_TOLERANCE_NS
-        self.tolerance = self.recipe.sync_tolerance_ns if self.recipe.sync_tolerance_ns is not None else int(period / 2)
-        self.fps = fps or (1e9 / period if len(self.clock) > 1 else None)
-
-    def _sync(self) -> None:
-        n = len(self.clock)
-        keep = np.ones(n, dtype=bool)
-
-        def drop(reason: str, ok: np.ndarray) -> None:
-            nonlocal keep
-            self.dropped[reason] = int((keep & ~ok).sum())
-            keep &= ok
-
-        for cam in self.cameras:
-            cam.pick, ok = nearest(np.asarray(cam.times), self.clock, self.tolerance)
-            drop(f"no {cam.name} image within {self.tolerance / 1e6:g} ms", ok)
-        world = self._world_frame()
-        self.world = world or "world"
-        for cam in self.cameras:
-            if cam.name in self.static_pose:
-                cam.cam_from_world, cam.pose_source = np.broadcast_to(self.static_pose[cam.name], (n, 4, 4)), f"file {cam.recipe.calibration_file.name}"  # type: ignore[union-attr]
-                continue
-            frame = cam.recipe.ee_frame if cam.recipe is not None and cam.cam_from_ee is not None else cam.frame_id
-            if world is None or not frame:
-                cam.pose_source = "none (no TF for its frame)" if frame else "none (no frame_id)"
-                continue
-            if frame not in self.tf and not (self.options.world_frame or self.recipe.world_frame):
-                cam.pose_source = f"none (frame {frame} not in TF)"
-                continue
-            try:
-                # The camera's pose when its chosen image was taken, not at the clock tick.
-                pose, ok = self.tf.lookup(frame, world, np.asarray(cam.times)[cam.pick], self.tolerance)
-            except TFError as exc:
-                raise ConversionError(f"{self.path}: camera {cam.name} (topic {cam.topic}, frame {frame}): {exc}") from None
-            if cam.cam_from_ee is not None:
-                pose = cam.cam_from_ee @ pose
-            cam.cam_from_world = pose
-            edges = "static" if np.allclose(pose[ok], pose[ok][:1]) else "per frame"
-            cam.pose_source = f"TF {world}->{frame} ({edges})"
-            drop(f"TF {world}->{frame} not covering the frame", ok)
-        self.action_values = self._interpolate(self.action, "action", drop)
-        self.action_names = [n for s in self.action for n in (s.names or ())]
-        auto = not (self.recipe.action or self.recipe.state)
-        self.skipped_state = [k for k, v in self.state.items() if auto and not self._covers_any(v)]
-        self.state = {k: v for k, v in self.state.items() if k not in self.skipped_state}
-        self.state_values = {k: self._interpolate(v, f"state {k}", drop) for k, v in self.state.items()}
-        self.keep = keep
-        if not keep.any():
-            reasons = "; ".join(f"{r}: {c}" for r, c in self.dropped.items() if c)
-            raise ConversionError(f"{self.path}: no frame can be synchronised ({n} clock ticks; {reasons or 'no frames'})")
-
-    def _covers_any(self, signals: list[_Signal]) -> bool:
-        """Whether auto-detected signals overlap the clock at all (else they are left out, not fatal)."""
-        return all(s.times and interpolate(np.asarray(s.times), np.stack(s.values), self.clock, self.tolerance)[1].any()
-                   for s in signals)
-
-    def _interpolate(self, signals: list[_Signal], what: str, drop: Any) -> np.ndarray:
-        parts = []
-        for s in signals:
-            if not s.times:
-                raise ConversionError(f"{self._where(s.spec.topic)}: no messages for {what}")
-            t = np.asarray(s.times)
-            check_monotonic(t, f"{self._where(s.spec.topic)} ({self.recipe.time_source} time)")
-            values, ok = interpolate(t, np.stack(s.values), self.clock, self.tolerance)
-            drop(f"{s.spec.topic} not covering the frame", ok)
-            parts.append(values)
-        return np.concatenate(parts, axis=1) if parts else np.zeros((len(self.clock), 0))
-
-    # -- outputs -------------------------------------------------------------------------------------
-    def _size(self, cam: _Camera) -> tuple[int, int]:
-        return self.options.size or cam.src_hw  # type: ignore[return-value]
-
-    def camera_infos(self) -> dict[str, CameraInfo]:
-        out = {}
-        for cam in self.cameras:
-            h, w = self._size(cam)
-            moving = cam.cam_from_world is not None and not np.allclose(cam.cam_from_world[self.keep], cam.cam_from_world[self.keep][:1])
-            calibration = {"intrinsics": cam.k_source or "none", "extrinsics": cam.pose_source or "none",
-                           "topic": cam.topic, "world_frame": self.world}
-            out[cam.name] = CameraInfo(h, w, self.options.patch_size, cam.distortion, calibration, cam.frame_id,
-                                       "eye_in_hand" if moving else ("static" if cam.cam_from_world is not None else None))
-        return out
-
-    def report(self) -> dict[str, Any]:
-        def describe(cam: _Camera) -> str:
-            if cam.K is None:
-                return "uncalibrated (no camera_info or calibration file)"
-            return f"K: {cam.k_source}; pose: {cam.pose_source or 'none'}"
-
-        return {"dropped_frames": int((~self.keep).sum()),
-                "dropped_reasons": {k: v for k, v in self.dropped.items() if v},
-                "calibration": {c.name: describe(c) for c in self.cameras},
-                "uncalibrated": [c.name for c in self.cameras if c.K is None or c.cam_from_world is None],
-                "skipped_state": [f"{k}: its messages cover none of the frames" for k in self.skipped_state],
-                "world_frame": self.world, "fps": self.fps, "action_names": self.action_names}
-
-    def batches(self) -> Iterator[Frames]:
-        """Pass 2: decode the chosen images and yield frames in batches (the recording stays open:
-        the episode's :class:`FrameStream` closes it).
-
-        Decoding runs one batch ahead of the batch handed out, so the thread pool keeps decoding
-        while the caller writes the store; that overlap is what brings conversion near the
-        decode-only rate.
-        """
-        frames = np.flatnonzero(self.keep)
-        picks = {c.name: c.pick[frames] for c in self.cameras}  # type: ignore[index]
-        Ks = {c.name: None if c.K is None else stored_intrinsics(c.K, c.src_hw, self.options.size)  # type: ignore[arg-type]
-              for c in self.cameras}
-        by_topic = {c.topic: c for c in self.cameras}
-        needed = {c.name: set(picks[c.name].tolist()) for c in self.cameras}
-        counters = {c.name: 0 for c in self.cameras}  # messages read per camera
-        decoded: dict[str, dict[int, cf.Future[np.ndarray]]] = {c.name: {} for c in self.cameras}
-        messages = self.rec.messages(by_topic)
-        try:
-            with cf.ThreadPoolExecutor(max_workers=int(self.options.extra.get("decode_threads", 2))) as pool:
-                for start in range(0, len(frames), BATCH_FRAMES):
-                    stop = min(start + BATCH_FRAMES, len(frames))
-                    ahead = min(stop + BATCH_FRAMES, len(frames))
-                    while any(counters[c] <= int(picks[c][ahead - 1]) for c in picks):
-                        m = next(messages, None)
-                        if m is None:
-                            raise ConversionError(f"{self.path}: images ended before frame {start} (file changed while reading?)")
-                        cam = by_topic[m.topic]
-                        i = counters[cam.name]
-                        counters[cam.name] += 1
-                        if i in needed[cam.name]:
-                            decoded[cam.name][i] = pool.submit(self._decode, cam, m.msg)
-                    yield self._batch(frames, picks, Ks, decoded, start, stop)
-        finally:
-            messages.close()  # type: ignore[attr-defined]
-
-    def _decode(self, cam: _Camera, msg: Any) -> np.ndarray:
-        def prepare(image: np.ndarray) -> np.ndarray:
-            if image.shape[:2] != cam.src_hw:
-                raise ConversionError(f"{self._where(cam.topic)}: image size changed from {cam.src_hw[1]}x{cam.src_hw[0]} "  # type: ignore[index]
-                                      f"to {image.shape[1]}x{image.shape[0]} within the recording")
-            return crop_resize(image, self.options.size)
-
-        return M.decode_image(cam.kind, msg, self._where(cam.topic), prepare)
-
-    def _batch(self, frames: np.ndarray, picks: dict[str, np.ndarray], Ks: dict[str, np.ndarray | None],
-               decoded: dict[str, dict[int, cf.Future[np.ndarray]]], start: int, stop: int) -> Frames:
-        idx = frames[start:stop]
-        cams = {}
-        for cam in self.cameras:
-            pick = picks[cam.name][start:stop]
-            rgb = np.stack([decoded[cam.name][int(i)].result() for i in pick])
-            if stop < len(frames):  # images before the next batch's first are no longer needed
-                first_next = int(picks[cam.name][stop])
-                for i in [k for k in decoded[cam.name] if k < first_next]:
-                    del decoded[cam.name][i]
-            pose = cam.cam_from_world[idx] if cam.cam_from_world is not None else None
-            cams[cam.name] = CameraFrames(rgb, Ks[cam.name], pose)
-        return Frames(timestamp=self.clock[idx], action=self.action_values[idx].astype(np.float32),
-                      state={k: v[idx].astype(np.float32) for k, v in self.state_values.items()}, cameras=cams)

@@ -69,9 +69,8 @@ def read_image_topic(recording: Recording, topic: str, *, stride: int = 1) -> To
                 out.indices.append(seen)
                 stamps.append(M.header_stamp_ns(m.msg) or m.log_time)
             seen += 1
-        elif m.topic == camera.camera_info:
-            if out.info is None:
-                out.info = M.camera_info(m.msg, where)
+        elif m.topic == camera.camera_info and out.info is None:
+            out.info = M.camera_info(m.msg, where)
         if m.topic in tf_topics:
             M.add_transforms(out.tf, m, where)
     if not out.images:

@@ -9,7 +9,7 @@ import yaml
 
 from converters.ros import messages as M
 from converters.ros.cameras import detect_cameras
-from converters.ros.converter import signal_key, default_signal_topics
+from converters.ros.recipe import default_signal_topics, signal_key
 from converters.ros.sources import open_recording
 from raydata.tf_tree import TFBuffer
 

@@ -9,8 +9,9 @@ accessor here tries the known spellings; the records it returns are format-free.
 from __future__ import annotations
 
 import base64
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -199,7 +200,8 @@ def strip_frame(name: str) -> str:
 
 def _transform(xyz: Any, quat: Any) -> np.ndarray:
     return transform_from_xyz_quat(
-        np.array([_field(xyz, "x", default=0.0), _field(xyz, "y", default=0.0), _field(xyz, "z", default=0.0)], dtype=np.float64),
+        np.array([_field(xyz, "x", default=0.0), _field(xyz, "y", default=0.0), _field(xyz, "z", default=0.0)],
+                 dtype=np.float64),
         np.array([_field(quat, "x", default=0.0), _field(quat, "y", default=0.0), _field(quat, "z", default=0.0),
                   _field(quat, "w", default=1.0)], dtype=np.float64))
 
@@ -217,7 +219,8 @@ def transforms(msg: Any, where: str) -> list[TransformRecord]:
                 parent, child, stamp = frame_id(item), _field(item, "child_frame_id"), header_stamp_ns(item)
             else:  # foxglove.FrameTransform
                 T = _transform(_field(item, "translation"), _field(item, "rotation"))
-                parent, child, stamp = _field(item, "parent_frame_id"), _field(item, "child_frame_id"), header_stamp_ns(item)
+                parent, child = _field(item, "parent_frame_id"), _field(item, "child_frame_id")
+                stamp = header_stamp_ns(item)
         except GeometryError as exc:
             raise ConversionError(f"{where}: transform {_field(item, 'child_frame_id')}: {exc}") from None
         out.append(TransformRecord(strip_frame(str(parent)), strip_frame(str(child)), stamp, T))
@@ -248,8 +251,9 @@ def joint_state(msg: Any) -> JointSample:
     if joints is not None:
         joints = list(joints)
         names = tuple(str(_field(j, "name")) for j in joints)
-        vec = [np.array([float(_field(j, f, default=0.0) or 0.0) for j in joints]) for f in ("position", "velocity", "effort")]
-        return JointSample(names, *vec)
+        vectors = [np.array([float(_field(j, f, default=0.0) or 0.0) for j in joints])
+                   for f in ("position", "velocity", "effort")]
+        return JointSample(names, *vectors)
     names = tuple(str(n) for n in _field(msg, "name", default=[]))
 
     def vec(field: str) -> np.ndarray:
@@ -263,7 +267,8 @@ def pose_vector(msg: Any) -> np.ndarray:
     """``PoseStamped`` / ``PoseInFrame`` -> ``(x, y, z, qx, qy, qz, qw)``."""
     pose = _field(msg, "pose")
     p, q = _field(pose, "position"), _field(pose, "orientation")
-    return np.array([_field(p, k, default=0.0) for k in "xyz"] + [_field(q, k, default=0.0) for k in "xyzw"], dtype=np.float64)
+    return np.array([_field(p, k, default=0.0) for k in "xyz"] + [_field(q, k, default=0.0) for k in "xyzw"],
+                    dtype=np.float64)
 
 
 def scalar(msg: Any) -> float:

@@ -8,12 +8,15 @@ unknown schemas) become one :class:`ConversionError` naming the file and, where 
 from __future__ import annotations
 
 import json
+import stat
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import IO, Any, Callable, Iterable, Iterator, NamedTuple
+from typing import IO, Any, NamedTuple
 
-from raydata.errors import ConversionError
+from raydata.errors import ConversionError, one_line
+from raydata.inputs import check_input
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 BAG_MAGIC = b"#ROSBAG V2.0\n"
@@ -35,7 +38,8 @@ class Message(NamedTuple):
 
 
 def is_recording(path: Path) -> bool:
-    """A ``.mcap`` / ``.bag`` file or a ROS 2 bag directory (``metadata.yaml`` inside)."""
+    """A ``.mcap`` / ``.bag`` file or a ROS 2 bag directory (``metadata.yaml`` inside): by name only,
+    so claiming a path never opens it (a FIFO named ``x.mcap`` is refused by ``open_recording``)."""
     if path.is_dir():
         return (path / "metadata.yaml").is_file()
     return path.suffix.lower() in (".mcap", ".bag")
@@ -44,18 +48,17 @@ def is_recording(path: Path) -> bool:
 def open_recording(path: Path) -> Recording:
     """Open ``path`` with the library for its format. Raises ``ConversionError`` when unreadable."""
     path = Path(path)
-    if not path.exists():
-        raise ConversionError(f"{path}: no such file or directory")
-    if path.is_dir():
+    if stat.S_ISDIR(check_input(path).st_mode):
         if not (path / "metadata.yaml").is_file():
             raise ConversionError(f"{path}: a directory without metadata.yaml is not a ROS 2 bag")
-        return RosbagsRecording(path)
+        check_input(path / "metadata.yaml", directory_ok=False)
+        return Rosbag2Recording(path)
     with open(path, "rb") as f:
         head = f.read(32)  # long enough for the Git LFS pointer's first line
     if head.startswith(MCAP_MAGIC):
         return McapRecording(path)
     if head.startswith(BAG_MAGIC):
-        return RosbagsRecording(path)
+        return Rosbag1Recording(path)
     if head.startswith(b"version https://git-lfs"):
         raise ConversionError(f"{path}: this is a Git LFS pointer, not the recording (run `git lfs pull`)")
     raise ConversionError(f"{path}: not an MCAP file or ROS 1 bag (file starts with {head[:8]!r})")
@@ -114,14 +117,15 @@ class McapRecording(Recording):
         from mcap.reader import make_reader
 
         self.path = path
-        self._file: IO[bytes] = open(path, "rb")
+        self._file: IO[bytes] = open(path, "rb")  # noqa: SIM115  (the reader streams from it until close())
         self._ros1 = _Ros1Decoders()
         try:
             self._reader = make_reader(self._file)
             summary = self._reader.get_summary()
             if summary is not None and summary.channels:
                 counts = summary.statistics.channel_message_counts if summary.statistics else {}
-                channels = [(c, summary.schemas.get(c.schema_id), counts.get(cid, 0)) for cid, c in summary.channels.items()]
+                channels = [(c, summary.schemas.get(c.schema_id),
+                             counts.get(cid, 0)) for cid, c in summary.channels.items()]
                 stats = summary.statistics
                 self.start_ns = stats.message_start_time if stats else 0
                 self.end_ns = stats.message_end_time if stats else 0
@@ -131,8 +135,9 @@ class McapRecording(Recording):
             self._file.close()
             raise
         except Exception as exc:  # mcap raises many types for damaged files
+            error = self._damaged(exc)
             self._file.close()
-            raise ConversionError(f"{path}: cannot read MCAP ({type(exc).__name__}: {exc})") from None
+            raise error from None
         self.topics = sorted(
             (TopicInfo(c.topic, schema.name if schema else "", n,
                        f"{schema.encoding if schema else 'none'}/{c.message_encoding}") for c, schema, n in channels),
@@ -149,7 +154,7 @@ class McapRecording(Recording):
             first = message.log_time if first is None else min(first, message.log_time)
             last = message.log_time if last is None else max(last, message.log_time)
         self.start_ns, self.end_ns = first or 0, last or 0
-        return [tuple(v) for v in seen.values()]  # type: ignore[misc]
+        return [(channel, schema, count) for channel, schema, count in seen.values()]
 
     def _decoder(self, schema: Any, channel: Any) -> Callable[[bytes], Any]:
         encoding = channel.message_encoding
@@ -187,8 +192,19 @@ class McapRecording(Recording):
         except ConversionError:
             raise
         except Exception as exc:
-            raise ConversionError(f"{self.path}: cannot read MCAP at topic {topic} "
-                                  f"({type(exc).__name__}: {exc}); the file may be truncated or corrupt") from None
+            raise self._damaged(exc, topic) from None
+
+    def _damaged(self, exc: Exception, topic: str | None = None) -> ConversionError:
+        """The mcap library's error as one line: where in the file reading stopped. Its own text
+        (record lengths of 19 digits, opcodes) tells a user nothing they can act on, so only the
+        error's class name is kept."""
+        try:
+            where = f"near byte {self._file.tell():,} of {self.path.stat().st_size:,}"
+        except (OSError, ValueError):
+            where = "at an unknown position"
+        at = f" while reading topic {topic}" if topic else ""
+        return ConversionError(f"{self.path}: the MCAP file is truncated or corrupt {where}{at} "
+                               f"({type(exc).__name__})")
 
     def close(self) -> None:
         self._file.close()
@@ -197,30 +213,33 @@ class McapRecording(Recording):
 # -- rosbags: ROS 1 bags, ROS 2 bag directories (sqlite3 or mcap storage) ----------------------------
 
 
-class RosbagsRecording(Recording):
-    def __init__(self, path: Path) -> None:
-        from rosbags.highlevel import AnyReader
-        from rosbags.rosbag2 import Reader as Rosbag2Reader
-        from rosbags.typesys import Stores, get_typestore
+def _bag_error(path: Path, exc: Exception, topic: str | None = None) -> ConversionError:
+    """A rosbags error as one line: its words (they name what is damaged), not its class or tuple repr."""
+    detail = " ".join(str(a) for a in (exc.args[0] if len(exc.args) == 1 and isinstance(exc.args[0], tuple)
+                                        else exc.args)) or type(exc).__name__
+    detail = one_line(detail.replace("('", "").replace("',)", ""))
+    at = f" at topic {topic}" if topic else ""
+    return ConversionError(f"{path}: cannot read the bag{at}; it is truncated or corrupt, or not a bag ({detail})")
 
-        self.path = path
-        self._reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-        if path.is_dir():
-            # AnyReader picks the format by suffix, and bag directories are often named "x.bag".
-            self._reader.is2 = True
-            self._reader.readers = [Rosbag2Reader(path)]
-        try:
-            self._reader.open()
-        except Exception as exc:  # rosbags raises its own error types per backend
-            raise ConversionError(f"{path}: cannot read bag ({type(exc).__name__}: {exc})") from None
-        self.start_ns = self._reader.start_time if self._reader.connections else 0
-        self.end_ns = self._reader.end_time if self._reader.connections else 0
+
+class RosbagsRecording(Recording):
+    """Shared by both rosbags readers: topics from connections, messages deserialised by a typestore."""
+
+    _fmt: str
+    _reader: Any
+
+    def _topics(self) -> None:
+        conns = self._reader.connections
+        self.start_ns = self._reader.start_time if conns else 0
+        self.end_ns = self._reader.end_time if conns else 0
         counts: dict[str, TopicInfo] = {}
-        for c in self._reader.connections:
+        for c in conns:
             prev = counts.get(c.topic)
-            fmt = "ros2msg/cdr" if self._reader.is2 else "ros1msg/ros1"
-            counts[c.topic] = TopicInfo(c.topic, c.msgtype, c.msgcount + (prev.count if prev else 0), fmt)
+            counts[c.topic] = TopicInfo(c.topic, c.msgtype, c.msgcount + (prev.count if prev else 0), self._fmt)
         self.topics = sorted(counts.values(), key=lambda t: t.topic)
+
+    def _deserialize(self, raw: bytes, msgtype: str) -> Any:
+        raise NotImplementedError
 
     def messages(self, topics: Iterable[str]) -> Iterator[Message]:
         wanted = set(topics)
@@ -231,11 +250,83 @@ class RosbagsRecording(Recording):
         try:
             for conn, t, raw in self._reader.messages(connections=conns):
                 topic = conn.topic
-                yield Message(topic, conn.msgtype, int(t), self._reader.deserialize(raw, conn.msgtype))
+                yield Message(topic, conn.msgtype, int(t), self._deserialize(raw, conn.msgtype))
         except Exception as exc:
-            raise ConversionError(f"{self.path}: cannot read bag at topic {topic} "
-                                  f"({type(exc).__name__}: {exc}); the file may be truncated or corrupt") from None
+            raise _bag_error(self.path, exc, topic) from None
+
+
+class Rosbag1Recording(RosbagsRecording):
+    """A ROS 1 ``.bag`` through rosbags' ``AnyReader`` (message definitions are embedded)."""
+
+    _fmt = "ros1msg/ros1"
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.highlevel import AnyReader
+
+        self.path = path
+        self._reader = AnyReader([path])
+        try:
+            self._reader.open()
+        except Exception as exc:  # rosbags raises its own error types per backend
+            raise _bag_error(path, exc) from None
+        self._topics()
+
+    def _deserialize(self, raw: bytes, msgtype: str) -> Any:
+        return self._reader.deserialize(raw, msgtype)
 
     def close(self) -> None:
         if self._reader.stack:
+            self._reader.close()
+
+
+def _ros2_typestore(connections: list[Any]) -> Any:
+    """A typestore of the bag's own message definitions (mcap storage, or metadata.yaml's type
+    descriptions), else of ROS 2 Humble's standard types (sqlite3 bags carry none)."""
+    from rosbags.interfaces import MessageDefinitionFormat
+    from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+    types: dict[str, Any] = {}
+    for c in connections:
+        if c.msgdef.format == MessageDefinitionFormat.MSG and c.msgdef.data:
+            types.update(get_types_from_msg(c.msgdef.data, c.msgtype))
+        elif c.msgdef.format == MessageDefinitionFormat.IDL and c.msgdef.data:
+            sep = "=" * 80 + "\n"
+            parts = c.msgdef.data.split(sep)[1:] if c.msgdef.data.startswith(f"{sep}IDL: ") else [c.msgdef.data]
+            for part in parts:
+                types.update(get_types_from_idl(part.split("\n", 1)[1] if part.startswith("IDL: ") else part))
+    if not types:
+        return get_typestore(Stores.ROS2_HUMBLE)
+    # The bag's own definitions only, as recorded (a type Humble spells differently must not win).
+    store = get_typestore(Stores.EMPTY)
+    store.register(types)
+    return store
+
+
+class Rosbag2Recording(RosbagsRecording):
+    """A ROS 2 bag directory through rosbags' ``rosbag2.Reader``, whatever the directory is called
+    (``AnyReader`` picks ROS 1 for names ending in ``.bag``, which bag directories often have)."""
+
+    _fmt = "ros2msg/cdr"
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.rosbag2 import Reader
+
+        self.path = path
+        self._open = False
+        try:
+            self._reader = Reader(path)
+            self._reader.open()
+            self._open = True
+            self._typestore = _ros2_typestore(self._reader.connections)
+        except Exception as exc:  # rosbags raises its own error types per storage plugin
+            self.close()
+            raise _bag_error(path, exc) from None
+        self._topics()
+
+    def _deserialize(self, raw: bytes, msgtype: str) -> Any:
+        return self._typestore.deserialize_cdr(raw, msgtype)
+
+    def close(self) -> None:
+        if self._open:
+            self._open = False
             self._reader.close()

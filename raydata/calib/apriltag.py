@@ -57,7 +57,8 @@ def aruco_dictionary(family: str) -> cv2.aruco.Dictionary:
         return cv2.aruco.getPredefinedDictionary(_FAMILIES[key])
     code = getattr(cv2.aruco, family.upper(), None) if family.upper().startswith("DICT_") else None
     if code is None:
-        raise CalibrationFileError(f"unknown tag family {family!r}; expected one of {sorted(_FAMILIES)} or an OpenCV DICT_* name")
+        raise CalibrationFileError(f"unknown tag family {family!r}; expected one of {sorted(_FAMILIES)} or an OpenCV "
+                                   "DICT_* name")
     return cv2.aruco.getPredefinedDictionary(code)
 
 
@@ -89,7 +90,8 @@ class TagLayout:
     def require_poses(self, what: str) -> None:
         missing = sorted(i for i, t in self.tags.items() if t.world_from_tag is None)
         if missing:
-            raise CalibrationFileError(f"{self.source}: {what} needs world_from_tag for every tag; missing for tags {missing}")
+            raise CalibrationFileError(f"{self.source}: {what} needs world_from_tag for every tag; missing for tags "
+                                       f"{missing}")
 
 
 def load_tag_layout(path: str | os.PathLike[str]) -> TagLayout:
@@ -103,7 +105,8 @@ def load_tag_layout(path: str | os.PathLike[str]) -> TagLayout:
     except (ValueError, yaml.YAMLError) as exc:
         raise CalibrationFileError(f"{path}: tag layout is not valid YAML/JSON: {exc}") from None
     if not isinstance(data, dict) or "tags" not in data or not isinstance(data["tags"], dict) or not data["tags"]:
-        raise CalibrationFileError(f"{path}: a tag layout needs 'family' and a non-empty 'tags' mapping {{ID: {{size, world_from_tag}}}}")
+        raise CalibrationFileError(f"{path}: a tag layout needs 'family' and a non-empty 'tags' mapping "
+                                   "{ID: {size, world_from_tag}}")
     family = str(data.get("family", "tag36h11"))
     n_ids = aruco_dictionary(family).bytesList.shape[0]
     default_size = data.get("size")
@@ -129,7 +132,8 @@ def load_tag_layout(path: str | os.PathLike[str]) -> TagLayout:
                 pose = np.asarray(pose, dtype=np.float64).reshape(4, 4)
                 validate_transform(pose, f"tag {tag_id} world_from_tag", atol=1e-4)
             except (ValueError, TypeError) as exc:
-                raise CalibrationFileError(f"{path}: tag {tag_id}: world_from_tag must be a 4x4 rigid transform ({exc})") from None
+                raise CalibrationFileError(f"{path}: tag {tag_id}: world_from_tag must be a 4x4 rigid transform "
+                                           f"({exc})") from None
         tags[tag_id] = Tag(tag_id, size, pose)
     return TagLayout(family, tags, str(path))
 
@@ -140,18 +144,42 @@ class TagDetection:
     corners: np.ndarray  # (4, 2) pixels, TL TR BR BL
 
 
-def _detector(family: str, refine: str) -> cv2.aruco.ArucoDetector:
+#: ``detect_tags`` corner modes -> cv2.aruco's refinement run inside detectMarkers.
+REFINE_MODES = {
+    "edges": cv2.aruco.CORNER_REFINE_NONE,  # contour candidates, then refine_quad_edges
+    "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,  # cv2's AprilTag quad fit, then refine_quad_edges
+    "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+    "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+    "none": cv2.aruco.CORNER_REFINE_NONE,
+}
+
+
+def detector_parameters(refine: str = "none") -> cv2.aruco.DetectorParameters:
+    """cv2.aruco's parameters as raydata detects tags with (measured in benchmarks/bench_apriltag.py).
+
+    Adaptive-threshold windows of 3 to 33 px in steps of 4 (cv2: 3 to 23 in steps of 10) keep the
+    black border of small tags apart from dark surroundings, and a perimeter floor of 1 % of the
+    image's larger side (cv2: 3 %) lets 12-20 px tags of a megapixel image through, and sampling
+    each cell at 8x8 px before reading its bit (cv2: 4x4) reads 16 px tags under blur 1.4x as often.
+    Decoding (the tag's Hamming code) still rejects what is not a tag.
+    """
+    if refine not in REFINE_MODES:
+        raise DetectionError(f"unknown corner refinement {refine!r}; expected one of {', '.join(REFINE_MODES)}")
     params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = {
-        "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
-        "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
-        "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
-        "none": cv2.aruco.CORNER_REFINE_NONE,
-    }[refine]
+    params.adaptiveThreshWinSizeMin = 3
+    params.adaptiveThreshWinSizeMax = 33
+    params.adaptiveThreshWinSizeStep = 4
+    params.minMarkerPerimeterRate = 0.01
+    params.perspectiveRemovePixelPerCell = 8
+    params.cornerRefinementMethod = REFINE_MODES[refine]
     params.cornerRefinementWinSize = 3
     params.cornerRefinementMaxIterations = 100
     params.cornerRefinementMinAccuracy = 0.001
-    return cv2.aruco.ArucoDetector(aruco_dictionary(family), params)
+    return params
+
+
+def _detector(family: str, refine: str) -> cv2.aruco.ArucoDetector:
+    return cv2.aruco.ArucoDetector(aruco_dictionary(family), detector_parameters(refine))
 
 
 def refine_quad_edges(gray: np.ndarray, corners: np.ndarray, search_px: float = 3.0) -> np.ndarray:
@@ -212,26 +240,63 @@ def refine_quad_edges(gray: np.ndarray, corners: np.ndarray, search_px: float = 
     return out
 
 
-def detect_tags(image: np.ndarray, family: str = "tag36h11", refine: str = "apriltag") -> list[TagDetection]:
-    """Tags in an RGB or grey image, with corners TL, TR, BR, BL in pixels (centres at integers).
-
-    ``refine="apriltag"`` (default) is cv2.aruco's AprilTag quad fit followed by
-    :func:`refine_quad_edges`. The quad fit alone reports corners in the AprilTag library's
-    convention (pixel centres at +0.5; measured on synthetic renders here: +0.44 px in x and y, with
-    0.05 px scatter), so half a pixel is taken off before the edge fit. ``subpix`` is
-    cv2.cornerSubPix, biased towards the tag centre by about 0.15 px on blurred edges; ``none`` and
-    ``contour`` are cv2.aruco's other modes.
-    """
-    gray = to_gray(image)
+def _raw_detections(gray: np.ndarray, family: str, refine: str) -> list[tuple[int, np.ndarray]]:
     corners, ids, _ = _detector(family, refine).detectMarkers(gray)
     if ids is None:
         return []
-    out = []
-    for c, i in zip(corners, ids.ravel()):
-        c = np.asarray(c, dtype=np.float64).reshape(4, 2)
-        if refine == "apriltag":
-            c = refine_quad_edges(gray, c - 0.5)
-        out.append(TagDetection(int(i), c))
+    return [(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2)) for c, i in zip(corners, ids.ravel(), strict=True)]
+
+
+def _side_px(corners: np.ndarray) -> float:
+    return float(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1).mean())
+
+
+def _refine_corners(gray: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """Candidate corners re-fitted by :func:`refine_quad_edges`, searching at most 0.8 of a tag cell across each edge.
+
+    A fixed 3 px search runs into the tag's data cells on tags under ~30 px (8 cells across, border
+    included), so the edge fit gave up and the candidate corners (0.4-1 px off) were kept. The fit
+    samples along the edges it starts from, so it is repeated (up to three times, until the corners
+    move < 0.01 px): from contour corners a 55 px tag's corner error goes 1.0 -> 0.24 -> 0.12 -> 0.09 px.
+    """
+    search = float(np.clip(0.1 * _side_px(corners), 1.0, 3.0))
+    for _ in range(3):
+        refined = refine_quad_edges(gray, corners, search_px=search)
+        moved = float(np.abs(refined - corners).max())
+        corners = refined
+        if moved < 0.01:
+            break
+    return corners
+
+
+def detect_tags(image: np.ndarray, family: str = "tag36h11", refine: str = "combined") -> list[TagDetection]:
+    """Tags in an RGB or grey image, with corners TL, TR, BR, BL in pixels (centres at integers).
+
+    ``refine="combined"`` (default) runs both of cv2.aruco's candidate searches: the AprilTag quad fit
+    (the most precise corners, but it loses tags under ~20 px) and the contour search with
+    :func:`detector_parameters` (finds tags down to ~14 px); each tag is taken from the quad fit when
+    that found it, else from the contours, and its corners re-fitted by :func:`refine_quad_edges`.
+    ``"apriltag"`` and ``"edges"`` are either search alone. The quad fit reports corners in the
+    AprilTag library's convention (pixel centres at +0.5; measured on synthetic renders: +0.44 px,
+    0.05 px scatter), so half a pixel is taken off first. ``subpix`` is cv2.cornerSubPix, biased
+    towards the tag centre by about 0.15 px on blurred edges; ``none`` and ``contour`` are
+    cv2.aruco's other modes, unrefined here. benchmarks/bench_apriltag.py measures all of them.
+    """
+    gray = to_gray(image)
+    if refine not in ("combined", *REFINE_MODES):
+        raise DetectionError(f"unknown corner refinement {refine!r}; expected combined or one of "
+                             f"{', '.join(REFINE_MODES)}")
+    quads = _raw_detections(gray, family, "apriltag") if refine in ("combined", "apriltag") else []
+    # Quad-fit corners start close: one full edge fit, as measured best under noise, except on tags too
+    # small for its 3 px search. Contour corners start 0.5-1 px off and take the repeated fit.
+    out = [TagDetection(i, refine_quad_edges(gray, c - 0.5) if _side_px(c) >= 30 else _refine_corners(gray, c - 0.5))
+           for i, c in quads]
+    if refine == "apriltag":
+        return out
+    for i, c in _raw_detections(gray, family, "none" if refine == "combined" else refine):
+        if any(i == qi and np.linalg.norm(qc.mean(axis=0) - c.mean(axis=0)) < 0.5 * _side_px(c) for qi, qc in quads):
+            continue  # the same tag, found by the quad fit too
+        out.append(TagDetection(i, _refine_corners(gray, c) if refine in ("combined", "edges") else c))
     return out
 
 
@@ -241,11 +306,11 @@ def tag_pose_candidates(
     """``cam_from_tag`` solutions of IPPE_SQUARE (usually two: the planar ambiguity), best first."""
     pixels, dist = pinhole_view(corners_px, K, distortion)
     n, rvecs, tvecs, _ = cv2.solvePnPGeneric(tag_corners(size), pixels, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-    return [make_transform(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvecs[:n], tvecs[:n])]
+    return [make_transform(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvecs[:n], tvecs[:n], strict=True)]
 
 
 def detections_by_frame(
-    frames: list[tuple[str, np.ndarray]], layout: TagLayout, refine: str = "apriltag"
+    frames: list[tuple[str, np.ndarray]], layout: TagLayout, refine: str = "combined"
 ) -> tuple[dict[str, list[TagDetection]], dict[str, str]]:
     """Detections of layout tags per frame, and the frames without any (name -> reason).
 
@@ -271,7 +336,8 @@ def detections_by_frame(
     return found, missing
 
 
-def world_from_tag_points(layout: TagLayout, detections: list[TagDetection]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def world_from_tag_points(layout: TagLayout,
+                          detections: list[TagDetection]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stacked image points ``(4N, 2)``, world corners ``(4N, 3)`` and ids ``(4N,)`` (id*4 + corner)."""
     uv = np.concatenate([d.corners for d in detections])
     xyz = np.concatenate([layout.tags[d.id].corners_world() for d in detections])
@@ -280,7 +346,7 @@ def world_from_tag_points(layout: TagLayout, detections: list[TagDetection]) -> 
 
 
 def target_observations(
-    frames: list[tuple[str, np.ndarray]], layout: TagLayout, refine: str = "apriltag"
+    frames: list[tuple[str, np.ndarray]], layout: TagLayout, refine: str = "combined"
 ) -> tuple[list[FrameObservation], dict[str, str]]:
     """Tag corners per frame in the hand-eye *target's* frame, and the frames without a layout tag.
 
@@ -299,10 +365,11 @@ def target_observations(
 def cam_from_world_candidates(layout: TagLayout, detections: list[TagDetection], K: np.ndarray,
                               distortion: Distortion | None) -> list[np.ndarray]:
     """Every IPPE_SQUARE solution of every detected tag, as a ``cam_from_world`` guess."""
-    out = []
+    out: list[np.ndarray] = []
     for d in detections:
         tag = layout.tags[d.id]
         assert tag.world_from_tag is not None
         tag_from_world = invert_transform(tag.world_from_tag)
-        out.extend(cam_from_tag @ tag_from_world for cam_from_tag in tag_pose_candidates(d.corners, tag.size, K, distortion))
+        candidates = tag_pose_candidates(d.corners, tag.size, K, distortion)
+        out.extend(cam_from_tag @ tag_from_world for cam_from_tag in candidates)
     return out

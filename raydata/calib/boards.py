@@ -65,7 +65,7 @@ def _orient_by_big_dot(gray: np.ndarray, centres: np.ndarray, cols: int, rows: i
     pitch = float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=-1)))
     corners = {(0, 0): grid[0, 0], (0, 1): grid[0, -1], (1, 0): grid[-1, 0], (1, 1): grid[-1, -1]}
     areas = {k: _dot_area(gray, c, int(0.45 * pitch)) for k, c in corners.items()}
-    big = max(areas, key=areas.get)
+    big = max(areas, key=lambda k: areas[k])
     if sorted(areas.values())[-1] < 1.5 * sorted(areas.values())[-2]:
         return centres  # no big dot: keep OpenCV's order
     if big[0]:
@@ -101,7 +101,8 @@ def detect_board(image: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.nda
     elif spec.kind == "charuco":
         if spec.marker is None:
             raise CalibrationError("a ChArUco board needs --marker (marker edge in metres)")
-        board = cv2.aruco.CharucoBoard((spec.cols, spec.rows), spec.spacing, spec.marker, aruco_dictionary(spec.dictionary))
+        board = cv2.aruco.CharucoBoard((spec.cols, spec.rows), spec.spacing, spec.marker,
+                                       aruco_dictionary(spec.dictionary))
         corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(gray)
         if ids is None or len(ids) < 6:
             return None
@@ -112,7 +113,8 @@ def detect_board(image: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.nda
     return uv, all_points, np.arange(len(uv))
 
 
-def board_observations(frames: list[tuple[str, np.ndarray]], spec: BoardSpec) -> tuple[list[FrameObservation], dict[str, str]]:
+def board_observations(frames: list[tuple[str, np.ndarray]],
+                       spec: BoardSpec) -> tuple[list[FrameObservation], dict[str, str]]:
     """Board detections per frame, and the frames without one; error naming frames if none has one."""
     found, missing = [], {}
     for name, image in frames:
@@ -123,8 +125,62 @@ def board_observations(frames: list[tuple[str, np.ndarray]], spec: BoardSpec) ->
             found.append(FrameObservation(name, det[0], det[1], det[2]))
     if not found:
         names = ", ".join(list(missing)[:10])
-        raise DetectionError(f"no {spec.cols}x{spec.rows} {spec.kind} board detected in any of {len(frames)} frames ({names})")
+        hint = diagnose_board(frames, spec)
+        raise DetectionError(f"no {spec.cols}x{spec.rows} {spec.kind} board detected in any of {len(frames)} frames "
+                             f"({names})" + (f"; {hint}" if hint else ""))
     return found, missing
+
+
+#: Dictionaries tried when a ChArUco board's markers are not found with the one given.
+_CHARUCO_DICTIONARIES = [f"DICT_{b}X{b}_{n}" for b in (4, 5, 6, 7) for n in (50, 100, 250, 1000)] + [
+    "DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_36h11"]
+
+
+def _markers(gray: np.ndarray, dictionary: str) -> list[int]:
+    _, ids, _ = cv2.aruco.ArucoDetector(aruco_dictionary(dictionary),
+                                        cv2.aruco.DetectorParameters()).detectMarkers(gray)
+    return [] if ids is None else sorted(int(i) for i in ids.ravel())
+
+
+def diagnose_board(frames: list[tuple[str, np.ndarray]], spec: BoardSpec, max_frames: int = 3) -> str:
+    """Why no frame shows ``spec``, found by trying what users get wrong: rows and columns swapped,
+    another ChArUco dictionary, OpenCV's pre-4.6 ChArUco layout. ``""`` when none of those helps.
+
+    Looks at the first ``max_frames`` frames only: the search runs the detectors a few dozen times.
+    """
+    for name, image in frames[:max_frames]:
+        gray = to_gray(image)
+        swapped = BoardSpec(spec.kind, spec.rows, spec.cols, spec.spacing, spec.marker, spec.dictionary)
+        if spec.rows != spec.cols and detect_board(gray, swapped) is not None:
+            return (f"{name} shows a {spec.rows}x{spec.cols} {spec.kind} board: swap --cols {spec.cols} "
+                    f"and --rows {spec.rows}")
+        if spec.kind != "charuco" or spec.marker is None:
+            continue
+        given = _markers(gray, spec.dictionary)
+        if given:
+            if _charuco_legacy_found(gray, spec):
+                return (f"{name} shows a {spec.cols}x{spec.rows} ChArUco board in OpenCV's pre-4.6 layout "
+                        "(even rows), which this OpenCV reads only as a legacy board; regenerate the board")
+            return (f"{name} shows {len(given)} {spec.dictionary} markers (ids {given[:8]}"
+                    f"{'...' if len(given) > 8 else ''}) but no {spec.cols}x{spec.rows} board: check --cols/--rows "
+                    "(squares, not inner corners) and --spacing/--marker")
+        counts = {d: len(_markers(gray, d)) for d in _CHARUCO_DICTIONARIES if d != spec.dictionary}
+        most = max(counts.values())
+        if most >= 4:
+            # DICT_5X5_50 is the start of DICT_5X5_100 and so on: every size of one family reads the markers.
+            best = [d for d, n in counts.items() if n == most]
+            also = f" (also read as {', '.join(best[1:])})" if len(best) > 1 else ""
+            return (f"{name} shows {most} {best[0]} markers{also} and none of {spec.dictionary}: "
+                    f"try --dictionary {best[0]}")
+    return ""
+
+
+def _charuco_legacy_found(gray: np.ndarray, spec: BoardSpec) -> bool:
+    assert spec.marker is not None
+    board = cv2.aruco.CharucoBoard((spec.cols, spec.rows), spec.spacing, spec.marker, aruco_dictionary(spec.dictionary))
+    board.setLegacyPattern(True)
+    _, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(gray)
+    return ids is not None and len(ids) >= 6
 
 
 def calibrate_intrinsics(
@@ -158,7 +214,7 @@ def calibrate_intrinsics(
             rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(objp, imgp, (width, height), None, None, flags=flags)
             project = cv2.projectPoints
         reprojected = {o.name: project(p, r, t, K, dist)[0].reshape(-1, 2).astype(np.float64)
-                       for o, p, r, t in zip(obs, objp, rvecs, tvecs)}
+                       for o, p, r, t in zip(obs, objp, rvecs, tvecs, strict=True)}
         bad = [o for o in obs if rms_px(reprojected[o.name], o.image_points) > max_rms_px]
         # The last pass keeps its frames: rejecting one there would report K that it still shaped.
         if not bad or len(obs) - len(bad) < 3 or attempt == 1:
@@ -168,7 +224,8 @@ def calibrate_intrinsics(
         obs = [o for o in obs if o not in bad]
     return CalibrationResult(
         camera=camera, method=f"board-{spec.kind}", height=height, width=width, K=np.asarray(K, np.float64),
-        distortion=Distortion(model, np.asarray(dist).ravel()[:n_coeffs]), reprojection_rms_px=float(rms),
+        distortion=Distortion(model, tuple(np.asarray(dist, np.float64).ravel()[:n_coeffs].tolist())),
+        reprojection_rms_px=float(rms),
         observations=obs, reprojected_px=reprojected, frames_rejected=rejected,
         refinement="cv2.calibrateCamera (LM over all views)",
         extra={"board": f"{spec.cols}x{spec.rows} {spec.kind} @ {spec.spacing} m"},

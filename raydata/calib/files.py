@@ -34,9 +34,10 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -52,12 +53,14 @@ from raydata.geometry import (
     validate_transform,
     xyz_quat_from_transform,
 )
+from raydata.jsonutil import plain
 
 __all__ = [
     "FORMATS",
     "CameraCalibration",
     "detect_format",
     "load_calibration_file",
+    "read_droid_calibration",
     "save_calibration_file",
 ]
 
@@ -141,19 +144,6 @@ def _matrix(path: PathLike, value: Any, shape: tuple[int, int], what: str) -> np
 
 def _k_from_params(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-
-def _plain(value: Any) -> Any:
-    """YAML-safe copy: numpy arrays and scalars become lists and Python numbers."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
 
 
 def _flow(values: Any) -> str:
@@ -352,9 +342,10 @@ def _write_kalibr(path: PathLike, cameras: list[CameraCalibration]) -> None:
         entry: dict[str, Any] = {}
         if cal.cam_from_world is not None and cal.extra.get("world_frame") == "imu":
             entry["T_cam_imu"] = cal.cam_from_world.tolist()
-        if i > 0 and cal.cam_from_world is not None and cameras[i - 1].cam_from_world is not None:
-            entry["T_cn_cnm1"] = (cal.cam_from_world @ invert_transform(cameras[i - 1].cam_from_world)).tolist()
-        entry["cam_overlaps"] = _plain(cal.extra.get("cam_overlaps", []))
+        previous = cameras[i - 1].cam_from_world if i > 0 else None
+        if cal.cam_from_world is not None and previous is not None:
+            entry["T_cn_cnm1"] = (cal.cam_from_world @ invert_transform(previous)).tolist()
+        entry["cam_overlaps"] = plain(cal.extra.get("cam_overlaps", []))
         entry["camera_model"] = "pinhole"
         d = cal.distortion
         entry["distortion_coeffs"] = list(d.coeffs[:4]) if d else [0.0, 0.0, 0.0, 0.0]
@@ -518,7 +509,7 @@ def _read_easy_handeye(path: PathLike, data: dict[str, Any]) -> list[CameraCalib
         raise _fail(path, str(exc)) from None
     cam_from_parent = invert_transform(parent_from_cam)
     eye_on_hand = bool(params["eye_on_hand"])
-    extra = {"format": "easy_handeye", **_plain(params)}
+    extra = {"format": "easy_handeye", **plain(params)}
     if not eye_on_hand:
         extra["world_frame"] = params.get("robot_base_frame")
     name = str(params.get("tracking_base_frame") or params.get("name") or Path(path).stem)
@@ -549,7 +540,7 @@ def _write_easy_handeye(path: PathLike, cameras: list[CameraCalibration]) -> Non
     out = {
         "eye_on_hand": eye_on_hand,
         "parameters": params,
-        "transformation": dict(zip(("x", "y", "z", "qx", "qy", "qz", "qw"), map(float, [*xyz, *quat]))),
+        "transformation": dict(zip(("x", "y", "z", "qx", "qy", "qz", "qw"), map(float, [*xyz, *quat]), strict=True)),
     }
     Path(path).write_text(yaml.safe_dump(out, sort_keys=False))
 
@@ -592,9 +583,81 @@ def _write_raydata(path: PathLike, cameras: list[CameraCalibration]) -> None:
             "distortion": cal.distortion.to_dict() if cal.distortion else None,
             "cam_from_world": None if cal.cam_from_world is None else cal.cam_from_world.tolist(),
             "cam_from_ee": None if cal.cam_from_ee is None else cal.cam_from_ee.tolist(),
-            "extra": _plain({k: v for k, v in cal.extra.items() if k != "format"}),
+            "extra": plain({k: v for k, v in cal.extra.items() if k != "format"}),
         }
     Path(path).write_text(yaml.safe_dump(out, sort_keys=False, default_flow_style=None))
+
+
+# ---------------------------------------------------------------------------------------------------
+# DROID calibration_info.json (droid/calibration/calibration_utils.py)
+# ---------------------------------------------------------------------------------------------------
+#
+# ``{"<serial>_left": {"pose": [x, y, z, rx, ry, rz], "timestamp": unix_s}, ...}``. The pose is the
+# camera's pose in its parent, ``parent_from_cam``, metres, OpenCV camera axes (it comes from
+# cv2.calibrateHandEye on solvePnP board poses); the rotation is scipy ``Rotation.from_euler("xyz",
+# [rx, ry, rz])``: extrinsic rotations about the fixed x, then y, then z axes, R = Rz(rz) Ry(ry) Rx(rx),
+# radians. The parent is the robot base for the exterior cameras and the gripper flange for the
+# hand camera (``_gripper_offset``); the file does not say which camera is the hand camera, so
+# :func:`read_droid_calibration` takes its id, and :func:`load_calibration_file` reads every camera
+# as an exterior one. No intrinsics (DROID takes them from the ZED SDK): ``K`` is ``None``.
+
+DROID_EULER = "xyz"
+
+
+def _is_droid(data: Any) -> bool:
+    return (isinstance(data, dict) and bool(data)
+            and all(isinstance(v,
+                               dict) and isinstance(v.get("pose"),
+                                                    list) and len(v["pose"]) == 6 for v in data.values()))
+
+
+def read_droid_calibration(path: PathLike, hand_cameras: tuple[str, ...] | list[str] = ()) -> list[CameraCalibration]:
+    """Cameras of a DROID ``calibration_info.json``; ids in ``hand_cameras`` (or starting with one of
+    them, e.g. a serial for both ``<serial>_left`` and ``_right``) are wrist cameras (``cam_from_ee``)."""
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise _fail(path, f"not readable JSON ({exc})") from None
+    if not _is_droid(data):
+        raise _fail(path, 'not a DROID calibration file: expected {camera_id: {"pose": [x, y, z, rx, ry, rz]}}')
+    out = []
+    for name, entry in data.items():
+        pose = np.asarray(entry["pose"], dtype=np.float64)
+        if not np.all(np.isfinite(pose)):
+            raise _fail(path, f"camera {name}: pose {entry['pose']} is not finite")
+        parent_from_cam = np.eye(4)
+        parent_from_cam[:3, :3] = Rotation.from_euler(DROID_EULER, pose[3:]).as_matrix()
+        parent_from_cam[:3, 3] = pose[:3]
+        hand = any(str(name).startswith(h) for h in hand_cameras)
+        extra = {"format": "droid", "euler": "scipy xyz (extrinsic), radians", "pose": pose.tolist(),
+                 "timestamp": entry.get("timestamp"), "parent": "gripper flange" if hand else "robot base"}
+        if not hand:
+            extra["world_frame"] = "base"
+        cam_from_parent = invert_transform(parent_from_cam)
+        out.append(_calibration(path, name=str(name), height=None, width=None, K=None,
+                                cam_from_world=None if hand else cam_from_parent,
+                                cam_from_ee=cam_from_parent if hand else None, extra=extra))
+    return out
+
+
+def _write_droid(path: PathLike, cameras: list[CameraCalibration]) -> None:
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    data = {}
+    for cal in cameras:
+        cam_from_parent = cal.cam_from_ee if cal.cam_from_ee is not None else cal.cam_from_world
+        if cam_from_parent is None:
+            raise _fail(path, f"camera {cal.name}: DROID calibration needs cam_from_world or cam_from_ee")
+        parent_from_cam = invert_transform(cam_from_parent)
+        pose = list(parent_from_cam[:3, 3]) + list(Rotation.from_matrix(parent_from_cam[:3, :3]).as_euler(DROID_EULER))
+        data[cal.name] = {"pose": [float(v) for v in pose], "timestamp": cal.extra.get("timestamp") or 0.0}
+    Path(path).write_text(json.dumps(data))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -622,6 +685,7 @@ _WRITERS: dict[str, Callable[[PathLike, list[CameraCalibration]], None]] = {
     "kalibr": _write_kalibr,
     "opencv": _write_opencv,
     "easy_handeye": _write_easy_handeye,
+    "droid": _write_droid,
 }
 #: Format names accepted by :func:`save_calibration_file` and returned by :func:`detect_format`.
 FORMATS = tuple(_WRITERS)
@@ -639,6 +703,8 @@ def detect_format(path: PathLike) -> str:
         raise _fail(path, "no such calibration file")
     if Path(path).suffix.lower() == ".ini":
         return "ros_ini"
+    if Path(path).suffix.lower() == ".json":
+        return "droid"
     if _looks_like_opencv(path):
         return "opencv"
     data = _read_yaml(path)
@@ -665,6 +731,8 @@ def load_calibration_file(path: PathLike) -> list[CameraCalibration]:
     fmt = detect_format(path)
     if fmt == "ros_ini":
         return _read_ros_ini(path)
+    if fmt == "droid":
+        return read_droid_calibration(path)
     if fmt == "opencv":
         return _read_opencv(path)
     data = _read_yaml(path)

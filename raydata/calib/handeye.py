@@ -129,7 +129,8 @@ def check_motion(base_from_ee: np.ndarray, *, min_angle_deg: float = 10.0) -> di
     return spread
 
 
-def _match(obs: list[FrameObservation], poses: dict[str, np.ndarray]) -> tuple[list[FrameObservation], np.ndarray, dict[str, str]]:
+def _match(obs: list[FrameObservation],
+           poses: dict[str, np.ndarray]) -> tuple[list[FrameObservation], np.ndarray, dict[str, str]]:
     used, T, missing = [], [], {}
     for o in obs:
         key = Path(o.name).stem
@@ -139,7 +140,8 @@ def _match(obs: list[FrameObservation], poses: dict[str, np.ndarray]) -> tuple[l
         else:
             missing[o.name] = "no robot pose for this frame"
     if not used:
-        raise CalibrationError(f"no frame has a robot pose: frames {[o.name for o in obs][:10]}, poses {sorted(poses)[:10]}")
+        raise CalibrationError(f"no frame has a robot pose: frames {[o.name for o in obs][:10]}, poses "
+                               f"{sorted(poses)[:10]}")
     return used, np.asarray(T), missing
 
 

@@ -59,16 +59,18 @@ class RecordingCamera:
         from raydata.tf_tree import TFError
 
         if not self.tf.frames:
-            raise CalibrationError(f"{self.path}: no TF (/tf, /tf_static) for the robot poses {base_frame} -> {ee_frame}; "
+            raise CalibrationError(f"{self.path}: no TF (/tf, /tf_static) for the robot poses {base_frame} -> "
+                                   f"{ee_frame}; "
                                    "give --poses FILE instead")
         try:
             poses, ok = self.tf.lookup(base_frame, ee_frame, self.stamps_ns)
         except TFError as exc:
-            raise CalibrationError(f"{self.path}: robot poses --base-frame {base_frame} --ee-frame {ee_frame}: {exc}") from None
+            raise CalibrationError(f"{self.path}: robot poses --base-frame {base_frame} --ee-frame {ee_frame}: "
+                                   f"{exc}") from None
         names = [name for name, _ in self.frames]
-        covered = {n: T for n, T, good in zip(names, poses, ok) if good}
+        covered = {n: T for n, T, good in zip(names, poses, ok, strict=True) if good}
         missing = {n: f"TF {base_frame} -> {ee_frame} not recorded at t = {t} ns"
-                   for n, t, good in zip(names, self.stamps_ns, ok) if not good}
+                   for n, t, good in zip(names, self.stamps_ns, ok, strict=True) if not good}
         if not covered:
             raise CalibrationError(f"{self.path}: TF {base_frame} -> {ee_frame} covers none of the {len(names)} images "
                                    f"of {self.topic} (image stamps {self.stamps_ns[0]}..{self.stamps_ns[-1]} ns)")
@@ -82,5 +84,5 @@ def load_recording_camera(path: str | os.PathLike[str], topic: str, stride: int 
 
     with open_recording(Path(path)) as recording:
         got = read_image_topic(recording, topic, stride=stride)
-    frames = [(f"image {i}", image) for i, image in zip(got.indices, got.images)]
+    frames = [(f"image {i}", image) for i, image in zip(got.indices, got.images, strict=True)]
     return RecordingCamera(got.path, topic, got.camera, frames, got.stamps_ns, got.info_topic, got.info, got.tf)

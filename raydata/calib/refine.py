@@ -20,14 +20,19 @@ shifted by +0.5 on the way in and back on the way out.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pycolmap
 
 from raydata.calib.errors import CalibrationError
 from raydata.calib.pnp import rms_px
 from raydata.calib.result import FrameObservation
 from raydata.geometry import Distortion, invert_transform, make_transform, project_points
+from raydata.optional import require_package
+
+if TYPE_CHECKING:
+    import pycolmap
 
 __all__ = ["Observations", "RefineResult", "bundle_adjust", "reproject", "stack_observations"]
 
@@ -84,7 +89,13 @@ def reproject(
     return uv
 
 
+def _pycolmap() -> ModuleType:
+    # Only bundle adjustment needs COLMAP: board intrinsics and every file format work without the extra.
+    return require_package("pycolmap", "calib", "bundle adjustment (raydata calibrate --apriltag, hand-eye)")
+
+
 def _colmap_camera(K: np.ndarray, distortion: Distortion | None, width: int, height: int) -> pycolmap.Camera:
+    pycolmap = _pycolmap()
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5
     if distortion is None:
         model, extra = "PINHOLE", []
@@ -108,7 +119,7 @@ def _from_colmap_camera(camera: pycolmap.Camera, distortion: Distortion | None) 
 
 
 def _rigid(T: np.ndarray) -> pycolmap.Rigid3d:
-    return pycolmap.Rigid3d(np.asarray(T, dtype=np.float64)[:3, :4])
+    return _pycolmap().Rigid3d(np.asarray(T, dtype=np.float64)[:3, :4])
 
 
 def _matrix(r: pycolmap.Rigid3d) -> np.ndarray:
@@ -135,6 +146,7 @@ def bundle_adjust(
     a static camera, whose ``cam_from_rig`` is then its ``cam_from_world``). ``image_size`` is
     ``(height, width)``. ``loss_scale_px`` sets a Cauchy robust loss (``None``: plain least squares).
     """
+    pycolmap = _pycolmap()
     height, width = image_size
     points_world = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
     rig_from_world = np.asarray(rig_from_world, dtype=np.float64).reshape(-1, 4, 4)
@@ -190,7 +202,7 @@ def bundle_adjust(
         track.add_element(2 * k + 2, 0)
         track.add_element(2 * k + 2, 1)
         config.add_constant_point(rec.add_point3D(anchor[:3], track))
-    tracks: dict[int, pycolmap.Track] = {}
+    tracks: dict[int, Any] = {}  # pycolmap.Track values (pycolmap's stubs do not export the name)
     for k, f in enumerate(frame_of):
         sel = np.flatnonzero(obs.frame_index == f)
         for j, m in enumerate(sel):

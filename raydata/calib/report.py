@@ -42,7 +42,7 @@ def _frame_panel(ax, image: np.ndarray, result: CalibrationResult, obs: FrameObs
     ax.scatter(rep[:, 0], rep[:, 1], s=14, marker="+", color="red", linewidths=0.8)
     axes = _target_axes(result, obs)
     if axes is not None:
-        for k, (color, label) in enumerate(zip(("red", "lime", "dodgerblue"), "xyz")):
+        for k, (color, label) in enumerate(zip(("red", "lime", "dodgerblue"), "xyz", strict=True)):
             ax.annotate("", xy=axes[k + 1], xytext=axes[0], arrowprops={"arrowstyle": "->", "color": color, "lw": 2})
             ax.text(*axes[k + 1], label, color=color, fontsize=9, fontweight="bold")
     h, w = image.shape[:2]

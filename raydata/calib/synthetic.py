@@ -11,24 +11,9 @@ import numpy as np
 
 from raydata.calib.apriltag import TagLayout, aruco_dictionary
 from raydata.calib.boards import BoardSpec
-from raydata.geometry import invert_transform, make_transform, resize_intrinsics
+from raydata.geometry import look_at, resize_intrinsics
 
 __all__ = ["board_texture", "look_at", "render_planar", "render_tags", "tag_texture"]
-
-
-def look_at(centre: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
-    """``cam_from_world`` of an OpenCV camera at ``centre`` looking at ``target`` (world z up, metres).
-
-    With ``roll_rad = 0`` the image x axis is horizontal; a roll turns the camera about its optical axis.
-    """
-    c, t = np.asarray(centre, float), np.asarray(target, float)
-    z = (t - c) / np.linalg.norm(t - c)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    cr, sr = np.cos(roll_rad), np.sin(roll_rad)
-    x, y = cr * x + sr * y, -sr * x + cr * y
-    return invert_transform(make_transform(np.column_stack([x, y, z]), c))
 
 
 def tag_texture(family: str, tag_id: int, pixels_per_bit: int = 16) -> tuple[np.ndarray, float]:
@@ -54,10 +39,12 @@ def board_texture(spec: BoardSpec, pixels_per_square: int = 40) -> tuple[np.ndar
         for j in range(spec.rows):
             for i in range(spec.cols):
                 # Drawn at 16x sub-pixel precision so that dot centres sit exactly on the grid.
-                cv2.circle(board, ((i + 1) * p * 16 - 8, (j + 1) * p * 16 - 8), int(0.3 * p * 16), 0, -1, cv2.LINE_AA, 4)
+                cv2.circle(board, ((i + 1) * p * 16 - 8, (j + 1) * p * 16 - 8), int(0.3 * p * 16), 0, -1, cv2.LINE_AA,
+                           4)
     elif spec.kind == "charuco":
         assert spec.marker is not None
-        charuco = cv2.aruco.CharucoBoard((spec.cols, spec.rows), spec.spacing, spec.marker, aruco_dictionary(spec.dictionary))
+        charuco = cv2.aruco.CharucoBoard((spec.cols, spec.rows), spec.spacing, spec.marker,
+                                         aruco_dictionary(spec.dictionary))
         board = charuco.generateImage((spec.cols * p, spec.rows * p), marginSize=0, borderBits=1)
     else:
         raise ValueError(f"no synthetic texture for board {spec.kind!r}")
@@ -71,7 +58,8 @@ def board_texture(spec: BoardSpec, pixels_per_square: int = 40) -> tuple[np.ndar
 def render_tags(K: np.ndarray, image_size: tuple[int, int], layout: TagLayout, cam_from_world: np.ndarray,
                 **kwargs: object) -> np.ndarray:
     """Every tag of ``layout`` (all need ``world_from_tag``) seen by a camera at ``cam_from_world``."""
-    planes = [(tag_texture(layout.family, i)[0], cam_from_world @ t.world_from_tag, t.size) for i, t in layout.tags.items()]
+    planes = [(tag_texture(layout.family, i)[0], cam_from_world @ t.world_from_tag,
+               t.size) for i, t in layout.tags.items()]
     return render_planar(K, image_size, planes, **kwargs)  # type: ignore[arg-type]
 
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import sys
 
 import click
+from rich.markup import escape
 
 from raydata import __version__
 from raydata.cli.common import console_err
-from raydata.errors import RaydataError
+from raydata.errors import RaydataError, one_line
 
 
 class _Main(click.Group):
@@ -18,7 +19,26 @@ class _Main(click.Group):
         try:
             return super().invoke(ctx)
         except RaydataError as exc:
-            console_err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False)
+            # escape: messages hold brackets (pip install 'raydata[viz]', array shapes) that rich would eat as markup
+            console_err.print(f"[bold red]error:[/] {escape(one_line(str(exc)))}", markup=True, highlight=False)
+            sys.exit(1)
+        except OSError as exc:
+            # The system refused a path (a file where a directory must be, no space, no permission):
+            # the user's environment, not a bug, so one line naming the path rather than a traceback.
+            if exc.filename is None:
+                raise
+            where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")
+            console_err.print(f"[bold red]error:[/] {escape(where)}: {escape(exc.strerror or type(exc).__name__)}",
+                              markup=True, highlight=False)
+            sys.exit(1)
+        except Exception as exc:
+            # A store written with a codec this install lacks fails deep inside zarr: say which one.
+            from raydata.store.codecs import unknown_codec_message
+
+            message = unknown_codec_message(exc)
+            if message is None:
+                raise
+            console_err.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False)
             sys.exit(1)
 
 
@@ -29,10 +49,20 @@ def main() -> None:
 
 
 def _register() -> None:
-    from raydata.cli import calibrate_cmd, convert_cmd, eval_cmd, sim_cmd, store_cmds, train_cmd
+    from raydata.cli import (
+        calibrate_cmd,
+        convert_cmd,
+        dataset_cmds,
+        eval_cmd,
+        interop_cmds,
+        sim_cmd,
+        store_cmds,
+        train_cmd,
+    )
 
-    for command in (*store_cmds.COMMANDS, *convert_cmd.COMMANDS, *sim_cmd.COMMANDS, *calibrate_cmd.COMMANDS, *train_cmd.COMMANDS, *eval_cmd.COMMANDS):
-        main.add_command(command)
+    for module in (store_cmds, convert_cmd, sim_cmd, calibrate_cmd, train_cmd, eval_cmd, interop_cmds, dataset_cmds):
+        for command in module.COMMANDS:
+            main.add_command(command)
 
 
 _register()

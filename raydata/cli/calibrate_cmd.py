@@ -12,7 +12,7 @@ from raydata.calib.errors import CalibrationError
 from raydata.calib.files import FORMATS, load_calibration_file, save_calibration_file
 from raydata.calib.recording import RecordingCamera, load_recording_camera
 from raydata.calib.result import CalibrationResult
-from raydata.cli.common import console_err, print_json
+from raydata.cli.common import LENGTH, POSITIVE, console_err, print_json
 from raydata.geometry import Distortion, invert_transform
 
 
@@ -24,8 +24,8 @@ def _intrinsics(path: str | None, camera: str | None,
         console_err.print(f"intrinsics: {source}")
         return K, dist, source
     if path is None:
-        raise CalibrationError("--apriltag and hand-eye need --intrinsics FILE (ROS camera_info, Kalibr, OpenCV or raydata "
-                               "YAML); get one with `raydata calibrate --board ...`")
+        raise CalibrationError("--apriltag and hand-eye need --intrinsics FILE (ROS camera_info, Kalibr, OpenCV or "
+                               "raydata YAML); get one with `raydata calibrate --board ...`")
     cams = [c for c in load_calibration_file(path) if c.K is not None]
     if not cams:
         raise CalibrationError(f"{path}: holds no intrinsics")
@@ -34,7 +34,9 @@ def _intrinsics(path: str | None, camera: str | None,
         console_err.print(f"intrinsics: camera {cams[0].name} of {path}")
     if rec is not None:
         console_err.print(f"intrinsics: {path} (--intrinsics; the recording's camera_info is not used)")
-    return cams[0].K, cams[0].distortion, str(path)
+    chosen = cams[0].K
+    assert chosen is not None  # cams holds only calibrations with K
+    return chosen, cams[0].distortion, str(path)
 
 
 @click.command("calibrate")
@@ -47,36 +49,42 @@ def _intrinsics(path: str | None, camera: str | None,
 @click.option("--recording", type=click.Path(exists=True),
               help="Read images from this MCAP / ROS 1 bag / ROS 2 bag directory (with --topic).")
 @click.option("--topic", help="With --recording: the image topic (sensor_msgs Image/CompressedImage, Foxglove images).")
-@click.option("--stride", type=int, default=1, show_default=True, help="Use every N-th store frame / recording image.")
-@click.option("--tags", type=click.Path(exists=True, dir_okay=False), help="Tag layout YAML: {family, tags: {ID: {size, world_from_tag}}}.")
-@click.option("--intrinsics", type=click.Path(exists=True, dir_okay=False), help="Camera intrinsics file (ROS/Kalibr/OpenCV/raydata).")
-@click.option("--poses", type=click.Path(exists=True), help="Robot base_from_ee poses: folder of N.yaml or one YAML/JSON.")
-@click.option("--ee-pose-key", help="With --store: the state key holding world_from_ee per frame, (N, 7) x y z qx qy qz qw "
+@click.option("--stride", type=POSITIVE, default=1, show_default=True,
+              help="Use every N-th store frame / recording image.")
+@click.option("--tags", type=click.Path(exists=True, dir_okay=False),
+              help="Tag layout YAML: {family, tags: {ID: {size, world_from_tag}}}.")
+@click.option("--intrinsics", type=click.Path(exists=True, dir_okay=False),
+              help="Camera intrinsics file (ROS/Kalibr/OpenCV/raydata).")
+@click.option("--poses", type=click.Path(exists=True),
+              help="Robot base_from_ee poses: folder of N.yaml or one YAML/JSON.")
+@click.option("--ee-pose-key",
+              help="With --store: the state key holding world_from_ee per frame, (N, 7) x y z qx qy qz qw "
                                     "or (N, 16) row-major 4x4, metres (instead of --poses).")
 @click.option("--base-frame", help="With --recording: TF frame of the robot base (e.g. base_link).")
-@click.option("--ee-frame", help="With --recording: TF frame of the end effector (e.g. tool0); robot poses base_from_ee "
+@click.option("--ee-frame",
+              help="With --recording: TF frame of the end effector (e.g. tool0); robot poses base_from_ee "
                                  "come from TF at each image's stamp (instead of --poses).")
 @click.option("--mount", type=click.Choice(["static", "eye-to-hand", "eye-in-hand"]), default=None,
               help="static: tags with known poses; eye-to-hand: tag on gripper; eye-in-hand: wrist camera. "
                    "Default: static, or eye-in-hand when robot poses are given.")
-@click.option("--cols", type=int, help="Board columns (inner corners / dots / squares).")
-@click.option("--rows", type=int, help="Board rows.")
-@click.option("--spacing", type=float, help="Board square / dot spacing in metres.")
-@click.option("--marker", type=float, help="ChArUco marker edge in metres.")
+@click.option("--cols", type=click.IntRange(min=2), help="Board columns (inner corners / dots / squares).")
+@click.option("--rows", type=click.IntRange(min=2), help="Board rows.")
+@click.option("--spacing", type=LENGTH, help="Board square / dot spacing in metres.")
+@click.option("--marker", type=LENGTH, help="ChArUco marker edge in metres.")
 @click.option("--dictionary", default="DICT_5X5_100", show_default=True, help="ChArUco marker dictionary.")
 @click.option("--model", type=click.Choice(["plumb_bob", "rational_polynomial", "equidistant"]), default="plumb_bob",
               show_default=True, help="Distortion model for --board.")
 @click.option("--refine-intrinsics", is_flag=True,
               help="--apriltag static mode: also refine focal lengths and principal point in BA.")
-@click.option("--max-rms", type=float, default=3.0, show_default=True,
+@click.option("--max-rms", type=LENGTH, default=3.0, show_default=True,
               help="--board intrinsics and --apriltag static mode: reject frames above this rms (px).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), help="Write the calibration to this file.")
 @click.option("--format", "out_format", type=click.Choice(FORMATS), default="raydata", show_default=True)
 @click.option("--report", type=click.Path(file_okay=False), help="Write a PNG report per camera into this folder.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
-def calibrate(use_apriltag, board, images, store, camera, recording, topic, stride, tags, intrinsics, poses, ee_pose_key,
-              base_frame, ee_frame, mount, cols, rows, spacing, marker, dictionary, model, refine_intrinsics, max_rms,
-              output, out_format, report, as_json) -> None:
+def calibrate(use_apriltag, board, images, store, camera, recording, topic, stride, tags, intrinsics, poses,
+              ee_pose_key, base_frame, ee_frame, mount, cols, rows, spacing, marker, dictionary, model,
+              refine_intrinsics, max_rms, output, out_format, report, as_json) -> None:
     """Calibrate a camera: intrinsics from a board, or its pose from AprilTags (static, eye-to-hand, eye-in-hand).
 
     \b
@@ -117,8 +125,8 @@ def calibrate(use_apriltag, board, images, store, camera, recording, topic, stri
         raise click.UsageError("--mount static takes no robot poses (--poses, --ee-pose-key, --ee-frame); "
                                "with a tag on the gripper use --mount eye-to-hand")
     if mode != "static" and not robot_poses:
-        raise click.UsageError(f"--mount {mode} needs --poses (robot base_from_ee per frame), --ee-pose-key with --store, "
-                               "or --base-frame/--ee-frame with --recording")
+        raise click.UsageError(f"--mount {mode} needs --poses (robot base_from_ee per frame), --ee-pose-key with "
+                               "--store, or --base-frame/--ee-frame with --recording")
     if refine_intrinsics and not (use_apriltag and mode == "static"):
         raise click.UsageError("--refine-intrinsics applies to --apriltag static mode only")
     rec = None
@@ -139,18 +147,25 @@ def calibrate(use_apriltag, board, images, store, camera, recording, topic, stri
         result = calibrate_static_camera(frames, load_tag_layout(tags), K, dist, camera=name,
                                          refine_intrinsics=refine_intrinsics, max_rms_px=max_rms)
     elif mode == "static":
+        assert spec is not None  # no --apriltag: --board was checked above
         result = calibrate_intrinsics(frames, spec, model=model, camera=name, max_rms_px=max_rms)
     else:
         size = check_image_sizes(frames)
         if ee_frame:
+            assert rec is not None  # --ee-frame was checked to come with --recording
             robot, no_tf = rec.base_from_ee(base_frame, ee_frame)
+        elif poses:
+            robot = load_robot_poses(poses)
+            no_tf = {}
         else:
-            robot = load_robot_poses(poses) if poses else {f"frame {i}": T for i, T in enumerate(world_from_ee)}
+            assert world_from_ee is not None  # robot poses come from --poses, --ee-frame or --ee-pose-key
+            robot = {f"frame {i}": T for i, T in enumerate(world_from_ee)}
             no_tf = {}
         K, dist, k_source = _intrinsics(intrinsics, camera, rec)
         if use_apriltag:
             obs, missing = target_observations(frames, load_tag_layout(tags))
         else:
+            assert spec is not None
             obs, missing = board_observations(frames, spec)
         solve = calibrate_eye_in_hand if mode == "eye-in-hand" else calibrate_eye_to_hand
         result = solve(obs, robot, K, dist, size, camera=name)
@@ -174,7 +189,8 @@ def _store_ee_poses(store: str, key: str) -> np.ndarray:
 
     reader = StoreReader(store)
     if key not in reader.state_keys:
-        raise CalibrationError(f"{store}: no state key {key!r} for the end-effector pose; state keys are {reader.state_keys}")
+        raise CalibrationError(f"{store}: no state key {key!r} for the end-effector pose; state keys are "
+                               f"{reader.state_keys}")
     return poses_from_state(reader.lowdim(fmt.state_array(key)), f"{store}: {fmt.state_array(key)}")
 
 
@@ -217,7 +233,8 @@ def _write_store(result: CalibrationResult, store: str, camera: str, world_from_
         # calibration views); refuse rather than guess.
         if world_from_ee is None:
             raise CalibrationError(f"{store}: writing an eye-in-hand result needs every frame's end-effector pose: "
-                                   "give --ee-pose-key STATE_KEY, or save it with -o and apply cam_from_ee when converting")
+                                   "give --ee-pose-key STATE_KEY, or save it with -o and apply cam_from_ee when "
+                                   "converting")
         pose = result.cam_from_ee @ invert_transform(world_from_ee)
         calibration["cam_from_ee"] = result.cam_from_ee.tolist()
     else:

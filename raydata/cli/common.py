@@ -1,29 +1,23 @@
-"""Shared CLI helpers: consoles, JSON output, progress bars, size parsing."""
+"""Shared CLI helpers: consoles, JSON output, progress bars, size, name-list and count parsing."""
 
 from __future__ import annotations
 
-import json
+import math
 from typing import Any
 
 import click
-import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from raydata.jsonutil import dumps
+from raydata.sim.options import PerturbRanges
 
 console = Console(soft_wrap=True)
 console_err = Console(stderr=True, soft_wrap=True)
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"not JSON serialisable: {type(value)}")
-
-
 def print_json(data: Any) -> None:
-    click.echo(json.dumps(data, indent=2, default=_jsonable))
+    click.echo(dumps(data))
 
 
 def progress_bar(transient: bool = False) -> Progress:
@@ -34,17 +28,52 @@ def progress_bar(transient: bool = False) -> Progress:
     )
 
 
-#: Defaults of raydata.sim.perturb.PerturbRanges (not imported here: it pulls in MuJoCo; a test keeps them equal).
-PERTURB_DEFAULTS = {"azimuth": 20.0, "elevation": 10.0, "distance": 0.10}
+#: option name -> (PerturbRanges field, largest value, unit)
+_PERTURB_OPTIONS = {"azimuth": ("azimuth_deg", 180.0, "degrees"), "elevation": ("elevation_deg", 89.0, "degrees"),
+                    "distance": ("distance_frac", 0.99, "fraction of the distance")}
 
 
 def perturb_range_options(command: Any) -> Any:
     """``--azimuth --elevation --distance``: the half-ranges of the camera perturbation, one definition for all CLIs."""
-    units = {"azimuth": "degrees", "elevation": "degrees", "distance": "fraction of the distance"}
-    for name in reversed(list(PERTURB_DEFAULTS)):
-        command = click.option(f"--{name}", type=float, default=PERTURB_DEFAULTS[name], show_default=True,
-                               help=f"Camera perturbation {name} half-range ({units[name]}).")(command)
+    defaults = PerturbRanges()
+    for name, (attr, top, unit) in reversed(list(_PERTURB_OPTIONS.items())):
+        command = click.option(f"--{name}", type=click.FloatRange(0.0, top), default=getattr(defaults, attr),
+                               show_default=True, help=f"Camera perturbation {name} half-range ({unit}).")(command)
     return command
+
+
+def image_codec_options(default: str = "jpeg", with_camera_codecs: bool = True) -> Any:
+    """``--image-codec --jpeg-quality [--camera-codec]``: the store codec of camera images, for every writing CLI."""
+    from raydata.store.codecs import DEFAULT_JPEG_QUALITY, IMAGE_CODECS
+
+    def add(command: Any) -> Any:
+        if with_camera_codecs:
+            command = click.option("--camera-codec", "camera_codecs", multiple=True, metavar="CAM=CODEC",
+                                   callback=_camera_codecs,
+                                   help="Another codec for one camera (repeatable), e.g. wrist=png.")(command)
+        command = click.option("--jpeg-quality", type=click.IntRange(1, 100), default=DEFAULT_JPEG_QUALITY,
+                               show_default=True, help="JPEG quality of --image-codec jpeg.")(command)
+        return click.option("--image-codec", type=click.Choice(IMAGE_CODECS), default=default, show_default=True,
+                            help="Store codec of camera images: jpeg (lossy, ~10-15x smaller), png (lossless), "
+                                 "raw (exact pixels, Blosc). See docs/format.md.")(command)
+    return add
+
+
+def _camera_codecs(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict[str, str] | None:
+    from raydata.store.codecs import IMAGE_CODECS
+
+    out: dict[str, str] = {}
+    for value in values:
+        cam, sep, codec = value.partition("=")
+        if not sep or not cam.strip() or codec.strip() not in IMAGE_CODECS:
+            raise click.BadParameter(f"{value!r}: expected CAM=CODEC with CODEC one of {', '.join(IMAGE_CODECS)}")
+        out[cam.strip()] = codec.strip()
+    return out or None
+
+
+def perturb_ranges(azimuth: float, elevation: float, distance: float) -> PerturbRanges:
+    """The :class:`PerturbRanges` of the ``--azimuth --elevation --distance`` values."""
+    return PerturbRanges(azimuth_deg=azimuth, elevation_deg=elevation, distance_frac=distance)
 
 
 def parse_size(value: str | None) -> tuple[int, int] | None:
@@ -61,3 +90,81 @@ def parse_size(value: str | None) -> tuple[int, int] | None:
     if len(nums) != 2 or min(nums) <= 0:
         raise click.BadParameter(f"{value!r}: expected HxW with positive numbers, e.g. 256x256")
     return nums[0], nums[1]
+
+
+class NameList(click.ParamType):
+    """``"agentview,sideview"`` -> ``["agentview", "sideview"]``: every comma-separated option of every command.
+
+    Each name must be non-empty and listed once. With ``multiple=True, callback=joined_names`` the
+    option is also repeatable and the command gets one list (``--camera a --camera b,c``).
+    """
+
+    name = "NAME[,NAME...]"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> list[str]:
+        if isinstance(value, list):
+            return value
+        names = [n.strip() for n in str(value).split(",")]
+        if not all(names):
+            self.fail(f"{value!r}: empty name in the comma-separated list", param, ctx)
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            self.fail(f"{value!r}: {', '.join(twice)} listed twice", param, ctx)
+        return names
+
+
+#: The one comma-list parameter type (``type=NAMES``).
+NAMES = NameList()
+
+
+def joined_names(ctx: click.Context, param: click.Parameter, values: tuple[list[str], ...]) -> list[str] | None:
+    """Click callback of a repeatable ``NAMES`` option: the repeats joined into one list; ``None`` if not given."""
+    if not values:
+        return None
+    joined = [n for v in values for n in v]
+    twice = sorted({n for n in joined if joined.count(n) > 1})
+    if twice:
+        raise click.BadParameter(f"{', '.join(twice)} listed twice", ctx, param)
+    return joined
+
+
+#: A positive count: ``--episodes``, ``--workers``, ``--patch-size``, ``--stride``.
+POSITIVE = click.IntRange(min=1)
+
+
+class PositiveFloat(click.ParamType):
+    """A finite number above zero (a length in metres, a pixel threshold); rejects nan and inf."""
+
+    name = "FLOAT>0"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(number) or number <= 0:
+            self.fail(f"{value!r}: must be a finite number above 0", param, ctx)
+        return number
+
+
+#: ``--spacing``, ``--marker``, ``--max-rms``: lengths and thresholds (FloatRange lets nan through).
+LENGTH = PositiveFloat()
+
+
+def storage_options_option(command: Any) -> Any:
+    """``--storage-option KEY=VALUE`` (repeatable) -> the ``storage_options`` parameter, a dict for fsspec."""
+
+    def parse(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> dict[str, Any]:
+        from raydata.errors import StoreError
+        from raydata.store.group import parse_storage_options
+
+        try:
+            return parse_storage_options(value)
+        except StoreError as exc:
+            raise click.BadParameter(str(exc)) from None
+
+    return click.option(
+        "--storage-option", "storage_options", multiple=True, callback=parse, metavar="KEY=VALUE",
+        help="fsspec option for s3:// (or other URL) stores, repeatable; values are JSON when they parse, "
+             "e.g. endpoint_url=http://127.0.0.1:9000, key=..., secret=..., anon=true. "
+             "Default: the AWS_* environment variables.")(command)

@@ -7,11 +7,18 @@ from pathlib import Path
 
 import click
 
-from raydata.cli.common import console, parse_size, perturb_range_options, print_json, progress_bar
-
-
-def _cameras(value: str | None) -> list[str] | None:
-    return [c.strip() for c in value.split(",") if c.strip()] if value else None
+from raydata.cli.common import (
+    NAMES,
+    POSITIVE,
+    console,
+    image_codec_options,
+    parse_size,
+    perturb_range_options,
+    perturb_ranges,
+    print_json,
+    progress_bar,
+    storage_options_option,
+)
 
 
 @click.group()
@@ -21,35 +28,44 @@ def sim() -> None:
 
 @sim.command()
 @click.argument("task")
-@click.option("--episodes", type=int, default=10, show_default=True,
+@click.option("--episodes", type=POSITIVE, default=10, show_default=True,
               help="Successful demos of this task and seed the store should hold (earlier runs' count).")
 @click.option("-o", "--out", required=True,
-              help="Output store (path or zarr URL); if it exists, collection resumes (attempts already done are skipped).")
-@click.option("--cameras", help="Comma-separated MuJoCo camera names [default: agentview,sideview,robot0_eye_in_hand].")
+              help="Output store (path or zarr URL); if it exists, collection resumes (attempts already done are "
+                   "skipped).")
+@click.option("--cameras", type=NAMES,
+              help="Comma-separated MuJoCo camera names [default: agentview,sideview,robot0_eye_in_hand].")
 @click.option("--size", default="128x128", show_default=True, help="Rendered image size HxW.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of placements and perturbations.")
 @click.option("--hdf5", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write robomimic-compatible HDF5 here (appended to; demos not in the store are dropped).")
-@click.option("--perturb", is_flag=True, help="Orbit the static cameras per episode within --azimuth, --elevation, --distance.")
+@click.option("--perturb", is_flag=True,
+              help="Orbit the static cameras per episode within --azimuth, --elevation, --distance.")
 @perturb_range_options
-@click.option("--patch-size", type=int, default=16, show_default=True, help="Ray-map patch size.")
-@click.option("--max-attempts", type=int, help="Give up after this many attempts, earlier runs' included [default: 3 x episodes].")
+@click.option("--patch-size", type=POSITIVE, default=16, show_default=True, help="Ray-map patch size.")
+@click.option("--max-attempts", type=POSITIVE,
+              help="Give up after this many attempts, earlier runs' included [default: 3 x episodes].")
+@storage_options_option
+@image_codec_options(with_camera_codecs=False)
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-def collect(task: str, episodes: int, out: str, cameras: str | None, size: str, seed: int, hdf5: Path | None,
+def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size: str, seed: int, hdf5: Path | None,
             perturb: bool, azimuth: float, elevation: float, distance: float, patch_size: int,
-            max_attempts: int | None, as_json: bool) -> None:
+            max_attempts: int | None, storage_options: dict, image_codec: str, jpeg_quality: int,
+            as_json: bool) -> None:
     """Run TASK's scripted expert (Lift, Stack, PickPlaceCan) and keep the successful demos.
 
     Resumable: rerun the same command after a crash or kill, or with a larger --episodes, and it
     collects only what is missing. Prints the expert's success rate over all attempts of this task
     and seed (earlier runs included); exits 1 if the store holds fewer than --episodes of its demos.
     """
-    from raydata.sim.collect import Attempt, collect as run_collect
+    from raydata.sim.collect import Attempt
+    from raydata.sim.collect import collect as run_collect
     from raydata.sim.env import DEFAULT_CAMERAS
-    from raydata.sim.perturb import PerturbRanges
     from raydata.sim.tasks import get_task
+    from raydata.store.group import check_reachable
 
     get_task(task)  # fail fast on an unknown task, before robosuite loads
+    check_reachable(out, storage_options)  # and on a wrong endpoint, credentials or bucket
     with progress_bar() as bar:
         tid = bar.add_task(f"{task} demos", total=episodes)
 
@@ -63,16 +79,18 @@ def collect(task: str, episodes: int, out: str, cameras: str | None, size: str, 
                 bar.console.print(f"[yellow]attempt {a.index} failed[/] after {a.steps} steps", highlight=False)
 
         summary = run_collect(
-            task, episodes, out, cameras=_cameras(cameras) or DEFAULT_CAMERAS, size=parse_size(size) or (128, 128),
-            seed=seed, hdf5=hdf5, perturb=PerturbRanges(azimuth, elevation, distance) if perturb else None,
+            task, episodes, out, cameras=cameras or DEFAULT_CAMERAS, size=parse_size(size) or (128, 128),
+            seed=seed, hdf5=hdf5, perturb=perturb_ranges(azimuth, elevation, distance) if perturb else None,
             patch_size=patch_size, max_attempts=max_attempts, on_attempt=on_attempt, on_start=on_start,
+            storage_options=storage_options, image_codec=image_codec, jpeg_quality=jpeg_quality,
         )
     d = summary.to_dict()
     if as_json:
         print_json(d)
     else:
         console.print(f"{out}: {d['episodes']} demos of {task} seed {seed} ({d['already_stored']} already there, "
-                      f"{d['collected']} new, {d['frames']} new frames); expert success rate {d['expert_success_rate']:.0%} "
+                      f"{d['collected']} new, {d['frames']} new frames); expert success rate "
+                      f"{d['expert_success_rate']:.0%} "
                       f"over {d['attempts']} attempts (all runs)" + (f"; HDF5: {hdf5}" if hdf5 else ""))
         if d["hdf5_missing"]:
             console.print(f"[yellow]{hdf5} lacks {d['hdf5_missing']} of the store's demos "
@@ -81,33 +99,41 @@ def collect(task: str, episodes: int, out: str, cameras: str | None, size: str, 
 
 
 @click.command()
-@click.option("-o", "--out", "out_dir", default="raydata-demo", show_default=True, type=click.Path(file_okay=False, path_type=Path),
+@click.option("-o", "--out", "out_dir", default="raydata-demo", show_default=True,
+              type=click.Path(file_okay=False, path_type=Path),
               help="Folder for demo.zarr, demo.hdf5 and contact_sheet.png.")
-@click.option("--episodes", type=int, default=2, show_default=True, help="Scripted Lift demos to collect.")
+@click.option("--episodes", type=POSITIVE, default=2, show_default=True, help="Scripted Lift demos to collect.")
 @click.option("--size", default="128x128", show_default=True, help="Rendered image size HxW.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@image_codec_options(with_camera_codecs=False)
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-def demo(out_dir: Path, episodes: int, size: str, seed: int, as_json: bool) -> None:
+def demo(out_dir: Path, episodes: int, size: str, seed: int, image_codec: str, jpeg_quality: int,
+         as_json: bool) -> None:
     """The whole pipeline, no data needed: scripted Lift demos (agentview, sideview, eye-in-hand) ->
     store with K, per-frame poses and rays -> validation -> summary and contact sheet PNG."""
-    from raydata.sim.collect import Attempt
     from raydata.sim.demo import run_demo
 
     with progress_bar() as bar:
         tid = bar.add_task("Lift demos", total=episodes)
         result = run_demo(out_dir, episodes=episodes, size=parse_size(size) or (128, 128), seed=seed,
-                          on_attempt=lambda a: bar.advance(tid) if a.success else None)
+                          on_attempt=lambda a: bar.advance(tid) if a.success else None,
+                          image_codec=image_codec, jpeg_quality=jpeg_quality)
     s = result.summary
     if as_json:
-        print_json({**s, "problems": result.problems, "contact_sheet": str(result.contact_sheet), "seconds": result.seconds})
+        print_json({**s, "problems": result.problems, "contact_sheet": str(result.contact_sheet),
+                    "seconds": result.seconds})
     else:
         console.print(f"[bold]raydata demo[/] ({result.seconds:.1f} s)")
-        console.print(f"  expert: {s['episodes']}/{s['attempts']} Lift attempts succeeded ({s['expert_success_rate']:.0%})")
-        console.print(f"  store:  {result.store}: {s['store_episodes']} episodes, {s['store_frames']} frames, {s['stored_mb']} MB")
+        console.print(f"  expert: {s['episodes']}/{s['attempts']} Lift attempts succeeded "
+                      f"({s['expert_success_rate']:.0%})")
+        console.print(f"  store:  {result.store}: {s['store_episodes']} episodes, {s['store_frames']} frames, "
+                      f"{s['stored_mb']} MB")
         for cam, info in s["cameras"].items():
-            console.print(f"          {cam}: {info['height']}x{info['width']}, {info['mount']}, rays {info['height'] // info['patch_size']}x{info['width'] // info['patch_size']}x6")
+            console.print(f"          {cam}: {info['height']}x{info['width']}, {info['mount']}, rays "
+                          f"{info['height'] // info['patch_size']}x{info['width'] // info['patch_size']}x6")
         console.print(f"  hdf5:   {result.hdf5} (robomimic layout; `raydata convert` re-renders it)")
-        console.print("  validate: " + ("[green]valid[/]" if not result.problems else f"[red]{len(result.problems)} problems[/]"))
+        console.print("  validate: " + ("[green]valid[/]" if not result.problems else f"[red]{len(result.problems)} "
+                                                                                      "problems[/]"))
         for p in result.problems:
             console.print(f"    {p}", highlight=False)
         console.print(f"  contact sheet: {result.contact_sheet}")

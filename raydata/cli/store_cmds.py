@@ -2,107 +2,220 @@
 
 from __future__ import annotations
 
+import functools
 import sys
+from collections.abc import Callable
 from typing import Any
 
 import click
+from rich import box
 from rich.table import Table
 
-from raydata.cli.common import console, print_json, progress_bar
-from raydata.store import StoreReader, recompute_rays, validate_store
+from raydata.cli.common import NAMES, console, joined_names, print_json, progress_bar, storage_options_option
+from raydata.dataset import open_store, recompute_dataset_rays, validate_any
+from raydata.errors import StoreError
 from raydata.store import format as fmt
+from raydata.store.validate import QUICK_UNITS
 
 
-def describe_store(url: str) -> dict[str, Any]:
-    r = StoreReader(url)
+def describe_store(url: str, storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """What ``raydata info`` shows, as plain data. A damaged part is left out (None) and named, one
+    line each, under ``"damaged"``: a damaged store is described as far as it can be read."""
+    r = open_store(url, storage_options)
+    damaged: list[str] = []
+
+    def safe(read: Callable[[], Any], default: Any = None) -> Any:
+        try:
+            return read()
+        except (StoreError, KeyError, TypeError, ValueError) as exc:  # attrs or arrays another tool broke
+            damaged.append(str(exc).removeprefix(f"{url}: ").removesuffix("; run `raydata validate`"))
+            return default
+
     lengths = r.episode_ends - r.episode_starts
+    state_keys = safe(lambda: r.state_keys, [])
+    for path in (fmt.TIMESTAMP, fmt.ACTION, fmt.EPISODE_TASK, fmt.EPISODE_SOURCE, *map(fmt.state_array, state_keys)):
+        if r.has_array(path):  # opening reads only the metadata; a damaged zarr.json is worth a line
+            safe(functools.partial(r.array, path))
     cams = {}
+    def shape_of(path: str) -> list[int]:
+        return list(r.array(path).shape[1:])
+
+    def stored_bytes(path: str) -> int:
+        return int(r.array(path).nbytes_stored())
+
     for cam, c in r.cameras.items():
-        ray_shape = r.array(fmt.camera_array(cam, "rays")).shape[1:] if r.has_array(fmt.camera_array(cam, "rays")) else None
+        c = c if isinstance(c, dict) else {}
+        ray_path = fmt.camera_array(cam, "rays")
+        ray_shape = safe(functools.partial(shape_of, ray_path)) if r.has_array(ray_path) else None
         cams[cam] = {
-            "height": c["height"], "width": c["width"], "patch_size": c["patch_size"],
-            "distortion_model": c.get("distortion_model", "none"), "calibrated": c["calibrated"],
-            "has_intrinsics": c["has_intrinsics"], "has_extrinsics": c["has_extrinsics"],
-            "rays": list(ray_shape) if ray_shape else None, "mount": c.get("mount"),
+            "height": c.get("height"), "width": c.get("width"), "patch_size": c.get("patch_size"),
+            "distortion_model": c.get("distortion_model", "none"), "calibrated": bool(c.get("calibrated")),
+            "has_intrinsics": c.get("has_intrinsics"), "has_extrinsics": c.get("has_extrinsics"),
+            "rays": ray_shape, "mount": c.get("mount"),
             "frame_id": c.get("frame_id"), "calibration": c.get("calibration") or {},
-            "rgb_bytes": r.array(fmt.camera_array(cam, "rgb")).nbytes_stored(),
+            "rgb_bytes": safe(functools.partial(stored_bytes, fmt.camera_array(cam, "rgb"))),
+            "image_codec": c.get("image_codec", "raw"), "jpeg_quality": c.get("jpeg_quality"),
         }
+        # per committed frame, and against the decoded pixels (H x W x 3 bytes)
+        stored, n = cams[cam]["rgb_bytes"], r.num_frames
+        h, w = c.get("height"), c.get("width")  # damaged attrs may hold anything
+        pixels = h * w * 3 if isinstance(h, int) and isinstance(w, int) else 0
+        cams[cam]["rgb_bytes_per_frame"] = round(stored / n, 1) if stored is not None and n else None
+        cams[cam]["compression_ratio"] = round(pixels * n / stored, 2) if stored and n and pixels else None
+    action_info, state_info = r.info.get("action"), r.info.get("state")
+    action: dict[str, Any] = action_info if isinstance(action_info, dict) else {}
+    state: dict[str, Any] = state_info if isinstance(state_info, dict) else {}
+    state = {k: v for k, v in state.items() if isinstance(v, dict)}
     return {
         "store": url,
+        "shards": getattr(r, "num_shards", None),  # a dataset of shards (docs/format.md), else None
         "format": f"{r.info['format']} v{r.info['version']}",
         "episodes": r.num_episodes,
         "frames": r.num_frames,
-        "episode_length": {"min": int(lengths.min()), "mean": float(lengths.mean()), "max": int(lengths.max())} if r.num_episodes else None,
+        "episode_length": {"min": int(lengths.min()), "mean": float(lengths.mean()),
+                           "max": int(lengths.max())} if r.num_episodes else None,
         "fps": r.fps,
         "world_frame": r.info.get("world_frame"),
         "tasks": r.tasks,
-        "action_dim": r.info.get("action", {}).get("dim"),
-        "action_names": r.info.get("action", {}).get("names"),
-        "state": {k: v.get("dim") for k, v in r.info.get("state", {}).items()},
+        "action_dim": action.get("dim"),
+        "action_names": action.get("names"),
+        "state": {k: v.get("dim") for k, v in state.items()},
+        "state_names": {k: v["names"] for k, v in state.items() if v.get("names")},
         "cameras": cams,
         "task_embedding": r.has_array(fmt.TASK_EMBEDDING),
-        "bytes_stored": r.nbytes_stored(),
+        "bytes_stored": safe(r.nbytes_stored),
         "source": r.info.get("source", {}),
+        "damaged": damaged,
     }
+
+
+def _listing(label: str, items: list[Any], width: int) -> str:
+    """``label: a, b, c`` cut to ``width`` columns with a count of what did not fit (--json has all)."""
+    text = f"{label}: " + ", ".join(map(str, items))
+    if len(text) <= width:
+        return text
+    shown: list[str] = []
+    for item in map(str, items):
+        more = f", … (+{len(items) - len(shown) - 1})"
+        if len(f"{label}: " + ", ".join([*shown, item])) + len(more) > width:
+            break
+        shown.append(item)
+    return f"{label}: " + ", ".join(shown) + f", … (+{len(items) - len(shown)})"
+
+
+_LENS = {"rational_polynomial": "rational", "equidistant": "fisheye"}  # short names for the table
+
+
+def _calibration(c: dict[str, Any]) -> str:
+    calib = c["calibration"]
+    if calib:
+        rms = calib.get("reprojection_rms_px")
+        how = str(calib.get("method", "calibrated"))
+        return how + (f" {rms:.2g}px" if isinstance(rms, (int, float)) else "")
+    return "calibrated" if c["calibrated"] else "[yellow]uncalibrated[/]"
 
 
 @click.command()
 @click.argument("store")
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
-def info(store: str, as_json: bool) -> None:
+@storage_options_option
+def info(store: str, as_json: bool, storage_options: dict[str, Any]) -> None:
     """Episodes, frames, cameras, calibration provenance and sizes of STORE."""
-    d = describe_store(store)
+    d = describe_store(store, storage_options)
     if as_json:
         print_json(d)
         return
-    console.print(f"[bold]{d['store']}[/]  {d['format']}  {d['episodes']} episodes, {d['frames']} frames, "
-                  f"fps {d['fps']}, world frame {d['world_frame']!r}, {d['bytes_stored'] / 1e6:.1f} MB stored")
+    width = max(40, console.width)
+    size = f"{d['bytes_stored'] / 1e6:.1f} MB stored" if d["bytes_stored"] is not None else "size unknown"
+    fps = f"fps {d['fps']:g}" if isinstance(d["fps"], (int, float)) else "fps irregular (timestamps only)"
+    world = f"world frame {d['world_frame']}" if d["world_frame"] else "world frame not set"
+    console.print(f"[bold]{d['store']}[/]" + (f" (dataset of {d['shards']} shards)" if d["shards"] else ""),
+                  highlight=False)
+    console.print(f"{d['format']} · {d['episodes']} episodes · {d['frames']} frames · {size}", highlight=False)
+    console.print(f"{fps} · {world}", highlight=False)
     if d["episode_length"]:
         el = d["episode_length"]
-        console.print(f"episode length min {el['min']} / mean {el['mean']:.1f} / max {el['max']} frames")
-    console.print(f"tasks: {d['tasks']}")
-    console.print(f"action dim {d['action_dim']}, state {d['state']}")
-    table = Table("camera", "size (HxW)", "patch", "rays", "distortion", "calibration", "mount", "MB")
+        console.print(f"episode length {el['min']} / {el['mean']:.1f} / {el['max']} frames (min / mean / max)")
+    console.print(_listing(f"tasks ({len(d['tasks'])})", d["tasks"], width), highlight=False, markup=False)
+    console.print(_listing(f"action ({d['action_dim']})", d["action_names"] or ["unnamed"], width),
+                  highlight=False, markup=False)
+    for key, dim in sorted(d["state"].items()):
+        console.print(_listing(f"state {key} ({dim})", d["state_names"].get(key) or ["unnamed"], width),
+                      highlight=False, markup=False)
+    # Six short columns fit 80 columns; per-camera MB and the compression ratio are in --json.
+    table = Table("camera", "HxW/patch", "lens", "calibration", "mount", "rgb/frame", box=box.SIMPLE_HEAD,
+                  pad_edge=False, show_edge=False)
     for cam, c in d["cameras"].items():
-        calib = c["calibration"]
-        how = ", ".join(f"{k}={v}" for k, v in calib.items()) if calib else ("calibrated" if c["calibrated"] else "[yellow]uncalibrated[/]")
-        table.add_row(cam, f"{c['height']}x{c['width']}", str(c["patch_size"]),
-                      "x".join(map(str, c["rays"])) if c["rays"] else "-", c["distortion_model"], how,
-                      str(c["mount"] or "-"), f"{c['rgb_bytes'] / 1e6:.1f}")
+        per_frame = f"{c['rgb_bytes_per_frame'] / 1e3:.1f} kB" if c["rgb_bytes_per_frame"] is not None else "?"
+        table.add_row(cam, f"{c['height']}x{c['width']}/{c['patch_size']}",
+                      _LENS.get(c["distortion_model"], c["distortion_model"]), _calibration(c), str(c["mount"] or "-"),
+                      f"{c['image_codec']}{c['jpeg_quality'] or ''} {per_frame}")  # e.g. jpeg90 12.3 kB
+    table.columns[0].no_wrap = True
     console.print(table)
+    if d["damaged"]:
+        more = f" (and {len(d['damaged']) - 1} more)" if len(d["damaged"]) > 1 else ""
+        console.print(f"[bold red]damaged:[/] {d['damaged'][0]}{more}; run `raydata validate`", highlight=False)
 
 
 @click.command()
 @click.argument("store")
 @click.option("--no-rays", is_flag=True, help="Skip recomputing ray maps (faster on huge stores).")
+@click.option("--quick", is_flag=True,
+              help=f"Read only {QUICK_UNITS} shards per image/ray array (all keys are still listed and all "
+                   "low-dimensional arrays read); the default reads and checks every chunk.")
 @click.option("--json", "as_json", is_flag=True, help="Print problems as JSON.")
-def validate(store: str, no_rays: bool, as_json: bool) -> None:
-    """Check STORE against format v1; one line per problem, exit 1 on any error."""
-    problems = validate_store(store, check_rays=not no_rays)
+@storage_options_option
+def validate(store: str, no_rays: bool, quick: bool, as_json: bool, storage_options: dict[str, Any]) -> None:
+    """Check STORE against format v1: every chunk present, decodable (checksums) and finite, and every
+    contract of the format. One line per problem, exit 1 on any error."""
+    with progress_bar(transient=True) as bar:
+        tasks: dict[str, Any] = {}
+
+        def progress(phase: str, advance: int, total: int) -> None:
+            if phase not in tasks:
+                tasks[phase] = bar.add_task({"chunks": "reading chunks", "rays": "comparing rays"}.get(phase, phase),
+                                            total=total)
+            if advance == 0:  # a phase starts again (the next camera, or the next shard of a dataset)
+                bar.reset(tasks[phase], total=total)
+            bar.update(tasks[phase], advance=advance)
+
+        problems = validate_any(store, storage_options, check_rays=not no_rays, quick=quick, progress=progress)
     errors = [p for p in problems if p.severity == "error"]
+    scope = f" (quick: up to {QUICK_UNITS} shards read per image/ray array)" if quick else ""
     if as_json:
-        print_json({"store": store, "valid": not errors,
+        print_json({"store": store, "valid": not errors, "quick": quick,
                     "problems": [{"severity": p.severity, "where": p.where, "message": p.message} for p in problems]})
     else:
         for p in problems:
             click.echo(str(p), err=p.severity == "error")
-        if not errors:
-            click.echo(f"{store}: valid" + (f" ({len(problems)} warnings)" if problems else ""))
+        if errors:
+            click.echo(f"{store}: {len(errors)} errors{scope}", err=True)
+        else:
+            click.echo(f"{store}: valid" + (f" ({len(problems)} warnings)" if problems else "") + scope)
     sys.exit(1 if errors else 0)
 
 
 @click.command()
 @click.argument("store")
-@click.option("--patch-size", "-p", type=int, default=None, help="New patch size (default: keep each camera's).")
-@click.option("--camera", "cameras", multiple=True, help="Only these cameras (repeatable).")
+@click.option("--patch-size", "-p", type=click.IntRange(min=1), default=None,
+              help="New patch size, dividing each camera's height and width (default: keep each camera's).")
+@click.option("--cameras", "--camera", "cameras", type=NAMES, multiple=True, callback=joined_names,
+              help="Only these cameras: comma-separated, like every command's --cameras (also repeatable).")
 @click.option("--json", "as_json", is_flag=True, help="Print frames recomputed per camera as JSON.")
-def rays(store: str, patch_size: int | None, cameras: tuple[str, ...], as_json: bool) -> None:
-    """Recompute ray maps of STORE in place from its stored K and poses."""
-    reader = StoreReader(store)
-    names = list(cameras) or [c for c, v in reader.cameras.items() if v["calibrated"]]
+@storage_options_option
+def rays(store: str, patch_size: int | None, cameras: list[str] | None, as_json: bool,
+         storage_options: dict[str, Any]) -> None:
+    """Recompute ray maps of STORE from its stored K and poses.
+
+    Every argument is checked before anything is written. A local store changes in one atomic swap:
+    killed at any moment, it holds the old rays or the new ones (see docs/format.md).
+    """
+    reader = open_store(store, storage_options)
+    names = cameras or [c for c, v in reader.cameras.items() if v["calibrated"]]
     with progress_bar() as bar:
         task = bar.add_task("rays", total=reader.num_frames * len(names))
-        done = recompute_rays(store, names, patch_size, progress=lambda n: bar.advance(task, n))
+        done = recompute_dataset_rays(store, names, patch_size, progress=lambda n: bar.advance(task, n),
+                              storage_options=storage_options)
     if as_json:
         print_json({"store": store, "frames_recomputed": done})
         return

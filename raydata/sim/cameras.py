@@ -18,6 +18,7 @@ import numpy as np
 from raydata.geometry import CV_FROM_GL, intrinsics_from_fovy, invert_transform, make_transform
 from raydata.sim.errors import SimError
 from raydata.sim.frames import ROBOT_BASE, frame_from_world
+from raydata.sim.options import RENDER_QUALITIES
 
 
 def camera_names(model: mujoco.MjModel) -> list[str]:
@@ -51,8 +52,6 @@ def cam_from_world(data: mujoco.MjData, cid: int) -> np.ndarray:
     """``cam_from_world`` (4x4, metres) in OpenCV axes of camera ``cid`` (valid after ``mj_forward``)."""
     return CV_FROM_GL @ invert_transform(world_from_cam_gl(data, cid))
 
-
-RENDER_QUALITIES = ("fast", "full")
 
 
 @dataclass
@@ -102,7 +101,7 @@ class CameraRig:
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
 
     def mounts(self) -> dict[str, str]:
-        return {n: camera_mount(self.model, c) for n, c in zip(self.names, self.ids)}
+        return {n: camera_mount(self.model, c) for n, c in zip(self.names, self.ids, strict=True)}
 
     def render(self, data: mujoco.MjData, name: str) -> np.ndarray:
         """Camera ``name``'s image (H, W, 3) uint8, row 0 at the top; a new array each call."""
@@ -114,7 +113,7 @@ class CameraRig:
         world_from_frame = np.linalg.inv(frame_from_world(self.model, data, self.frame))
         return {name: (camera_intrinsics(self.model, cid, self.height, self.width),
                        cam_from_world(data, cid) @ world_from_frame)
-                for name, cid in zip(self.names, self.ids)}
+                for name, cid in zip(self.names, self.ids, strict=True)}
 
     def capture(self, data: mujoco.MjData) -> dict[str, CameraView]:
         """Render every camera of the rig from ``data`` (``mj_forward`` must have run on it)."""

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import mujoco
 import numpy as np
 
+from raydata.errors import StoreInputError
 from raydata.sim.env import DEFAULT_CAMERAS, SimEnv
 from raydata.sim.frames import ROBOT_BASE
 from raydata.sim.hdf5 import RobomimicWriter
@@ -18,9 +20,8 @@ from raydata.sim.modelxml import CameraSpec
 from raydata.sim.perturb import PerturbRanges
 from raydata.sim.record import EpisodeRecorder
 from raydata.sim.tasks import get_task
-from raydata.errors import StoreInputError
-from raydata.store import Episode, StoreWriter
-from raydata.store import format as fmt
+from raydata.store import Episode, StoreLayout, StoreWriter
+from raydata.store.codecs import check_image_codec
 
 SUCCESS_HOLD_STEPS = 5  # an attempt ends once the task has stayed solved this many control steps
 
@@ -136,10 +137,6 @@ def run_attempt(sim: SimEnv, seed: int, index: int, max_steps: int | None = None
     return Rollout(rec, np.asarray(actions), np.asarray(rewards), solved >= SUCCESS_HOLD_STEPS, rig.seconds)
 
 
-def _committed_sources(writer: StoreWriter) -> list[str]:
-    return [str(s) for s in writer.root[fmt.EPISODE_SOURCE][: writer.num_episodes]]
-
-
 def series_id(task_name: str, seed: int) -> str:
     """The prefix of the source ids of one collection series; attempt ``k`` is ``<series>:attempt<k>``."""
     return f"sim:{task_name}:seed{seed}"
@@ -161,6 +158,9 @@ def collect(
     max_steps: int | None = None,
     on_attempt: Callable[[Attempt], None] | None = None,
     on_start: Callable[[int], None] | None = None,
+    storage_options: dict[str, Any] | None = None,
+    image_codec: str = "jpeg",
+    jpeg_quality: int = 90,
 ) -> CollectSummary:
     """Collect successful demos of ``task_name`` until the store ``out`` holds ``episodes`` of them
     from this ``(task, seed)`` series (and mirror them in ``hdf5``). Resumable: rerunning resumes.
@@ -173,7 +173,11 @@ def collect(
     rerun with other settings is refused. HDF5 demos are written before their store commit; on open,
     demos not committed to the store are dropped (see :mod:`raydata.sim.hdf5`). ``on_start`` is
     called with the number of the series' demos already stored, ``on_attempt`` after each attempt.
+    ``storage_options`` reach the store's filesystem (endpoint and credentials of an ``s3://`` store).
+    ``image_codec`` / ``jpeg_quality`` pick the store codec of new camera arrays (the HDF5 mirror
+    keeps exact rendered pixels whatever the codec); a resumed store keeps its own.
     """
+    layout = StoreLayout(rgb_codec=check_image_codec(image_codec, jpeg_quality)[0], jpeg_quality=jpeg_quality)
     task = get_task(task_name)
     series = series_id(task.name, seed)
     config = {"cameras": list(cameras), "size": list(size), "patch_size": patch_size, "max_steps": max_steps,
@@ -185,14 +189,15 @@ def collect(
     try:
         source = {"simulator": "robosuite", "task": task.name, "seed": seed,
                   "world_from_base": sim.world_from_base().tolist(), "perturbations": {}}
-        with StoreWriter(out, fps=sim.control_freq, world_frame=ROBOT_BASE, source=source) as writer:
+        with StoreWriter(out, fps=sim.control_freq, world_frame=ROBOT_BASE, source=source,
+                         storage_options=storage_options, layout=layout) as writer:
             info = writer.info["source"]
             stored_config = info.setdefault("collections", {}).setdefault(series, config)
             if json.loads(json.dumps(stored_config)) != json.loads(json.dumps(config)):
                 raise StoreInputError(f"{out}: series {series} was collected with {stored_config}, this run asks for "
                                       f"{config}; use another --seed or store")
             record: dict[str, dict[str, Any]] = info.setdefault("attempts", {})
-            in_series = [s for s in _committed_sources(writer) if s.startswith(series + ":")]
+            in_series = [s for s in writer.committed_sources() if s.startswith(series + ":")]
             summary.already_stored = len(in_series)
             if on_start:
                 on_start(summary.already_stored)
@@ -237,7 +242,7 @@ def collect(
                 if on_attempt:
                     on_attempt(attempt)
                 k += 1
-            in_series = [s for s in _committed_sources(writer) if s.startswith(series + ":")]
+            in_series = [s for s in writer.committed_sources() if s.startswith(series + ":")]
             # Stores written before attempts were recorded have committed demos without a record.
             tried = {s for s in record if s.startswith(series + ":")} | set(in_series)
             summary.series_attempts = len(tried)

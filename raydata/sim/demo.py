@@ -8,9 +8,10 @@ validates the store and draws a contact sheet.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from raydata.sim.collect import Attempt, collect
 from raydata.sim.env import DEFAULT_CAMERAS
@@ -28,7 +29,8 @@ class DemoResult:
 
 
 def run_demo(out_dir: str | Path, episodes: int = 2, size: tuple[int, int] = (128, 128), seed: int = 0,
-             on_attempt: Callable[[Attempt], None] | None = None) -> DemoResult:
+             on_attempt: Callable[[Attempt], None] | None = None, image_codec: str = "jpeg",
+             jpeg_quality: int = 90) -> DemoResult:
     from raydata.viz import contact_sheet
 
     t0 = time.perf_counter()
@@ -41,7 +43,7 @@ def run_demo(out_dir: str | Path, episodes: int = 2, size: tuple[int, int] = (12
         shutil.rmtree(store)  # the demo always starts afresh (another --size would not resume)
     hdf5.unlink(missing_ok=True)
     collected = collect("Lift", episodes, store, cameras=DEFAULT_CAMERAS, size=size, seed=seed, hdf5=hdf5,
-                        on_attempt=on_attempt)
+                        on_attempt=on_attempt, image_codec=image_codec, jpeg_quality=jpeg_quality)
     problems = [str(p) for p in validate_store(store)]
     reader = StoreReader(store)
     summary = {

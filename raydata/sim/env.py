@@ -17,7 +17,7 @@ from raydata.sim.cameras import CameraRig
 from raydata.sim.errors import SimError
 from raydata.sim.frames import ROBOT_BASE, world_from_body
 from raydata.sim.modelxml import CameraSpec, add_cameras, set_camera_poses
-from raydata.sim.perturb import PerturbRanges, Perturbation, camera_specs, perturb_cameras, static_cameras
+from raydata.sim.perturb import Perturbation, PerturbRanges, camera_specs, perturb_cameras, static_cameras
 from raydata.sim.state import Proprio
 from raydata.sim.tasks import SimTask
 
@@ -92,7 +92,8 @@ class SimEnv:
 
     def model_xml(self) -> str:
         """The XML of the current model, perturbed camera poses included (for demo files)."""
-        return set_camera_poses(self.base_xml, camera_specs(self.model, self.perturbed)) if self.perturbed else self.base_xml
+        return set_camera_poses(self.base_xml,
+                                camera_specs(self.model, self.perturbed)) if self.perturbed else self.base_xml
 
     def env_args(self) -> dict[str, Any]:
         """robomimic's ``data.attrs["env_args"]``."""

@@ -89,6 +89,7 @@ class PickPlaceExpert:
             if self.timer >= 8:
                 self.phase, self.timer, self.grasp_at = "lift", 0, np.asarray(obs["robot0_eef_pos"]).copy()
         elif self.phase == "lift":
+            assert self.grasp_at is not None  # set on leaving "grasp"
             above = self.grasp_at + [0.0, 0.0, plan.lift_height]
             action, err = self._move(obs, above, CLOSE)
             if err < 0.02 and (plan.place_key is not None or plan.place_target is not None):
@@ -97,7 +98,9 @@ class PickPlaceExpert:
             place = np.asarray(obs[plan.place_key]) if plan.place_key else np.asarray(plan.place_target)
             carry = place + [0.0, 0.0, max(plan.lift_height, plan.release_dz + 0.05)]
             if self.phase == "carry":
-                action, err = self._move(obs, np.array([carry[0], carry[1], self.grasp_at[2] + plan.lift_height]), CLOSE)
+                assert self.grasp_at is not None  # set on leaving "grasp"
+                action, err = self._move(obs, np.array([carry[0], carry[1], self.grasp_at[2] + plan.lift_height]),
+                                         CLOSE)
                 if np.linalg.norm((carry - obs["robot0_eef_pos"])[:2]) < plan.place_tol:
                     self.phase, self.timer = "lower", 0
             elif self.phase == "lower":

@@ -1,4 +1,4 @@
-"""The stored world frame of simulator data: the robot base, as DESIGN.md's default.
+"""The stored world frame of simulator data: the robot base (the project's default world frame).
 
 MuJoCo's world origin is an arena detail (robosuite puts it under the table); the robot base is
 what real datasets are expressed in. Stores therefore hold ``cam_from_base = cam_from_world @

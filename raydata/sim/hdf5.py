@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import h5py
 import numpy as np
@@ -31,13 +32,15 @@ PARTIAL = "_partial"
 class RobomimicWriter:
     """Appends demos to ``path``; ``keep(source_id)`` says which demos already in it stay."""
 
-    def __init__(self, path: str | Path, env_args: dict[str, Any], keep: Callable[[str], bool] = lambda _: False) -> None:
+    def __init__(self, path: str | Path, env_args: dict[str, Any],
+                 keep: Callable[[str], bool] = lambda _: False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self.file: h5py.File | None = h5py.File(self.path, "a")
         except OSError as exc:
-            raise SimError(f"{self.path}: cannot open as HDF5 to append demos ({exc}); move it away to start a new file") from exc
+            raise SimError(f"{self.path}: cannot open as HDF5 to append demos ({exc}); move it away to start a new "
+                           "file") from exc
         if "data" in self.file:
             self.data = self.file["data"]
             stored = json.loads(self.data.attrs.get("env_args", "{}"))

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+from numpy.typing import ArrayLike
 
 from raydata.sim.errors import SimError
 
@@ -69,7 +70,7 @@ def compile_model(xml: str) -> mujoco.MjModel:
         raise SimError(f"MuJoCo cannot compile the model XML: {str(exc).strip()}") from None
 
 
-def _fmt(values: np.ndarray) -> str:
+def _fmt(values: ArrayLike) -> str:
     # repr-precision floats: the compiled model gets back exactly the values that were written.
     return " ".join(repr(float(v)) for v in np.asarray(values, dtype=np.float64).ravel())
 

@@ -1,6 +1,7 @@
 """Camera perturbation: orbit a static camera about a look-at point, scale its distance, add cameras.
 
-The default ranges are azimuth ±20°, elevation ±10° and distance ±10 % (:class:`PerturbRanges`).
+The default ranges are azimuth ±20°, elevation ±10° and distance ±10 % (:class:`PerturbRanges`, defined
+with the other MuJoCo-free settings in :mod:`raydata.sim.options`).
 Azimuth is measured about the world z axis, elevation from the horizontal plane, both for the vector
 from the look-at point to the camera centre. The camera is rotated rigidly with that vector, so a
 look-at point on its optical axis stays on it (it projects to the principal point) and the roll
@@ -14,42 +15,17 @@ poses back into XML edits so that a demo file replays with the cameras it was re
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from raydata.geometry import invert_transform, make_transform
+from raydata.geometry import CV_FROM_GL, GeometryError, invert_transform, look_at, make_transform
 from raydata.sim.cameras import camera_id, camera_mount, world_from_cam_gl
 from raydata.sim.errors import SimError
 from raydata.sim.modelxml import CameraSpec
-
-
-@dataclass(frozen=True)
-class PerturbRanges:
-    """Half-widths of the uniform ranges: degrees, degrees, fraction of the distance."""
-
-    azimuth_deg: float = 20.0
-    elevation_deg: float = 10.0
-    distance_frac: float = 0.10
-
-
-@dataclass(frozen=True)
-class Perturbation:
-    """One drawn change: add ``azimuth_deg`` / ``elevation_deg``, multiply the distance by ``distance_scale``."""
-
-    azimuth_deg: float = 0.0
-    elevation_deg: float = 0.0
-    distance_scale: float = 1.0
-
-
-def sample_perturbation(rng: np.random.Generator, ranges: PerturbRanges = PerturbRanges()) -> Perturbation:
-    return Perturbation(
-        azimuth_deg=float(rng.uniform(-ranges.azimuth_deg, ranges.azimuth_deg)),
-        elevation_deg=float(rng.uniform(-ranges.elevation_deg, ranges.elevation_deg)),
-        distance_scale=float(1.0 + rng.uniform(-ranges.distance_frac, ranges.distance_frac)),
-    )
+from raydata.sim.options import Perturbation, PerturbRanges, sample_perturbation
 
 
 def azimuth_elevation_distance(offset: np.ndarray) -> tuple[float, float, float]:
@@ -98,16 +74,13 @@ def orbit_camera(world_from_cam: np.ndarray, look_at: np.ndarray, change: Pertur
     return make_transform(R @ T[:3, :3], p + change.distance_scale * (R @ v))
 
 
-def look_at_pose(position: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+def look_at_pose(position: np.ndarray, target: np.ndarray, up: Any = (0.0, 0.0, 1.0)) -> np.ndarray:
     """``world_from_cam`` (MuJoCo axes) of a camera at ``position`` looking at ``target``, no roll."""
-    pos = np.asarray(position, dtype=np.float64)
-    back = pos - np.asarray(target, dtype=np.float64)
-    back /= np.linalg.norm(back)
-    right = np.cross(up, back)
-    if np.linalg.norm(right) < 1e-9:
-        raise SimError("look-at direction is parallel to the up vector")
-    right /= np.linalg.norm(right)
-    return make_transform(np.stack([right, np.cross(back, right), back], axis=1), pos)
+    try:
+        cam_from_world = look_at(position, target, up)
+    except GeometryError as exc:
+        raise SimError(str(exc)) from None
+    return invert_transform(cam_from_world) @ CV_FROM_GL  # OpenCV camera axes -> MuJoCo's (y up, looking along -z)
 
 
 def axis_plane_point(world_from_cam: np.ndarray, plane_z: float) -> np.ndarray:
@@ -143,7 +116,8 @@ def surface_height(model: mujoco.MjModel, data: mujoco.MjData) -> float:
     return float(data.xpos[body][2]) if body >= 0 else 0.8
 
 
-def static_cameras(model: mujoco.MjModel, data: mujoco.MjData, names: list[str]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def static_cameras(model: mujoco.MjModel, data: mujoco.MjData,
+                   names: list[str]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """The unperturbed poses (``world_from_cam``, MuJoCo axes) of the named static cameras and their
     default look-at points (where each optical axis meets the work surface)."""
     ids = {n: camera_id(model, n) for n in names}

@@ -55,7 +55,8 @@ class EpisodeRecorder:
             },
         )
 
-    def camera_infos(self, patch_size: int, provenance: dict[str, dict[str, Any]] | None = None) -> dict[str, CameraInfo]:
+    def camera_infos(self, patch_size: int,
+                     provenance: dict[str, dict[str, Any]] | None = None) -> dict[str, CameraInfo]:
         """Camera records; ``provenance`` adds per-camera calibration notes (e.g. the perturbation)."""
         provenance = provenance or {}
         frame = {"world_frame": frame_name(self.rig.frame)}

@@ -44,7 +44,8 @@ def set_flat_state(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray
 def _joint_qpos_indices(model: mujoco.MjModel, prefix: str) -> list[int]:
     idx = []
     for j in range(model.njnt):
-        if model.joint(j).name.startswith(prefix) and model.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+        if model.joint(j).name.startswith(prefix) and model.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE,
+                                                                            mujoco.mjtJoint.mjJNT_SLIDE):
             idx.append(int(model.jnt_qposadr[j]))
     return idx
 
@@ -63,7 +64,8 @@ class Proprio:
         sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s) for s in _GRIP_SITES]
         self.site = next((s for s in sites if s >= 0), -1)
         if not self.arm or self.site < 0:
-            raise SimError(f"model has no robot0_ joints or grip site ({' / '.join(_GRIP_SITES)}); not a robosuite robot")
+            raise SimError(f"model has no robot0_ joints or grip site ({' / '.join(_GRIP_SITES)}); not a robosuite "
+                           "robot")
 
     def names(self) -> dict[str, list[str]]:
         return {

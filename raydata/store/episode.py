@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -61,6 +62,8 @@ class Episode:
     can be streamed into the store without holding it in memory. ``report`` carries what a converter
     wants in the conversion summary (``dropped_frames``, ``calibration`` source per camera, notes).
     ``world_frame`` names the frame its poses map from; all episodes of a store must agree.
+    ``action_names`` / ``state_names`` name the dimensions of ``action`` and of each ``state`` key
+    (joint names, ``x y z qx qy qz qw``); the store records them with the first episode that has them.
     """
 
     source_id: str
@@ -69,6 +72,8 @@ class Episode:
     task: str = ""
     report: dict[str, Any] = field(default_factory=dict)
     world_frame: str | None = None
+    action_names: list[str] | None = None
+    state_names: dict[str, list[str]] = field(default_factory=dict)
 
 
 def concatenate_frames(batches: list[Frames]) -> Frames:
@@ -82,7 +87,7 @@ def concatenate_frames(batches: list[Frames]) -> Frames:
         if parts[0] is None:
             return None
         return np.concatenate([np.broadcast_to(p, (len(b),) + np.shape(p)[-2:]) if np.ndim(p) == 2 else p
-                               for p, b in zip(parts, batches)])
+                               for p, b in zip(parts, batches, strict=True)])
 
     return Frames(
         timestamp=np.concatenate([b.timestamp for b in batches]),

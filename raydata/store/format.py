@@ -5,9 +5,12 @@ The layout is documented for readers without raydata in docs/format.md; keep bot
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
+from typing import Any
 
-from zarr.codecs import BloscCodec
+from zarr.abc.codec import BytesBytesCodec
+from zarr.codecs import BloscCname, BloscCodec, Crc32cCodec, ZstdCodec
 
 FORMAT_NAME = "raydata"
 FORMAT_VERSION = 1
@@ -45,6 +48,25 @@ def state_array(key: str) -> str:
     return f"{STATE_GROUP}/{key}"
 
 
+#: Camera names and state keys become array paths (``data/cameras/<cam>/``, ``data/state/<key>``), so
+#: they are one path component that zarr and every filesystem accept: a letter or digit, then
+#: letters, digits, ``_``, ``-`` or ``.``, at most 128 characters (no ``/``, ``.``, ``..`` or ``""``).
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+
+
+def name_problem(name: object) -> str | None:
+    """Why ``name`` cannot be a camera name or state key, or ``None`` when it can.
+
+    >>> name_problem("agentview"), name_problem("robot0_eef.pos")
+    (None, None)
+    >>> name_problem("../x")
+    "'../x' is not a valid name (a letter or digit, then letters, digits, '_', '-', '.'; at most 128)"
+    """
+    if isinstance(name, str) and NAME_PATTERN.fullmatch(name):
+        return None
+    return f"{name!r} is not a valid name (a letter or digit, then letters, digits, '_', '-', '.'; at most 128)"
+
+
 @dataclass(frozen=True)
 class StoreLayout:
     """Chunking and compression. Chosen so that one training sample reads one chunk per camera array.
@@ -57,11 +79,50 @@ class StoreLayout:
     frames_per_shard: int = 64
     lowdim_chunk_frames: int = 65536
     meta_chunk: int = 4096
-    image_codec: str = "lz4"
-    image_clevel: int = 5
+    #: Codec of camera ``rgb`` arrays (raydata.store.codecs.IMAGE_CODECS): ``raw`` keeps exact
+    #: pixels (Blosc); converters of camera recordings pass ``jpeg``. Rays never change codec.
+    rgb_codec: str = "raw"
+    jpeg_quality: int = 90
+    #: Per-camera overrides of ``rgb_codec``: ``(("wrist", "png"), ...)``.
+    camera_codecs: tuple[tuple[str, str], ...] = ()
+    blosc_cname: str = "lz4"
+    blosc_clevel: int = 5
+    #: A crc32c after every chunk's codecs, so `raydata validate` tells a flipped bit from data.
+    checksum: bool = True
+
+    def with_checksum(self, *codecs: BytesBytesCodec) -> tuple[BytesBytesCodec, ...]:
+        """The ``compressors`` of every array the writer creates: ``codecs``, then a crc32c of their output.
+
+        Whatever serializer an array uses (raw bytes, an image codec), its bytes-to-bytes codecs end
+        here, so each chunk carries a checksum; in sharded arrays these are the inner chunks' codecs
+        (zarr gives the shard index its own crc32c).
+        """
+        return (*codecs, Crc32cCodec()) if self.checksum else tuple(codecs)
+
+    def meta_compressors(self) -> tuple[BytesBytesCodec, ...]:
+        return self.with_checksum(ZstdCodec(level=0))
 
     def image_compressor(self) -> BloscCodec:
-        return BloscCodec(cname=self.image_codec, clevel=self.image_clevel, shuffle="noshuffle")
+        return BloscCodec(cname=BloscCname(self.blosc_cname), clevel=self.blosc_clevel, shuffle="noshuffle")
+
+    def codec_of(self, camera: str) -> str:
+        return dict(self.camera_codecs).get(camera, self.rgb_codec)
+
+    def frame_codecs(self, path: str) -> dict[str, Any]:
+        """``serializer`` and ``compressors`` of the inner (one-frame) chunks of per-frame array ``path``.
+
+        The one place the pipeline of ``rgb`` and ``rays`` arrays is built: a camera's ``rgb`` gets its
+        image codec, everything else (rays) exact Blosc bytes; both end with :meth:`with_checksum`.
+        """
+        from raydata.store.codecs import image_serializer
+
+        parts = path.split("/")
+        serializer = None
+        if path.startswith(CAMERAS_GROUP + "/") and parts[-1] == "rgb":
+            serializer = image_serializer(self.codec_of(parts[-2]), self.jpeg_quality)
+        if serializer is None:
+            return {"serializer": "auto", "compressors": self.with_checksum(self.image_compressor())}
+        return {"serializer": serializer, "compressors": self.with_checksum()}
 
     def float_compressor(self) -> BloscCodec:
         return BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")

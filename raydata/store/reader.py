@@ -18,26 +18,33 @@ from raydata.errors import StoreError
 from raydata.geometry import Distortion
 from raydata.store import format as fmt
 from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
-from raydata.store.group import open_group, walk_arrays
+from raydata.store.group import open_group
+from raydata.store.integrity import describe_error, list_keys, node_paths, open_node
 from raydata.store.stats import RunningStats
 
 
 class StoreReader:
     def __init__(self, url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> None:
         self.url = str(url)
+        self.storage_options = storage_options  # for workers that reopen the store (DataLoader processes)
         self.root = open_group(self.url, "r", storage_options)
         info = self.root.attrs.get(fmt.ATTRS_KEY)
         if not isinstance(info, dict) or info.get("format") != fmt.FORMAT_NAME:
             raise StoreError(f"{self.url}: not a raydata store (no attrs['raydata'] with format 'raydata')")
         if info.get("version") != fmt.FORMAT_VERSION:
-            raise StoreError(f"{self.url}: format version {info.get('version')} is not supported (expected {fmt.FORMAT_VERSION})")
+            raise StoreError(f"{self.url}: format version {info.get('version')} is not supported (expected "
+                             f"{fmt.FORMAT_VERSION})")
+        for key, kind in (("cameras", dict), ("tasks", list)):
+            if not isinstance(info.get(key), kind):
+                raise StoreError(f"{self.url}: attrs['raydata'][{key!r}] is {type(info.get(key)).__name__}, "
+                                 f"not a {kind.__name__}")
         self.info: dict[str, Any] = info
-        try:
-            self.episode_ends = np.asarray(self.root[fmt.EPISODE_ENDS][:], dtype=np.int64)
-        except KeyError:
-            raise StoreError(f"{self.url}: {fmt.EPISODE_ENDS} is missing") from None
-        self.episode_starts = np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
         self._lowdim: dict[str, np.ndarray] = {}
+        ends = self._read(self.array(fmt.EPISODE_ENDS), slice(None))
+        if ends.ndim != 1 or ends.dtype.kind not in "iu":
+            raise StoreError(f"{self.url}: {fmt.EPISODE_ENDS} is {ends.dtype} of shape {ends.shape}, not 1-d integers")
+        self.episode_ends = ends.astype(np.int64)
+        self.episode_starts = np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
 
     # -- description ---------------------------------------------------------------------------
     @property
@@ -50,7 +57,8 @@ class StoreReader:
 
     @property
     def cameras(self) -> dict[str, dict[str, Any]]:
-        return self.info["cameras"]
+        cameras: dict[str, dict[str, Any]] = self.info["cameras"]
+        return cameras
 
     @property
     def tasks(self) -> list[str]:
@@ -78,14 +86,35 @@ class StoreReader:
         return self.cameras[camera]
 
     def has_array(self, path: str) -> bool:
-        return path in self.root
+        """Whether ``path`` exists (an array whose metadata is damaged exists; :meth:`array` says how)."""
+        try:
+            open_node(self.root, path)
+        except KeyError:
+            return False
+        except ValueError:  # a damaged zarr.json (which ``path in root`` would call absent)
+            return True
+        return True
 
-    def array(self, path: str) -> zarr.Array:
+    def array(self, path: str) -> zarr.Array[Any]:
         """The raw zarr array (may hold an uncommitted tail past :attr:`num_frames`)."""
         try:
-            return self.root[path]
+            node = open_node(self.root, path)
         except KeyError:
             raise StoreError(f"{self.url}: array {path} is missing") from None
+        except ValueError as exc:
+            raise StoreError(f"{self.url}: {path}: {exc}; run `raydata validate`") from None
+        if not isinstance(node, zarr.Array):
+            raise StoreError(f"{self.url}: {path} is a group, not an array")
+        return node
+
+    def _read(self, array: zarr.Array[Any], selection: slice) -> np.ndarray:
+        """``array[selection]`` with a chunk that does not decode (damage) raised as one :class:`StoreError` line."""
+        try:
+            return np.asarray(array[selection])
+        except Exception as exc:  # any codec's decode error; the message names the array and the frames
+            where = f"frames [{selection.start or 0}, {array.shape[0] if selection.stop is None else selection.stop})"
+            raise StoreError(f"{self.url}: {array.store_path.path}: {where} unreadable ({describe_error(exc)}); "
+                             "run `raydata validate`") from None
 
     # -- episodes ------------------------------------------------------------------------------
     def episode_range(self, episode: int) -> tuple[int, int]:
@@ -99,11 +128,11 @@ class StoreReader:
 
     @functools.cached_property
     def episode_task_index(self) -> np.ndarray:
-        return np.asarray(self.root[fmt.EPISODE_TASK][: self.num_episodes], dtype=np.int64)
+        return self._read(self.array(fmt.EPISODE_TASK), slice(0, self.num_episodes)).astype(np.int64)
 
     @functools.cached_property
     def episode_sources(self) -> list[str]:
-        return [str(s) for s in self.root[fmt.EPISODE_SOURCE][: self.num_episodes]]
+        return [str(s) for s in self._read(self.array(fmt.EPISODE_SOURCE), slice(0, self.num_episodes))]
 
     def episode_task(self, episode: int) -> str:
         return self.tasks[int(self.episode_task_index[episode])]
@@ -114,7 +143,7 @@ class StoreReader:
         # A per-reader dict, not functools.lru_cache on the method, which would keep every reader alive.
         values = self._lowdim.get(path)
         if values is None:
-            values = self.array(path)[: self.num_frames]
+            values = self._read(self.array(path), slice(0, self.num_frames))
             values.setflags(write=False)
             self._lowdim[path] = values
         return values
@@ -123,27 +152,33 @@ class StoreReader:
         """Frames ``[start, stop)`` of any per-frame array, checked against the committed length."""
         if not 0 <= start <= stop <= self.num_frames:
             raise IndexError(f"{self.url}: frames [{start}, {stop}) outside the committed 0..{self.num_frames}")
-        return self.array(path)[start:stop]
+        return self._read(self.array(path), slice(start, stop))
 
     def load_episode(self, episode: int) -> Episode:
         """Everything stored for one episode, as the writer was given it (plus rays)."""
         start, stop = self.episode_range(episode)
+        return Episode(
+            source_id=self.episode_sources[episode], frames=self.frames(start, stop),
+            cameras={cam: self.camera_info(cam) for cam in self.cameras}, task=self.episode_task(episode),
+        )
+
+    def frames(self, start: int, stop: int) -> Frames:
+        """Committed frames ``[start, stop)`` as one :class:`Frames` batch, in the form the writer takes
+        (per-frame K and poses of calibrated cameras, ``None`` for uncalibrated ones; no rays)."""
         cams: dict[str, CameraFrames] = {}
         for cam, c in self.cameras.items():
             cams[cam] = CameraFrames(
                 rgb=self.read(fmt.camera_array(cam, "rgb"), start, stop),
-                intrinsics=self.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop] if c["has_intrinsics"] else None,
-                cam_from_world=self.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop] if c["has_extrinsics"] else None,
+                intrinsics=(self.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop]
+                            if c["has_intrinsics"] else None),
+                cam_from_world=(self.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop]
+                                if c["has_extrinsics"] else None),
             )
-        frames = Frames(
+        return Frames(
             timestamp=self.lowdim(fmt.TIMESTAMP)[start:stop],
             action=self.lowdim(fmt.ACTION)[start:stop],
             state={k: self.lowdim(fmt.state_array(k))[start:stop] for k in self.state_keys},
             cameras=cams,
-        )
-        return Episode(
-            source_id=self.episode_sources[episode], frames=frames,
-            cameras={cam: self.camera_info(cam) for cam in self.cameras}, task=self.episode_task(episode),
         )
 
     def rays(self, camera: str, start: int, stop: int) -> np.ndarray:
@@ -154,13 +189,13 @@ class StoreReader:
     def action_window(self, frame: int, horizon: int) -> np.ndarray:
         """Actions ``frame .. frame+horizon-1``; past the episode's end the last action repeats."""
         idx = self.window_indices(np.asarray([frame]), horizon)[0]
-        return self.lowdim(fmt.ACTION)[idx]
+        return np.asarray(self.lowdim(fmt.ACTION)[idx])
 
     def window_indices(self, frames: np.ndarray, horizon: int) -> np.ndarray:
         """Frame indices ``(len(frames), horizon)`` of action windows, clamped to each episode's end."""
         frames = np.asarray(frames, dtype=np.int64)
         last = self.episode_ends[self.episode_of_frame(frames)] - 1
-        return np.minimum(frames[:, None] + np.arange(horizon), last[:, None])
+        return np.asarray(np.minimum(frames[:, None] + np.arange(horizon), last[:, None]))
 
     # -- statistics ----------------------------------------------------------------------------
     def stats(self, key: str = "action") -> RunningStats:
@@ -176,8 +211,18 @@ class StoreReader:
         return RunningStats.of(self.lowdim(path))
 
     def task_embeddings(self) -> np.ndarray | None:
-        return self.root[fmt.TASK_EMBEDDING][:] if fmt.TASK_EMBEDDING in self.root else None
+        return self._read(self.array(fmt.TASK_EMBEDDING), slice(None)) if self.has_array(fmt.TASK_EMBEDDING) else None
 
     def nbytes_stored(self) -> int:
         """Bytes on storage, summed over all arrays (compressed)."""
-        return int(sum(array.nbytes_stored() for array in walk_arrays(self.root)))
+        total = 0
+        # Nodes from the store's listing, not zarr's walk, which stops at a damaged zarr.json: the size
+        # of the rest of a damaged store is still known (the damaged node is :meth:`array`'s to report).
+        for path in node_paths(list_keys(self.root), self.root.store_path.path):
+            try:
+                node = open_node(self.root, path)
+            except (KeyError, ValueError):
+                continue
+            if isinstance(node, zarr.Array):
+                total += node.nbytes_stored()
+        return total

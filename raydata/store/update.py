@@ -1,23 +1,140 @@
-"""In-place updates of camera geometry: new calibration, recomputed ray maps.
+"""Updates of camera geometry in existing stores: new calibration, recomputed ray maps.
 
-Each chunk write is atomic, but an update as a whole is not: a killed update leaves some frames
-with the new geometry and some with the old, which `raydata validate` reports (rays disagree with
-K/pose) and a rerun of the same update repairs.
+Every argument is checked before anything is written. On a local store an update is atomic: it is
+made in a shadow copy of the store beside it (``.<name>.raydata-update``: a tree of hard links, so
+only the arrays the update rewrites take new space), and the shadow is then swapped with the store
+in one ``renameat2(RENAME_EXCHANGE)`` (Linux). A kill at any moment leaves the store as it was or as
+the update made it, never a mix: the attrs (patch size, calibration) and the arrays they describe
+change in the same step. The hard links are safe because zarr replaces a chunk by writing a new
+file and renaming it over the old one, never by writing into it (pinned in tests/test_store_safety.py).
+
+Where no atomic exchange exists (other kernels, filesystems without it), the swap is two renames:
+a kill between them leaves the previous version at ``.<name>.raydata-old`` and no store, which the
+next writer of that path (e.g. a rerun) puts back. Where hard links are impossible, and on object
+stores (no rename at all), the update is made in place: a killed update leaves rays that
+`raydata validate` reports as disagreeing with K and poses, and a rerun of the same command repairs
+them (the attrs are written last, so a rerun sees the old patch size and rebuilds from K and poses).
 """
 
 from __future__ import annotations
 
+import copy
+import ctypes
+import errno
 import os
+import shutil
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zarr
 
 from raydata.errors import StoreError, StoreInputError
-from raydata.geometry import Distortion, GeometryError, patch_rays, validate_intrinsics, validate_transform
+from raydata.geometry import (
+    Distortion,
+    GeometryError,
+    patch_rays,
+    validate_intrinsics,
+    validate_transform,
+)
 from raydata.store import format as fmt
+from raydata.store.group import array_at, is_local, open_group
+from raydata.store.lock import resolved_store_path
+from raydata.store.target import previous_path
 from raydata.store.writer import StoreWriter
 
 RAY_BLOCK_FRAMES = 4096
+
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+
+
+def shadow_path(real: Path) -> Path:
+    return real.parent / f".{real.name}.raydata-update"
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two directories; False where the kernel or filesystem cannot."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):  # a libc without it (glibc < 2.28, musl < 1.2.? )
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise StoreError(f"{a}: cannot swap in the updated store: {os.strerror(err)}")
+
+
+def _link_tree(src: Path, dst: Path) -> bool:
+    """``dst`` as a copy of ``src`` made of hard links; False where the filesystem has none."""
+    for dirpath, dirnames, filenames in os.walk(src):
+        rel = Path(dirpath).relative_to(src)
+        (dst / rel).mkdir(exist_ok=True)
+        for name in dirnames:
+            if (Path(dirpath) / name).is_symlink():
+                os.symlink(os.readlink(Path(dirpath) / name), dst / rel / name)
+        for name in filenames:
+            s = Path(dirpath) / name
+            if s.is_symlink():
+                os.symlink(os.readlink(s), dst / rel / name)
+                continue
+            try:
+                os.link(s, dst / rel / name)
+            except OSError as exc:
+                if exc.errno in (errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP, errno.EOPNOTSUPP):
+                    return False
+                raise
+    return True
+
+
+@contextmanager
+def _swapped(writer: StoreWriter) -> Iterator[None]:
+    """Point ``writer`` at a shadow copy of its store for the block, then swap the copy in.
+
+    On an exception the shadow is dropped and the store is untouched. Stores where no shadow can be
+    made are updated in place (see the module docstring).
+    """
+    if not is_local(writer.url):
+        yield
+        return
+    real = resolved_store_path(writer.url)
+    shadow = shadow_path(real)
+    shutil.rmtree(shadow, ignore_errors=True)  # a killed update's; we hold the lock
+    if not _link_tree(real, shadow):
+        shutil.rmtree(shadow, ignore_errors=True)
+        yield
+        return
+    live_root, live_info = writer.root, copy.deepcopy(writer.info)
+    try:
+        writer.root = open_group(str(shadow), "r+")
+        yield
+    except BaseException:
+        writer.root, writer.info = live_root, live_info
+        shutil.rmtree(shadow, ignore_errors=True)
+        raise
+    if not _exchange(real, shadow):
+        old = previous_path(real)
+        shutil.rmtree(old, ignore_errors=True)
+        os.rename(real, old)
+        os.rename(shadow, real)  # a kill before this line: recover_interrupted_swap puts `old` back
+        os.rename(old, shadow)
+    writer.root = open_group(writer.url, "r+", writer.storage_options)
+    shutil.rmtree(shadow, ignore_errors=True)  # the previous version now
+
+
+def _check_patch_size(url: str, patch_size: object) -> None:
+    if patch_size is None:
+        return
+    if isinstance(patch_size, bool) or not isinstance(patch_size, (int, np.integer)) or patch_size <= 0:
+        raise StoreInputError(f"{url}: patch size must be a positive integer, got {patch_size!r}")
 
 
 def recompute_rays(
@@ -29,46 +146,55 @@ def recompute_rays(
 ) -> dict[str, int]:
     """Rewrite ``rays`` of calibrated cameras from their stored K and poses; returns frames per camera.
 
-    With ``patch_size`` the ray arrays are recreated at the new resolution and the attrs updated.
-    ``progress`` is called with the number of frames done after each block.
+    With ``patch_size`` the ray arrays are rebuilt at the new resolution and the attrs updated.
+    ``cameras`` defaults to every calibrated camera; naming an unknown or uncalibrated one is an
+    error. ``progress`` is called with the number of frames done after each block.
     """
-    with StoreWriter(url, storage_options=storage_options) as writer:
-        names = cameras or sorted(writer.info["cameras"])
-        done: dict[str, int] = {}
-        for cam in names:
-            c = writer.info["cameras"].get(cam)
+    url = str(url)
+    _check_patch_size(url, patch_size)
+    with StoreWriter(url, storage_options=storage_options, create=False) as writer:
+        known = writer.info["cameras"]
+        names = list(dict.fromkeys(cameras)) if cameras else sorted(c for c in known if known[c]["calibrated"])
+        plan: list[tuple[str, int]] = []
+        for cam in names:  # every check before the first write
+            c = known.get(cam)
             if c is None:
-                raise StoreError(f"{url}: no camera {cam!r}; cameras are {sorted(writer.info['cameras'])}")
+                raise StoreInputError(f"{url}: no camera {cam!r}; cameras are {sorted(known)}")
             if not c["calibrated"]:
-                continue
-            p = patch_size or c["patch_size"]
+                raise StoreInputError(f"{url}: camera {cam!r} is uncalibrated, so it has no rays (run `raydata "
+                                      "calibrate`)")
+            p = int(patch_size or c["patch_size"])
             if c["height"] % p or c["width"] % p:
-                raise StoreInputError(f"{url}: camera {cam} is {c['width']}x{c['height']}, not divisible by patch size {p}")
-            path = fmt.camera_array(cam, "rays")
-            tail = (c["height"] // p, c["width"] // p, 6)
-            if path in writer.root and writer.root[path].shape[1:] != tail:
-                del writer.root[path]
-            rays = writer._array(path, tail, np.float32, "image")
-            rays.resize((writer.num_frames,) + tail)
-            _fill_rays(writer, cam, p, Distortion.from_dict(c.get("distortion")), progress)
-            if c["patch_size"] != p:
+                raise StoreInputError(f"{url}: camera {cam} is {c['width']}x{c['height']}, not divisible by patch size "
+                                      f"{p}")
+            plan.append((cam, p))
+        with _swapped(writer):
+            for cam, p in plan:
+                c = writer.info["cameras"][cam]
+                path = fmt.camera_array(cam, "rays")
+                if path in writer.root:
+                    del writer.root[path]  # a new array (in the shadow: only its links go)
+                writer.ensure_array(path, (c["height"] // p, c["width"] // p, 6), np.float32, "image")
+                _fill_rays(writer, cam, p, Distortion.from_dict(c.get("distortion")), progress)
                 c["patch_size"] = p
-                writer.write_attrs()
-            done[cam] = writer.num_frames
-        return done
+            writer._write_info()  # last: in place (no shadow), a rerun still sees the old patch sizes
+        return {cam: writer.num_frames for cam, _ in plan}
 
 
 def _fill_rays(writer: StoreWriter, cam: str, patch_size: int, distortion: Distortion | None, progress: Any) -> None:
     c = writer.info["cameras"][cam]
-    K_all = writer.root[fmt.camera_array(cam, "intrinsics")]
-    T_all = writer.root[fmt.camera_array(cam, "cam_from_world")]
-    rays = writer.root[fmt.camera_array(cam, "rays")]
+    K_all = array_at(writer.root, fmt.camera_array(cam, "intrinsics"))
+    T_all = array_at(writer.root, fmt.camera_array(cam, "cam_from_world"))
+    rays = array_at(writer.root, fmt.camera_array(cam, "rays"))
     n = writer.num_frames
-    for start in range(0, n, RAY_BLOCK_FRAMES):
-        stop = min(n, start + RAY_BLOCK_FRAMES)
-        rays[start:stop] = patch_rays(K_all[start:stop], T_all[start:stop], c["height"], c["width"], patch_size, distortion)
-        if progress is not None:
-            progress(stop - start)
+    # Every chunk is written, zeros included: a missing chunk is damage to `raydata validate`.
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        for start in range(0, n, RAY_BLOCK_FRAMES):
+            stop = min(n, start + RAY_BLOCK_FRAMES)
+            rays[start:stop] = patch_rays(np.asarray(K_all[start:stop]), np.asarray(T_all[start:stop]), c["height"],
+                                          c["width"], patch_size, distortion)
+            if progress is not None:
+                progress(stop - start)
 
 
 def set_camera_geometry(
@@ -84,31 +210,41 @@ def set_camera_geometry(
     """Store a (new) calibration for every frame of ``camera`` and recompute its rays.
 
     ``intrinsics`` is ``(3, 3)`` or ``(N, 3, 3)``; ``cam_from_world`` is ``(4, 4)`` or ``(N, 4, 4)``.
-    Everything is validated before anything is written.
+    Everything is validated before anything is written, and on a local store the new K, poses,
+    rays and attrs replace the old ones in one atomic swap.
     """
-    with StoreWriter(url, storage_options=storage_options) as writer:
+    url = str(url)
+    with StoreWriter(url, storage_options=storage_options, create=False) as writer:
         c = writer.info["cameras"].get(camera)
         if c is None:
-            raise StoreError(f"{url}: no camera {camera!r}; cameras are {sorted(writer.info['cameras'])}")
+            raise StoreInputError(f"{url}: no camera {camera!r}; cameras are {sorted(writer.info['cameras'])}")
         n = writer.num_frames
-        K = np.broadcast_to(np.asarray(intrinsics, dtype=np.float64), (n, 3, 3))
-        T = np.broadcast_to(np.asarray(cam_from_world, dtype=np.float64), (n, 4, 4))
         try:
-            validate_intrinsics(K, f"camera {camera} intrinsics")
+            K = np.broadcast_to(np.asarray(intrinsics, dtype=np.float64), (n, 3, 3))
+            T = np.broadcast_to(np.asarray(cam_from_world, dtype=np.float64), (n, 4, 4))
+        except ValueError:
+            raise StoreInputError(f"{url}: camera {camera}: intrinsics {np.shape(intrinsics)} / cam_from_world "
+                                  f"{np.shape(cam_from_world)} do not fit {n} frames") from None
+        try:
+            validate_intrinsics(K.astype(np.float32).astype(np.float64), f"camera {camera} intrinsics")
             validate_transform(T, f"camera {camera} cam_from_world")
             if n:  # what only ray making checks (skew with distortion), before anything is written
                 patch_rays(K[:1], T[:1], c["height"], c["width"], c["patch_size"], distortion)
         except GeometryError as exc:
             raise StoreInputError(f"{url}: {exc}") from None
-        writer._array(fmt.camera_array(camera, "intrinsics"), (3, 3), np.float32, "lowdim")[:] = K.astype(np.float32)
-        writer._array(fmt.camera_array(camera, "cam_from_world"), (4, 4), np.float64, "lowdim")[:] = T
-        c.update(
-            has_intrinsics=True, has_extrinsics=True, calibrated=True,
-            distortion=distortion.to_dict() if distortion else None,
-            distortion_model=distortion.model if distortion else "none",
-            calibration=calibration,
-        )
-        writer.write_attrs()
-        p = c["patch_size"]
-        writer._array(fmt.camera_array(camera, "rays"), (c["height"] // p, c["width"] // p, 6), np.float32, "image")
-        _fill_rays(writer, camera, p, distortion, None)
+        with _swapped(writer), zarr.config.set({"array.write_empty_chunks": True}):
+            c = writer.info["cameras"][camera]
+            writer.ensure_array(fmt.camera_array(camera, "intrinsics"), (3, 3), np.float32,
+                                "lowdim")[:] = K.astype(np.float32)
+            writer.ensure_array(fmt.camera_array(camera, "cam_from_world"), (4, 4), np.float64, "lowdim")[:] = T
+            p = c["patch_size"]
+            writer.ensure_array(fmt.camera_array(camera, "rays"), (c["height"] // p, c["width"] // p, 6), np.float32,
+                                "image")
+            _fill_rays(writer, camera, p, distortion, None)
+            c.update(
+                has_intrinsics=True, has_extrinsics=True, calibrated=True,
+                distortion=distortion.to_dict() if distortion else None,
+                distortion_model=distortion.model if distortion else "none",
+                calibration=calibration,
+            )
+            writer._write_info()  # last: in place (no shadow), the attrs never claim rays not yet written

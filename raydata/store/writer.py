@@ -8,45 +8,38 @@ readers ignore and the next writer truncates.
 
 from __future__ import annotations
 
-import asyncio
 import copy
 import datetime as _dt
-import fcntl
 import os
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
-from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import zarr
-from zarr.core.array import AsyncArray
-from zarr.core.sync import sync
 
 from raydata import __version__
 from raydata.errors import StoreError, StoreInputError
 from raydata.geometry import Distortion, GeometryError, patch_rays, validate_intrinsics, validate_transform
 from raydata.store import format as fmt
+from raydata.store.codecs import array_codec
 from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
-from raydata.store.group import is_local, open_group, walk_arrays
+from raydata.store.group import array_at, create_group, open_group, walk_arrays
+from raydata.store.lock import StoreLock, acquire_store_lock
 from raydata.store.stats import RunningStats, merge_optional
-
+from raydata.store.target import (
+    STORE,
+    check_target,
+    make_parents,
+    recover_interrupted_swap,
+    remove_created,
+    remove_dirs,
+    swap_interrupted,
+)
+from raydata.store.zarr_compat import append_then_grow, grow_and_write
 
 #: Keys of ``attrs["raydata"]`` that committing an episode may change.
 _COMMIT_KEYS = ("tasks", "cameras", "action", "state", "stats", "world_frame")
-
-
-def _append_then_grow(array: zarr.Array, index: int, value: Any) -> None:
-    """Write ``array[index] = value`` past the end, then grow the shape to ``index + 1``.
-
-    ``resize`` followed by a write would publish the new length before the value exists, so a kill
-    in between shows a bogus trailing entry. Writing the chunk through a view with the larger shape
-    (nothing persisted) and then persisting the new shape makes the metadata write the single atomic
-    step that makes the entry visible.
-    """
-    grown = array._async_array.metadata.update_shape((index + 1,))
-    view = zarr.Array(AsyncArray(grown, array._async_array.store_path, array._async_array.config))
-    view[index] = value
-    array.resize((index + 1,))
 
 
 class StoreWriter:
@@ -56,8 +49,13 @@ class StoreWriter:
     ...     if not writer.has_source("rec1.mcap"):
     ...         writer.append_episode(episode)
 
-    One writer per store at a time (a lock file guards local stores). Reopening a store that a
-    killed writer left behind drops its uncommitted tail and carries on.
+    The target must be absent, an empty directory or a raydata store; anything else is refused
+    before anything is written (:func:`raydata.store.target.check_target`). One writer per store at
+    a time (:func:`raydata.store.lock.acquire_store_lock`). Reopening a store that a killed writer
+    left behind drops its uncommitted tail and carries on. A writer that created the store and
+    closes with no committed episode (and no provenance recorded through :meth:`write_attrs`)
+    removes the store again, so a run where every source failed leaves nothing behind. With
+    ``create=False`` only an existing store is opened (updates of a store's geometry).
     """
 
     def __init__(
@@ -69,14 +67,41 @@ class StoreWriter:
         source: dict[str, Any] | None = None,
         layout: fmt.StoreLayout | None = None,
         storage_options: dict[str, Any] | None = None,
-        overwrite: bool = False,
+        create: bool = True,
     ) -> None:
         self.url = str(url)
         self.layout = layout or fmt.StoreLayout()
-        self._lock = self._acquire_lock()
-        self.root = open_group(self.url, "w" if overwrite else "a", storage_options)
-        info = dict(self.root.attrs.get(fmt.ATTRS_KEY, {}))
-        if not info:
+        self.storage_options = storage_options
+        self._lock: StoreLock | None = None
+        self._created: str | None = None  # target.ABSENT / EMPTY when this writer made the store
+        self._keep = False  # a caller recorded provenance: keep the store even with no episode
+        self._closed = False
+        self._ends = np.zeros(0, dtype=np.int64)
+        # Refused before anything is written, the lock file beside the target included.
+        if check_target(self.url, storage_options) != STORE and not create and not swap_interrupted(self.url):
+            raise StoreError(f"{self.url}: no raydata store here")
+        self._made_dirs = make_parents(self.url)
+        try:
+            self._lock = acquire_store_lock(self.url, storage_options)
+            recover_interrupted_swap(self.url)
+            # Again under the lock: another writer may have created the store meanwhile.
+            state = check_target(self.url, storage_options)
+            if state != STORE and not create:
+                raise StoreError(f"{self.url}: no raydata store here")
+            self._open(state, fps, world_frame, source)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, state: str, fps: float | None, world_frame: str | None, source: dict[str, Any] | None) -> None:
+        info: dict[str, Any]
+        if state == STORE:
+            self.root = open_group(self.url, "r+", self.storage_options)
+            info = dict(self.root.attrs.get(fmt.ATTRS_KEY, {}))  # type: ignore[arg-type]  # checked: a raydata store
+            if info.get("version") != fmt.FORMAT_VERSION:
+                raise StoreError(f"{self.url}: store format version {info.get('version')}, this raydata writes "
+                                 f"{fmt.FORMAT_VERSION}")
+        else:
             info = {
                 "format": fmt.FORMAT_NAME,
                 "version": fmt.FORMAT_VERSION,
@@ -92,21 +117,32 @@ class StoreWriter:
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "writer": f"raydata {__version__}",
             }
-            self.root.attrs[fmt.ATTRS_KEY] = info
-            for path, dtype in ((fmt.EPISODE_ENDS, "int64"), (fmt.EPISODE_TASK, "int32"), (fmt.EPISODE_SOURCE, str)):
-                self.root.create_array(path, shape=(0,), chunks=(self.layout.meta_chunk,), dtype=dtype)
-        elif info.get("format") != fmt.FORMAT_NAME:
-            raise StoreError(f"{self.url}: not a raydata store (attrs['raydata']['format'] = {info.get('format')!r})")
-        elif info.get("version") != fmt.FORMAT_VERSION:
-            raise StoreError(f"{self.url}: store format version {info.get('version')}, this raydata writes {fmt.FORMAT_VERSION}")
+            self._created = state
+            # The group and its attrs in one write: a kill right after still leaves a raydata store.
+            self.root = create_group(self.url, {fmt.ATTRS_KEY: info}, self.storage_options)
         self.info = info
-        self._ends = np.asarray(self.root[fmt.EPISODE_ENDS][:], dtype=np.int64)
-        self._sources = set(self._committed_sources())
+        self._ensure_meta_arrays()
+        self._ends = np.asarray(array_at(self.root, fmt.EPISODE_ENDS)[:], dtype=np.int64)
+        self._sources = set(self.committed_sources())
         self._truncate_to_committed()
         if not self.num_episodes:
             # A first commit killed after its attrs write left a schema no episode backs; the next
             # first episode defines it afresh.
             info.update(cameras={}, action={}, state={}, stats={})
+
+    def _ensure_meta_arrays(self) -> None:
+        """Create the meta arrays a store needs; after a kill during creation, the missing ones."""
+        meta = ((fmt.EPISODE_ENDS, "int64"), (fmt.EPISODE_TASK, "int32"), (fmt.EPISODE_SOURCE, str))
+        missing = [(path, dtype) for path, dtype in meta if path not in self.root]
+        if not missing:
+            return
+        if fmt.EPISODE_ENDS in self.root and array_at(self.root, fmt.EPISODE_ENDS).shape[0] or "data" in self.root:
+            # Only a store that never committed an episode may lack them; anything else is damage
+            # that recreating empty arrays would hide.
+            raise StoreError(f"{self.url}: {missing[0][0]} is missing; the store is damaged (run `raydata validate`)")
+        for path, dtype in missing:
+            self.root.create_array(path, shape=(0,), chunks=(self.layout.meta_chunk,), dtype=dtype,
+                                   compressors=self.layout.meta_compressors())
 
     # -- context management --------------------------------------------------------------------
     def __enter__(self) -> StoreWriter:
@@ -116,23 +152,22 @@ class StoreWriter:
         self.close()
 
     def close(self) -> None:
-        if self._lock is not None:
-            self._lock.close()
-            self._lock = None
-
-    def _acquire_lock(self) -> Any:
-        if not is_local(self.url):
-            return None
-        # Beside the store, not inside it: zarr warns about foreign files in a hierarchy.
-        path = Path(self.url.removeprefix("file://")).absolute()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle = open(path.parent / f".{path.name}.raydata-lock", "w")
+        """Release the lock; a store this writer created and committed nothing to is removed first."""
+        if self._closed:
+            return
+        self._closed = True
+        removed = self._created is None  # nothing was created (a failed open): only the parents go
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.close()
-            raise StoreError(f"{self.url}: another process is writing this store") from None
-        return handle
+            if self._created is not None and not self.num_episodes and not self._keep:
+                # Under the lock, so no other writer is using what goes.
+                remove_created(self.url, self._created, self.storage_options)
+                removed = True
+        finally:
+            if self._lock is not None:
+                self._lock.release()
+                self._lock = None
+            if removed:  # after the release: the lock file lived in the innermost of them
+                remove_dirs(self._made_dirs)
 
     # -- state ---------------------------------------------------------------------------------
     @property
@@ -147,9 +182,10 @@ class StoreWriter:
         """Whether an episode from ``source_id`` is already committed (resume skips it)."""
         return source_id in self._sources
 
-    def _committed_sources(self) -> list[str]:
+    def committed_sources(self) -> list[str]:
+        """Source ids of the committed episodes, in store order (``meta/episode_source``)."""
         n = self.num_episodes
-        return [str(s) for s in self.root[fmt.EPISODE_SOURCE][:n]] if n else []
+        return [str(s) for s in np.asarray(array_at(self.root, fmt.EPISODE_SOURCE)[:n])] if n else []
 
     def _committed_stats(self, keys: Iterable[str]) -> dict[str, RunningStats]:
         """Stats of the committed frames per key: the attrs copy if it covers exactly the committed
@@ -159,11 +195,13 @@ class StoreWriter:
             return {key: RunningStats.from_dict(v) for key, v in stored.get("arrays", {}).items()}
         if not self.num_episodes:
             return {}
-        return {key: RunningStats.of(self.root[fmt.ACTION if key == "action" else f"data/{key}"][: self.num_frames])
-                for key in keys}
+        n = self.num_frames
+        paths = {key: fmt.ACTION if key == "action" else f"data/{key}" for key in keys}
+        return {key: RunningStats.of(np.asarray(array_at(self.root, path)[:n])) for key, path in paths.items()}
 
-    def _data_arrays(self) -> list[zarr.Array]:
-        return walk_arrays(self.root["data"]) if "data" in self.root else []
+    def _data_arrays(self) -> list[zarr.Array[Any]]:
+        data = self.root.get("data")
+        return walk_arrays(data) if isinstance(data, zarr.Group) else []
 
     def _truncate_to_committed(self) -> None:
         n = self.num_frames
@@ -180,7 +218,7 @@ class StoreWriter:
             if array.shape[0] > n:
                 array.resize((n,) + array.shape[1:])
         for path in (fmt.EPISODE_TASK, fmt.EPISODE_SOURCE):
-            array = self.root[path]
+            array = array_at(self.root, path)
             if array.shape[0] != self.num_episodes:
                 array.resize((self.num_episodes,))
 
@@ -207,6 +245,9 @@ class StoreWriter:
                 f"{self.url}: episode {self.num_episodes} ({source_id}) has poses in frame {world_frame!r}, "
                 f"but the store's world frame is {stored!r}"
             )
+        for cam in cameras or {}:
+            if problem := fmt.name_problem(cam):
+                raise StoreInputError(f"{self.url}: episode {self.num_episodes} ({source_id}), camera name: {problem}")
         ep = EpisodeWriter(self, source_id, task, dict(cameras or {}), world_frame)
         # What a commit changes in the attrs. ``source`` is the caller's (it may record the failure) and
         # ``info`` stays the same dict, since callers hold references into it.
@@ -227,6 +268,10 @@ class StoreWriter:
         with self.episode(episode.source_id, episode.task, episode.cameras, episode.world_frame) as ep:
             for batch in batches:
                 ep.append(batch)
+            # Names already in the store stay (the first episode that has them defines them).
+            have = self.info.get("state", {})
+            ep.set_names(episode.action_names if "names" not in self.info.get("action", {}) else None,
+                         {k: v for k, v in episode.state_names.items() if "names" not in have.get(k, {})})
         return self.num_episodes - 1
 
     def write_attrs(self) -> None:
@@ -235,25 +280,32 @@ class StoreWriter:
         For provenance a caller records under ``info["source"]`` between episodes (e.g. failed
         simulator attempts); the format's own keys are maintained by the writer.
         """
+        self._keep = True
+        self._write_info()
+
+    def _write_info(self) -> None:
         self.root.attrs[fmt.ATTRS_KEY] = self.info
 
-    def _array(self, path: str, tail: tuple[int, ...], dtype: Any, kind: str) -> zarr.Array:
+    def ensure_array(self, path: str, tail: tuple[int, ...], dtype: Any, kind: str) -> zarr.Array[Any]:
+        """The per-frame array ``path`` with frames of shape ``tail``, created at the committed length
+        if missing. ``kind`` is ``"image"`` (one frame per chunk, sharded: rgb, rays) or ``"lowdim"``
+        (one large chunk: timestamps, actions, state, K, poses). Raises :class:`StoreInputError` if the
+        array exists with another frame shape."""
         if path in self.root:
-            array = self.root[path]
+            array = array_at(self.root, path)
             if array.shape[1:] != tail:
                 raise StoreInputError(f"{self.url}: {path} holds frames of shape {array.shape[1:]}, got {tail}")
             return array
         if kind == "image":
             chunks = (1,) + tail
             shards = (self.layout.frames_per_shard,) + tail
-            compressor = self.layout.image_compressor()
+            codecs = self.layout.frame_codecs(path)  # a camera's image codec (rgb) or exact bytes (rays)
         else:
             chunks = (self.layout.lowdim_chunk_frames,) + tail
             shards = None
-            compressor = self.layout.float_compressor()
+            codecs = {"compressors": self.layout.with_checksum(self.layout.float_compressor())}
         return self.root.create_array(
-            path, shape=(self.num_frames,) + tail, chunks=chunks, shards=shards, dtype=dtype,
-            compressors=compressor, fill_value=0,
+            path, shape=(self.num_frames,) + tail, chunks=chunks, shards=shards, dtype=dtype, fill_value=0, **codecs,
         )
 
 
@@ -334,13 +386,9 @@ class EpisodeWriter:
         # zarr's default (skip chunks equal to the fill value) compares every chunk with a fresh
         # array of zeros: half the CPU of a write. Camera frames are never all zeros worth skipping.
         with zarr.config.set({"array.write_empty_chunks": True}):
-            arrays = [(w._array(path, v.shape[1:], v.dtype, kind), first, v) for path, kind, first, v in writes]
+            arrays = [(w.ensure_array(path, v.shape[1:], v.dtype, kind), first, v) for path, kind, first, v in writes]
 
-        async def write() -> None:
-            await asyncio.gather(*(a._async_array.resize((first + len(v),) + a.shape[1:]) for a, first, v in arrays))
-            await asyncio.gather(*(a._async_array.setitem(slice(first, first + len(v)), v) for a, first, v in arrays))
-
-        sync(write())
+        grow_and_write(arrays)
         self._written += max(n, 0)
 
     def _validated(self, frames: Frames, T: int) -> list[tuple[str, np.ndarray, str]]:
@@ -348,23 +396,32 @@ class EpisodeWriter:
         out: list[tuple[str, np.ndarray, str]] = []
         ts = np.asarray(frames.timestamp)
         if ts.shape != (T,) or not np.issubdtype(ts.dtype, np.integer):
-            raise StoreInputError(self._where("timestamp") + f": expected ({T},) integer nanoseconds, got {ts.shape} {ts.dtype}")
+            raise StoreInputError(self._where("timestamp") + f": expected ({T},) integer nanoseconds, got {ts.shape} "
+                                                             f"{ts.dtype}")
         ts = ts.astype(np.int64)
         prev = self._last_timestamp
         steps = np.diff(ts if prev is None else np.concatenate([[prev], ts]))
         if (steps < 0).any():
             bad = int(np.argmax(steps < 0)) + (0 if prev is None else -1) + 1
-            raise StoreInputError(self._where("timestamp", self.length + bad) + ": timestamps go backwards (sort the source first)")
+            raise StoreInputError(
+                self._where("timestamp", self.length + bad) + ": timestamps go backwards (sort the source first)")
         out.append((fmt.TIMESTAMP, ts, "lowdim"))
         out.append((fmt.ACTION, self._finite_2d(frames.action, "action", T), "lowdim"))
+        # Names become array paths: checked before anything else uses them.
+        for what, names in (("state key", frames.state), ("camera name", frames.cameras)):
+            for name in names:
+                if problem := fmt.name_problem(name):
+                    raise StoreInputError(self._where(what) + f": {problem}")
         known_state = set(w.info["state"]) if w.num_episodes else None
         if known_state is not None and known_state != set(frames.state):
-            raise StoreInputError(self._where("state") + f": keys {sorted(frames.state)} differ from the store's {sorted(known_state)}")
+            raise StoreInputError(self._where("state") + f": keys {sorted(frames.state)} differ from the store's "
+                                                         f"{sorted(known_state)}")
         for key, value in frames.state.items():
             out.append((fmt.state_array(key), self._finite_2d(value, f"state/{key}", T), "lowdim"))
         known_cams = set(w.info["cameras"]) if w.num_episodes else None
         if known_cams is not None and known_cams != set(frames.cameras):
-            raise StoreInputError(self._where("cameras") + f": {sorted(frames.cameras)} differ from the store's {sorted(known_cams)}")
+            raise StoreInputError(self._where("cameras") + f": {sorted(frames.cameras)} differ from the store's "
+                                                           f"{sorted(known_cams)}")
         for cam, data in frames.cameras.items():
             out.extend(self._camera_arrays(cam, data, T))
         return out
@@ -395,28 +452,33 @@ class EpisodeWriter:
                      "distortion": info.distortion.to_dict() if info.distortion else None}
             for key, value in given.items():
                 if value != stored[key]:
-                    raise StoreInputError(self._where(f"camera {cam}") + f": {key} {value}, but the store's is {stored[key]}")
+                    raise StoreInputError(self._where(f"camera {cam}") + f": {key} {value}, but the store's is "
+                                                                         f"{stored[key]}")
         self.cameras[cam] = info
         return info
 
     def _camera_arrays(self, cam: str, data: CameraFrames, T: int) -> list[tuple[str, np.ndarray, str]]:
         rgb = np.asarray(data.rgb)
         if rgb.ndim != 4 or rgb.shape[0] != T or rgb.shape[3] != 3 or rgb.dtype != np.uint8:
-            raise StoreInputError(self._where(f"camera {cam} rgb") + f": expected ({T}, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+            raise StoreInputError(self._where(f"camera {cam} rgb") + f": expected ({T}, H, W, 3) uint8, got "
+                                                                     f"{rgb.shape} {rgb.dtype}")
         info = self._camera_info(cam, rgb)
         if rgb.shape[1:3] != (info.height, info.width):
             raise StoreInputError(
-                self._where(f"camera {cam} rgb") + f": images are {rgb.shape[2]}x{rgb.shape[1]} (WxH), camera info says {info.width}x{info.height}"
+                self._where(f"camera {cam} rgb") + f": images are {rgb.shape[2]}x{rgb.shape[1]} (WxH), camera info "
+                                                   f"says {info.width}x{info.height}"
             )
         stored = self.writer.info["cameras"].get(cam)
         calibrated = (data.intrinsics is not None, data.cam_from_world is not None)
         if stored is not None and (stored["has_intrinsics"], stored["has_extrinsics"]) != calibrated:
             raise StoreInputError(
-                self._where(f"camera {cam}") + f": intrinsics/extrinsics given = {calibrated}, but earlier episodes have "
-                f"{(stored['has_intrinsics'], stored['has_extrinsics'])}; calibrate all episodes alike"
+                self._where(f"camera {cam}") + f": intrinsics/extrinsics given = {calibrated}, "
+                f"but earlier episodes have {(stored['has_intrinsics'], stored['has_extrinsics'])}; "
+                "calibrate all episodes alike"
             )
         out = [(fmt.camera_array(cam, "rgb"), rgb, "image")]
-        K = self._checked(cam, "intrinsics", data.intrinsics, (T, 3, 3), validate_intrinsics)
+        # K is checked as stored (float32), so a K that only float64 holds (f = 1e-40) is refused here.
+        K = self._checked(cam, "intrinsics", data.intrinsics, (T, 3, 3), validate_intrinsics, np.float32)
         pose = self._checked(cam, "cam_from_world", data.cam_from_world, (T, 4, 4), validate_transform)
         if K is not None:
             out.append((fmt.camera_array(cam, "intrinsics"), K.astype(np.float32), "lowdim"))
@@ -428,12 +490,13 @@ class EpisodeWriter:
             out.append((fmt.camera_array(cam, "rays"), rays, "image"))
         return out
 
-    def _checked(self, cam: str, field: str, value: np.ndarray | None, shape: tuple[int, ...], check: Any) -> np.ndarray | None:
+    def _checked(self, cam: str, field: str, value: np.ndarray | None, shape: tuple[int, ...], check: Any,
+                 stored_dtype: Any = np.float64) -> np.ndarray | None:
         """``value`` broadcast to ``shape`` and validated by ``check``, or None for an uncalibrated camera."""
         if value is None:
             return None
         try:
-            full = np.broadcast_to(np.asarray(value, dtype=np.float64), shape)
+            full = np.broadcast_to(np.asarray(value, dtype=stored_dtype).astype(np.float64), shape)
         except ValueError:
             raise StoreInputError(
                 self._where(f"camera {cam} {field}") + f": expected {shape[1:]} or {shape}, got {np.shape(value)}"
@@ -461,23 +524,29 @@ class EpisodeWriter:
         for key, s in self._stats.items():
             stats[key] = merge_optional(stats.get(key), s)
         info["stats"] = {"episodes": w.num_episodes + 1, "arrays": {k: s.to_dict() for k, s in stats.items()}}
-        w.write_attrs()
+        w._write_info()
         e = w.num_episodes
-        for path, value in ((fmt.EPISODE_TASK, task_index), (fmt.EPISODE_SOURCE, self.source_id)):
-            array = w.root[path]
-            array.resize((e + 1,))
-            array[e] = value
         new_end = w.num_frames + self.length
-        _append_then_grow(w.root[fmt.EPISODE_ENDS], e, new_end)  # the commit point
+        # Every chunk is written even when it equals the fill value (task index 0): `raydata validate`
+        # reports a missing chunk as damage, so no chunk may be legitimately absent.
+        with zarr.config.set({"array.write_empty_chunks": True}):
+            for path, value in ((fmt.EPISODE_TASK, task_index), (fmt.EPISODE_SOURCE, self.source_id)):
+                array = array_at(w.root, path)
+                array.resize((e + 1,))
+                array[e] = value
+            if w._lock is not None and hasattr(w._lock, "check"):
+                w._lock.check()  # an object-store lease lost while writing: another writer may own the store now
+            append_then_grow(array_at(w.root, fmt.EPISODE_ENDS), e, new_end)  # the commit point
         w._ends = np.append(w._ends, new_end)
         w._sources.add(self.source_id)
 
     def _describe_first_episode(self, info: dict[str, Any]) -> None:
         w = self.writer
-        info["action"] = {**info.get("action", {}), "dim": int(w.root[fmt.ACTION].shape[1])}
+        info["action"] = {**info.get("action", {}), "dim": int(array_at(w.root, fmt.ACTION).shape[1])}
         for path in sorted(self._paths or ()):
             if path.startswith(fmt.STATE_GROUP + "/"):
-                info["state"].setdefault(path.removeprefix(fmt.STATE_GROUP + "/"), {})["dim"] = int(w.root[path].shape[1])
+                key = path.removeprefix(fmt.STATE_GROUP + "/")
+                info["state"].setdefault(key, {})["dim"] = int(array_at(w.root, path).shape[1])
         for cam, cinfo in self.cameras.items():
             has_k = fmt.camera_array(cam, "intrinsics") in w.root
             has_pose = fmt.camera_array(cam, "cam_from_world") in w.root
@@ -493,6 +562,8 @@ class EpisodeWriter:
                 "calibration": cinfo.calibration,
                 "frame_id": cinfo.frame_id,
                 "mount": cinfo.mount,
+                # read back from the array's metadata, the authority (e.g. a resumed store keeps its codec)
+                **array_codec(array_at(w.root, fmt.camera_array(cam, "rgb"))),
             }
 
     def set_names(self, action_names: list[str] | None = None, state_names: dict[str, list[str]] | None = None) -> None:

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from raydata.errors import RaydataError
-
-ENCODERS = ("rayvit", "rayvit-cls", "rgb")
 
 
 class ConfigError(RaydataError, ValueError):
@@ -24,21 +24,30 @@ class ConfigError(RaydataError, ValueError):
 
 @dataclass
 class EncoderConfig:
-    name: str = "rayvit"                            # rayvit | rayvit-cls | rgb
+    name: str = "rayvit"                            # a registered encoder: rayvit | rayvit-cls | rgb | campose | ...
     backbone: str = "vit_small_patch16_dinov3"      # any timm Eva or VisionTransformer name
     backbone_kwargs: dict[str, Any] = field(default_factory=dict)  # e.g. depth/embed_dim for tiny
     weights: str | None = None                      # safetensors / .pt state dict; None: hub cache or random
+    allow_random_init: bool = False                 # train without pretrained weights (the paper's "scratch" ablation)
     ray_heads: int = 4                              # gated cross-attention heads
     ray_blocks: int = 2                             # gated cross-attention blocks
     ray_mlp_ratio: float = 4.0
     shared_backbone: bool = True                    # one backbone for all views
     cos_layer: int = 10                             # 1-based block whose class tokens the cosine loss aligns
-    cos_weight: float = 0.01                        # lambda in L = L_IL + lambda L_cos; 0 disables
+    cos_weight: float | None = None                 # lambda in L = L_IL + lambda L_cos; 0 disables; None: see below
     anchor_camera: str | None = None                # None: the store's eye-in-hand camera
+
+    def resolved_cos_weight(self) -> float:
+        """``cos_weight``, or its default: 0.01 for the ray encoders, 0 for ``rgb`` (the paper's RGB row
+        trains without the cross-view loss; with it the paper reports 41.9/27.8 instead of 42.5/24.0)."""
+        if self.cos_weight is not None:
+            return float(self.cos_weight)
+        return 0.0 if self.name == "rgb" else 0.01
 
 
 @dataclass
 class PolicyConfig:
+    decoder: str = "xlstm-large"                    # xlstm-large (the paper's X-IL block) | mlstm (original block)
     embed_dim: int = 768
     num_blocks: int = 8
     num_heads: int = 8
@@ -50,15 +59,20 @@ class PolicyConfig:
     sigma_scale: float = 0.5
     sampling_steps: int = 4
     lang_dim: int = 512
+    allow_placeholder_language: bool = False        # train on hash-seeded placeholder task embeddings, not CLIP
 
 
 @dataclass
 class DataConfig:
     store: str = ""
     cameras: list[str] | None = None                # None: every camera of the store, sorted
-    cache_dir: str | None = None                    # decoded memmap cache; None: <out>/cache
+    cache: str = "auto"                             # auto | off (stream from the store) | a folder (always cache)
+    cache_budget_gb: float = 32.0                   # auto caches only decoded frames that fit this (and free disk)
+    cache_dir: str | None = None                    # where cache=auto puts the decoded memmaps; None: <out>/cache
     num_workers: int = 2
     augment: bool = False                           # colour jitter (geometry-preserving)
+    storage_options: dict[str, Any] = field(default_factory=dict)  # fsspec options of an s3:// store (saved redacted)
+    split: str | None = None                        # train | val: one side of a dataset's `raydata split`; None: all
 
 
 @dataclass
@@ -84,6 +98,7 @@ class RunConfig:
     bf16: bool | None = None                        # bfloat16 autocast; None: on CUDA only, True: on CPU too
     tensorboard: bool = True
     device: str | None = None                       # None: cuda when available
+    keep_epochs: list[int] = field(default_factory=lambda: [30, 40, 50])  # checkpoints/epoch_NNN.pt kept (best-of)
 
 
 @dataclass
@@ -96,7 +111,11 @@ class TrainConfig:
     run: RunConfig = field(default_factory=RunConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        from raydata.store.group import redacted
+
+        d = dataclasses.asdict(self)
+        d["data"]["storage_options"] = redacted(d["data"]["storage_options"])  # configs and checkpoints hold no secrets
+        return d
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
@@ -118,14 +137,33 @@ class TrainConfig:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
     def validate(self) -> None:
-        if self.encoder.name not in ENCODERS:
-            raise ConfigError(f"encoder {self.encoder.name!r}: choose one of {', '.join(ENCODERS)}")
+        from raydata.train.registry import get_encoder_spec
+
+        get_encoder_spec(self.encoder.name)  # the registry is the one list of names
         if self.optim.steps is None and self.optim.epochs is None:
             raise ConfigError("give --steps or --epochs")
         if self.optim.grad_accum < 1 or self.optim.batch_size % self.optim.grad_accum:
             raise ConfigError(f"batch size {self.optim.batch_size} is not divisible by grad_accum {self.optim.grad_accum}")
-        if self.encoder.cos_weight < 0:
+        if self.encoder.cos_weight is not None and self.encoder.cos_weight < 0:
             raise ConfigError("cos_weight must be >= 0")
+        self.encoder.cos_weight = self.encoder.resolved_cos_weight()
+        if self.policy.decoder not in ("xlstm-large", "mlstm"):
+            raise ConfigError(f"decoder {self.policy.decoder!r}: choose xlstm-large or mlstm")
+        o, r = self.optim, self.run
+        positive = {"optim.batch_size": o.batch_size, "optim.grad_accum": o.grad_accum, "optim.steps": o.steps,
+                    "optim.epochs": o.epochs, "optim.lr": o.lr, "run.log_every": r.log_every,
+                    "run.ckpt_every": r.ckpt_every, "policy.horizon": self.policy.horizon,
+                    "policy.num_blocks": self.policy.num_blocks, "policy.embed_dim": self.policy.embed_dim,
+                    "policy.sampling_steps": self.policy.sampling_steps}
+        for name, value in positive.items():
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a finite number above 0, got {value}")
+        if self.data.num_workers < 0:
+            raise ConfigError(f"data.num_workers must be >= 0, got {self.data.num_workers}")
+        if not 0 <= o.ema_decay < 1:
+            raise ConfigError(f"optim.ema_decay must be in [0, 1), got {o.ema_decay}")
+        if any(not (math.isfinite(e) and e > 0) for e in r.keep_epochs):
+            raise ConfigError(f"run.keep_epochs must be positive epochs, got {r.keep_epochs}")
 
 
 _SECTIONS = {"encoder": EncoderConfig, "policy": PolicyConfig, "data": DataConfig, "optim": OptimConfig, "run": RunConfig}
@@ -149,11 +187,125 @@ def preset(name: str) -> TrainConfig:
             preset="tiny",
             encoder=EncoderConfig(
                 backbone_kwargs={"embed_dim": 64, "depth": 2, "num_heads": 2},
-                ray_heads=2, cos_layer=1,
+                ray_heads=2, cos_layer=1, allow_random_init=True,
             ),
-            policy=PolicyConfig(embed_dim=64, num_blocks=2, num_heads=2),
+            policy=PolicyConfig(embed_dim=64, num_blocks=2, num_heads=2, allow_placeholder_language=True),
             data=DataConfig(num_workers=0),
-            optim=OptimConfig(lr=3e-3, batch_size=16, steps=500, epochs=None, ema_decay=0.99, weight_decay=0.0),
-            run=RunConfig(log_every=10, ckpt_every=100, tensorboard=False),
+            optim=OptimConfig(lr=1e-3,  # measured: xLSTM-large overfits 7x in 500 steps at 1e-3, 3x at 3e-3
+                               batch_size=16, steps=500, epochs=None, ema_decay=0.99, weight_decay=0.0),
+            run=RunConfig(log_every=10, ckpt_every=100, tensorboard=False, keep_epochs=[]),
         )
     raise ConfigError(f"unknown preset {name!r}: choose paper or tiny")
+
+
+# -- config files and dotted overrides ------------------------------------------------------------
+MAX_CONFIG_BYTES = 1 << 20
+
+
+def _field_hints(section: str) -> dict[str, Any]:
+    return typing.get_type_hints(_SECTIONS[section])
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """``value`` checked against the dataclass field type ``hint`` (ints are accepted as floats)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(value, arg, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{where}: {value!r} is not allowed")
+    if hint is Any:
+        return value
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+    elif hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):  # YAML 1.1 reads "2e-4" (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+    elif origin in (list, tuple):
+        if isinstance(value, (list, tuple)):
+            if origin is tuple and args and args[-1] is not Ellipsis:
+                if len(value) != len(args):
+                    raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+                return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+            item = args[0] if args else Any
+            out = [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+            return tuple(out) if origin is tuple else out
+    elif origin is dict:
+        if isinstance(value, dict):
+            return dict(value)
+    name = getattr(hint, "__name__", str(hint))
+    raise ConfigError(f"{where}: expected {name}, got {value!r}")
+
+
+def set_field(cfg: TrainConfig, dotted: str, value: Any) -> None:
+    """Set ``section.field`` of ``cfg`` to ``value`` after checking it against the field's type."""
+    section, _, name = dotted.partition(".")
+    if section not in _SECTIONS or not name:
+        raise ConfigError(f"{dotted!r}: expected SECTION.FIELD with SECTION one of {', '.join(_SECTIONS)}")
+    hints = _field_hints(section)
+    if name not in hints:
+        raise ConfigError(f"{dotted!r}: {section} has no field {name!r}; fields: {', '.join(hints)}")
+    setattr(getattr(cfg, section), name, _coerce(value, hints[name], dotted))
+
+
+def apply_overrides(cfg: TrainConfig, overrides: list[str] | tuple[str, ...]) -> None:
+    """``--set policy.num_blocks=4 --set data.cameras=[a,b]``: values are YAML scalars or lists."""
+    import yaml
+
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected SECTION.FIELD=VALUE")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {item!r}: cannot parse the value: {str(exc).splitlines()[0]}") from None
+        set_field(cfg, key.strip(), value)
+
+
+def apply_config_file(cfg: TrainConfig, path: str | Path) -> None:
+    """Merge a YAML (or JSON) file of ``{section: {field: value}}`` onto ``cfg``, checking every field.
+
+    The file is read with ``yaml.safe_load`` (no tags, no code) and bounded in size, so a hostile file
+    is one clear line.
+    """
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    raw = path.read_bytes()[: MAX_CONFIG_BYTES + 1]
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: config file larger than {MAX_CONFIG_BYTES} bytes")
+    try:
+        data = yaml.safe_load(raw.decode("utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not a YAML config: {str(exc).splitlines()[0]}") from None
+    if data is None:
+        return
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
+    for section, values in data.items():
+        if section == "preset":
+            continue
+        if section not in _SECTIONS or not isinstance(values, dict):
+            raise ConfigError(f"{path}: {section!r} is not a config section (sections: {', '.join(_SECTIONS)})")
+        for name, value in values.items():
+            set_field(cfg, f"{section}.{name}", value)

@@ -1,15 +1,19 @@
-"""Training data over a raydata store: decoded memmap cache, batched Dataset, deterministic sampler.
+"""Training data over a raydata store: streamed or cached frames, batched Dataset, deterministic sampler.
 
-Speed comes from three choices (see benchmarks/bench_loader.py):
-- images and rays are decoded once into ``.npy`` files and memory-mapped (:class:`DecodedCache`);
-  a zarr ``a[i]`` costs ~400 µs of per-call overhead, a memmap gather a few µs, and DataLoader
-  workers share the page cache instead of each holding a copy;
+Speed comes from these choices (see benchmarks/bench_loader.py):
+- frames are read batch-wise: by default straight from the store (:class:`StreamedFrames`: one
+  index read per shard and one ranged read per frame, each decoded (JPEG, PNG or Blosc) by the
+  DataLoader worker straight into the batch tensor), or, for stores that fit a disk budget, from a
+  decoded memmap copy (:class:`DecodedCache`). A zarr ``a[i]`` costs ~400 µs of per-call overhead
+  and zarr's own multi-frame read of a sharded array ~4 ms per frame, so neither is on the path;
 - one ``__getitem__`` call returns a whole batch, so the DataLoader overhead is paid per batch, not
-  per sample; frames are copied once, straight into the batch tensor (in a worker: into shared
+  per sample; frames are written once, straight into the batch tensor (in a worker: into shared
   memory, which then crosses to the main process without the copy torch makes of ordinary tensors);
 - action windows (``StoreReader.window_indices``, padded at episode ends) and z-scored actions are
   precomputed for every frame.
-Rays are the store's patch-pooled Plücker rays; nothing is recomputed per sample.
+Rays are the store's patch-pooled Plücker rays; nothing is recomputed per sample, unless the store's
+ray patch size differs from the backbone's: then :class:`GeometryRays` pools them at the backbone's
+patch size from the stored K and poses (decoded once into the cache, or per batch when streaming).
 """
 
 from __future__ import annotations
@@ -19,16 +23,21 @@ import json
 import logging
 import os
 from dataclasses import dataclass
+import shutil
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler, get_worker_info
 
 from raydata.errors import StoreError
+from raydata.geometry import Distortion, patch_rays
+from raydata.dataset import streamed_frames
 from raydata.store import StoreReader
 from raydata.store import format as fmt
+from raydata.store.codecs import FrameBatchReader
+from raydata.store.group import open_group
 from raydata.train.language import placeholder_embeddings
 
 log = logging.getLogger(__name__)
@@ -59,34 +68,161 @@ class DecodedCache:
     def path(self, array: str) -> Path:
         return self.folder / (array.replace("/", "__") + ".npy")
 
-    def ensure(self, array: str) -> Path:
-        """Decode ``array`` (committed frames) into the cache unless it is there already."""
+    def ensure(self, array: str, source: GeometryRays | None = None) -> Path:
+        """Decode ``array`` (committed frames) into the cache unless it is there already; with
+        ``source``, cache its frames under the name ``array`` instead of reading the store."""
         target = self.path(array)
         if target.exists():
             return target
         self.folder.mkdir(parents=True, exist_ok=True)
-        source = self.reader.array(array)
         n = self.reader.num_frames
+        shape, dtype = (source.shape, source.dtype) if source is not None else (None, None)
+        if source is None:
+            stored = self.reader.array(array)
+            shape, dtype = (n,) + tuple(stored.shape[1:]), stored.dtype
         tmp = target.with_suffix(f".tmp{os.getpid()}.npy")
-        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=source.dtype, shape=(n,) + source.shape[1:])
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=shape)
         for start in range(0, n, self.block_frames):  # one multi-chunk read per block, not one per frame
             stop = min(start + self.block_frames, n)
-            out[start:stop] = self.reader.read(array, start, stop)
+            out[start:stop] = source[start:stop] if source is not None else self.reader.read(array, start, stop)
         out.flush()
         del out
         os.replace(tmp, target)
         return target
 
-    def open(self, array: str) -> np.ndarray:
-        return np.load(self.ensure(array), mmap_mode="r")
+    def open(self, array: str, source: GeometryRays | None = None) -> np.ndarray:
+        return np.load(self.ensure(array, source), mmap_mode="r")
+
+    def complete(self, cameras: list[str], with_rays: bool) -> bool:
+        """Whether every frame array of these cameras is decoded already."""
+        names = ["rgb"] + (["rays"] if with_rays else [])
+        return all(self.path(fmt.camera_array(c, n)).exists() for c in cameras for n in names)
+
+
+class StreamedFrames:
+    """A per-frame store array (``rgb`` or ``rays``) read batch-wise from the store, never decoded whole.
+
+    Picklable: DataLoader workers each reopen the array on first use (a zarr handle holds an event
+    loop and file handles that do not cross processes). ``shape`` and ``dtype`` are those of the
+    committed frames, as for the numpy arrays it stands in for.
+    """
+
+    def __init__(self, reader: StoreReader, path: str) -> None:
+        array = reader.array(path)
+        self.url, self.path, self.storage_options = reader.url, path, getattr(reader, "storage_options", None)
+        self.shape = (reader.num_frames,) + tuple(array.shape[1:])
+        self.dtype = np.dtype(array.dtype)
+        self._frames: FrameBatchReader | None = FrameBatchReader(array, reader.num_frames)
+        self._pid = os.getpid()
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_frames": None}
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _reader(self) -> FrameBatchReader:
+        if self._frames is None or self._pid != os.getpid():
+            self._frames = FrameBatchReader(open_group(self.url, "r", self.storage_options)[self.path], self.shape[0])
+            self._pid = os.getpid()
+        return self._frames
+
+    def read_into(self, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if len(idx) and not 0 <= int(np.min(idx)) <= int(np.max(idx)) < self.shape[0]:
+            raise IndexError(f"{self.url}: {self.path}: frames outside the committed 0..{self.shape[0]}")
+        return self._reader().read_into(idx, out)
+
+    def __getitem__(self, idx: Any) -> np.ndarray:
+        """Frames ``idx`` (an int, a slice or an index array), decoded."""
+        one = np.ndim(idx) == 0 and not isinstance(idx, slice)
+        frames = np.arange(self.shape[0])[idx] if isinstance(idx, slice) else np.atleast_1d(np.asarray(idx, np.int64))
+        out = np.empty((len(frames),) + self.shape[1:], self.dtype)
+        self.read_into(frames, out)
+        return out[0] if one else out
+
+
+class GeometryRays:
+    """Patch rays of one camera at ``patch_size``, pooled from the store's K and poses (held in RAM:
+    ~100 bytes a frame) batch by batch, with the writer's code (:func:`raydata.geometry.patch_rays`).
+
+    Stands in for the stored ``rays`` when they were pooled at another patch size than the
+    backbone's (``rays`` at patch 8, ViT-S/16). Picklable, like :class:`StreamedFrames`.
+    """
+
+    def __init__(self, reader: StoreReader, camera: str, patch_size: int) -> None:
+        c = reader.cameras[camera]
+        self.height, self.width, self.patch_size = int(c["height"]), int(c["width"]), int(patch_size)
+        if self.height % self.patch_size or self.width % self.patch_size:
+            raise StoreError(f"{reader.url}: camera {camera} is {self.width}x{self.height}, not divisible by the "
+                             f"backbone's patch size {self.patch_size}")
+        # float32 K, as the writer pools them, so the rays equal a store written at this patch size
+        self.K = np.ascontiguousarray(reader.lowdim(fmt.camera_array(camera, "intrinsics")), dtype=np.float32)
+        self.T = np.ascontiguousarray(reader.lowdim(fmt.camera_array(camera, "cam_from_world")))
+        self.distortion = Distortion.from_dict(c.get("distortion"))
+        n = reader.num_frames
+        self.K, self.T = self.K[:n], self.T[:n]
+        self.shape = (n, self.height // self.patch_size, self.width // self.patch_size, 6)
+        self.dtype = np.dtype(np.float32)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def read_into(self, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+        out[...] = patch_rays(self.K[idx], self.T[idx], self.height, self.width, self.patch_size, self.distortion)
+        return out
+
+    def __getitem__(self, idx: Any) -> np.ndarray:
+        return patch_rays(self.K[idx], self.T[idx], self.height, self.width, self.patch_size, self.distortion)
+
+
+CACHE_MODES = ("auto", "off")
+
+
+def decoded_bytes(reader: StoreReader, cameras: list[str], with_rays: bool) -> int:
+    """Bytes a decoded cache of these cameras' frames (and rays) takes on disk."""
+    names = ["rgb"] + (["rays"] if with_rays else [])
+    total = 0
+    for cam in cameras:
+        for name in names:
+            path = fmt.camera_array(cam, name)
+            if reader.has_array(path):
+                a = reader.array(path)
+                total += reader.num_frames * int(np.prod(a.shape[1:])) * np.dtype(a.dtype).itemsize
+    return total
+
+
+def resolve_cache(reader: StoreReader, cameras: list[str], with_rays: bool, cache: str, default_dir: str | os.PathLike[str],
+                  budget_gb: float) -> Path | None:
+    """Where frames are cached, or None to stream them from the store.
+
+    ``cache`` is ``off`` (stream), ``auto`` (cache under ``default_dir`` only when the decoded
+    frames fit ``budget_gb`` and the free disk there, keeping 10 % of it free), or a folder (always
+    cache there).
+    """
+    if cache == "off":
+        return None
+    if cache != "auto":
+        return Path(cache)
+    need = decoded_bytes(reader, cameras, with_rays)
+    folder = Path(default_dir)
+    if DecodedCache(reader, folder).complete(cameras, with_rays):
+        return folder
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    fits = need <= budget_gb * 1e9 and need <= 0.9 * free
+    log.info("decoded frames: %.2f GB, budget %.1f GB, free disk %.1f GB -> %s", need / 1e9, budget_gb, free / 1e9,
+             f"cache in {folder}" if fits else "stream from the store")
+    return folder if fits else None
 
 
 @dataclass
 class StoreArrays:
     """Everything a batch is gathered from, indexed by frame: (N, ...) arrays."""
 
-    rgb: list[np.ndarray]             # per camera (N, H, W, 3) uint8 (memmaps or in-RAM arrays)
-    rays: list[np.ndarray] | None     # per camera (N, h, w, 6) float32, or None for the rgb encoder
+    rgb: list[Any]                    # per camera (N, H, W, 3) uint8: memmaps, in-RAM arrays or StreamedFrames
+    rays: list[Any] | None            # per camera (N, h, w, 6) float32, or None for the rgb encoder
     actions: np.ndarray               # (N, A) float32, z-scored
     windows: np.ndarray               # (N, horizon) int64 frame indices, clamped to the episode end
     task: np.ndarray                  # (N,) int64 task index
@@ -128,24 +264,48 @@ def task_embedding_table(reader: StoreReader, dim: int) -> np.ndarray:
 
 
 def load_arrays(reader: StoreReader, cameras: list[str], horizon: int, with_rays: bool, lang_dim: int,
-                cache_dir: str | os.PathLike[str] | None, action_mean: np.ndarray, action_std: np.ndarray) -> StoreArrays:
-    """Gather sources for a store. ``cache_dir=None`` decodes images into RAM instead of memmaps."""
+                cache_dir: str | os.PathLike[str] | None, action_mean: np.ndarray, action_std: np.ndarray,
+                stream: bool = False, patch_size: int | None = None) -> StoreArrays:
+    """Gather sources for a store: ``stream=True`` reads frames from the store batch by batch
+    (``cache_dir`` unused); otherwise they are decoded into memmaps under ``cache_dir``, or into RAM
+    for ``cache_dir=None``. ``patch_size`` is the backbone's: cameras whose rays were pooled at
+    another patch size get :class:`GeometryRays` at this one."""
     if with_rays:
         uncalibrated = [c for c in cameras if not reader.has_array(fmt.camera_array(c, "rays"))]
         if uncalibrated:
             raise StoreError(f"{reader.url}: camera(s) {uncalibrated} have no rays (uncalibrated); "
                              "calibrate them or train the rgb encoder")
-    if cache_dir is None:
+    if stream:
+        def get(path: str) -> Any:
+            return streamed_frames(reader, path, StreamedFrames)  # per shard for a dataset
+    elif cache_dir is None:
         def get(path: str) -> np.ndarray:
             return reader.read(path, 0, reader.num_frames)
     else:
         cache = DecodedCache(reader, cache_dir)
         get = cache.open
+
+    def rays(cam: str) -> Any:
+        stored = int(reader.cameras[cam]["patch_size"])
+        if patch_size is None or stored == patch_size:
+            return get(fmt.camera_array(cam, "rays"))
+        source = GeometryRays(reader, cam, patch_size)
+        if stream:
+            return source
+        if cache_dir is None:
+            return source[:]
+        return cache.open(f"{fmt.camera_array(cam, 'rays')}_patch{patch_size}", source)
+
+    if with_rays and patch_size is not None:
+        other = {c: reader.cameras[c]["patch_size"] for c in cameras if reader.cameras[c]["patch_size"] != patch_size}
+        if other:
+            log.info("%s: rays of %s were pooled at patch size %s, the backbone's is %d: pooling them from the "
+                     "stored K and poses", reader.url, ", ".join(other), sorted(set(other.values())), patch_size)
     frames = np.arange(reader.num_frames)
     actions = (reader.lowdim(fmt.ACTION) - action_mean) / action_std
     return StoreArrays(
         rgb=[get(fmt.camera_array(c, "rgb")) for c in cameras],
-        rays=[get(fmt.camera_array(c, "rays")) for c in cameras] if with_rays else None,
+        rays=[rays(c) for c in cameras] if with_rays else None,
         actions=actions.astype(np.float32),
         windows=reader.window_indices(frames, horizon),
         task=reader.episode_task_index[reader.episode_of_frame(frames)],
@@ -182,23 +342,29 @@ class StoreDataset(Dataset):
         return batch
 
 
-def gather_views(views: list[np.ndarray], idx: np.ndarray, shared: bool = False) -> torch.Tensor:
-    """``(B, V, ...)`` frames ``idx`` of per-view ``(N, ...)`` arrays, each frame copied once.
+def gather_views(views: list[Any], idx: np.ndarray, shared: bool = False) -> torch.Tensor:
+    """``(B, V, ...)`` frames ``idx`` of per-view ``(N, ...)`` arrays, each frame written once.
 
     A per-frame copy into the preallocated output beats ``np.stack([a[idx] for a in views])``
-    (a gather into a temporary, then a second copy) by ~2x on memmaps. ``shared=True`` allocates the
-    output in shared memory, as ``default_collate`` does in workers, so sending it to the main
-    process does not copy it again.
+    (a gather into a temporary, then a second copy) by ~2x on memmaps; :class:`StreamedFrames`
+    decode each frame straight into its slot. ``shared=True`` allocates the output in shared
+    memory, as ``default_collate`` does in workers, so sending it to the main process does not copy
+    it again.
     """
-    shape = (len(idx), len(views)) + views[0].shape[1:]
-    dtype = torch.from_numpy(np.empty(0, views[0].dtype)).dtype
+    first = views[0]
+    dtype_np = np.dtype(first.dtype)
+    shape = (len(idx), len(views)) + tuple(first.shape[1:])
+    dtype = torch.from_numpy(np.empty(0, dtype_np)).dtype
     if shared:
-        nbytes = int(np.prod(shape)) * views[0].dtype.itemsize
+        nbytes = int(np.prod(shape)) * dtype_np.itemsize
         out = torch.empty(0, dtype=dtype).set_(torch.UntypedStorage._new_shared(nbytes), 0, shape)
     else:
         out = torch.empty(shape, dtype=dtype)
     dst = out.numpy()
     for v, src in enumerate(views):
+        if hasattr(src, "read_into"):  # StreamedFrames, or raydata.dataset.SegmentedFrames of them
+            src.read_into(idx, dst[:, v])
+            continue
         src = src.view(np.ndarray)        # a plain view: np.memmap's per-slice __array_finalize__ is slow
         for b, i in enumerate(idx):
             dst[b, v] = src[i]

@@ -21,31 +21,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from raydata.train.checkpoint import CheckpointError, safe_torch_load
 from raydata.train.config import ConfigError, EncoderConfig
 from raydata.train.gated_attention import RayClassToken, RayPatchMLP
+from raydata.train.registry import get_encoder_spec
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class EncoderSpec:
-    """What an encoder name switches on."""
-
-    ray_cls: bool
-    ray_patches: bool
-    description: str
-
-
-ENCODER_REGISTRY: dict[str, EncoderSpec] = {}
-
-
-def register_encoder(name: str, spec: EncoderSpec) -> None:
-    ENCODER_REGISTRY[name] = spec
-
-
-register_encoder("rgb", EncoderSpec(False, False, "plain backbone, no rays"))
-register_encoder("rayvit-cls", EncoderSpec(True, False, "ray-conditioned class token only"))
-register_encoder("rayvit", EncoderSpec(True, True, "ray class token + ray patch features added before block 1"))
 
 
 # -- backbone ------------------------------------------------------------------------------------
@@ -84,10 +65,14 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise ConfigError(f"weights file {path} does not exist")
     if path.suffix == ".safetensors":
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
-        return load_file(str(path))
-    obj = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            return load_file(str(path))
+        except (SafetensorError, OSError, ValueError) as exc:
+            raise CheckpointError(f"weights file {path}: not a readable safetensors file: {exc}") from None
+    obj = safe_torch_load(path, "weights file")
     for key in ("state_dict", "model"):
         if isinstance(obj, dict) and isinstance(obj.get(key), dict):
             obj = obj[key]
@@ -137,13 +122,15 @@ class ViewEncoder(nn.Module):
 
     def __init__(self, cfg: EncoderConfig, image_size: tuple[int, int], num_views: int) -> None:
         super().__init__()
-        if cfg.name not in ENCODER_REGISTRY:
-            raise ConfigError(f"encoder {cfg.name!r}: choose one of {', '.join(ENCODER_REGISTRY)}")
-        self.spec = ENCODER_REGISTRY[cfg.name]
+        self.spec = get_encoder_spec(cfg.name)
         self.cos_layer = cfg.cos_layer
         copies = 1 if cfg.shared_backbone else num_views
         self.backbones = nn.ModuleList(create_backbone(cfg.backbone, image_size, cfg.backbone_kwargs) for _ in range(copies))
         self.weights_info = [init_backbone_weights(b, cfg.weights) for b in self.backbones][0]
+        if self.weights_info.startswith("RANDOM INIT") and not cfg.allow_random_init:
+            raise ConfigError(f"backbone {cfg.backbone}: no pretrained weights (pass --weights FILE with the "
+                              "DINOv3 safetensors, see docs/train.md), or --allow-random-init to train the "
+                              "paper's scratch ablation")
         log.info("backbone %s: %s", cfg.backbone, self.weights_info)
         first = self.backbones[0]
         depth = len(first.blocks)
@@ -154,18 +141,33 @@ class ViewEncoder(nn.Module):
         data_cfg = first.pretrained_cfg
         self.register_buffer("mean", torch.tensor(data_cfg.get("mean", (0.5, 0.5, 0.5))).view(1, 3, 1, 1) * 255, persistent=False)
         self.register_buffer("std", torch.tensor(data_cfg.get("std", (0.5, 0.5, 0.5))).view(1, 3, 1, 1) * 255, persistent=False)
-        self.ray_mlp = RayPatchMLP(self.dim) if self.spec.ray_cls or self.spec.ray_patches else None
+        self.ray_mlp = RayPatchMLP(self.dim) if self.spec.uses_rays else None
+        # CamPose: [class token; mean ray feature] -> width, after the backbone's final norm
+        self.late_fuse = nn.Linear(2 * self.dim, self.dim) if self.spec.late_rays else None
         self.ray_cls = RayClassToken(self.dim, cfg.ray_heads, cfg.ray_blocks, cfg.ray_mlp_ratio) if self.spec.ray_cls else None
         if self.ray_cls is not None:
             # Start the ray query at the (pretrained) class token: a small step from the backbone's stream.
             with torch.no_grad():
                 self.ray_cls.query.copy_(first.cls_token)
 
+    @property
+    def uses_rays(self) -> bool:
+        return self.ray_mlp is not None
+
+    @property
+    def patch_size(self) -> int:
+        """The backbone's patch size: one ray patch per image token."""
+        p = self.backbones[0].patch_embed.patch_size
+        return int(p[0] if isinstance(p, (tuple, list)) else p)
+
     def param_counts(self) -> dict[str, int]:
         def count(m: nn.Module | None) -> int:
             return sum(p.numel() for p in m.parameters()) if m is not None else 0
 
-        return {"backbone": count(self.backbones), "ray_patch_mlp": count(self.ray_mlp), "ray_cls": count(self.ray_cls)}
+        counts = {"backbone": count(self.backbones), "ray_patch_mlp": count(self.ray_mlp), "ray_cls": count(self.ray_cls)}
+        if self.late_fuse is not None:
+            counts["late_fusion"] = count(self.late_fuse)
+        return counts
 
     def forward(self, images: torch.Tensor, rays: torch.Tensor | None) -> EncoderOutput:
         B, V = images.shape[:2]
@@ -185,7 +187,12 @@ class ViewEncoder(nn.Module):
                     for v, bb in enumerate(self.backbones)]
             tokens = torch.stack([o[0] for o in outs], 1).flatten(0, 1)
             mid = torch.stack([o[1] for o in outs], 1).flatten(0, 1)
-        return EncoderOutput(tokens.view(B, V, -1), mid.view(B, V, -1))
+        tokens = tokens.view(B, V, -1)
+        if self.late_fuse is not None:
+            # CamPose fuses the geometry after the backbone: the image stream never sees the rays.
+            ray_token = ray_feat.view(B, V, -1, self.dim).mean(dim=2)
+            tokens = self.late_fuse(torch.cat([tokens, ray_token], dim=-1))
+        return EncoderOutput(tokens, mid.view(B, V, -1))
 
     def _forward_backbone(
         self, bb: nn.Module, x: torch.Tensor, ray_feat: torch.Tensor | None
@@ -195,6 +202,8 @@ class ViewEncoder(nn.Module):
             x = x + ray_feat.view(x.shape)                     # ray positional features, same row-major order
         out = bb._pos_embed(x)                                                # prepends class + register tokens
         x, rope = out if isinstance(out, tuple) else (out, None)
+        if not isinstance(out, tuple):
+            x = bb.patch_drop(x)  # timm's VisionTransformer drops patches here; Eva does inside _pos_embed
         if self.ray_cls is not None:
             # Replace the class token value, keeping whatever the backbone added to its slot (a plain
             # ViT's class position embedding; nothing for DINOv3, whose RoPE skips prefix tokens).
@@ -207,6 +216,15 @@ class ViewEncoder(nn.Module):
             if i + 1 == self.cos_layer:
                 mid = x[:, 0]
         return bb.norm(x)[:, 0], mid
+
+
+def build_encoder(cfg: EncoderConfig, image_size: tuple[int, int], num_views: int) -> nn.Module:
+    """The encoder registered as ``cfg.name``: a :class:`ViewEncoder` with its switches, or the
+    registered builder's own module."""
+    spec = get_encoder_spec(cfg.name)
+    if spec.build is not None:
+        return spec.build(cfg, image_size, num_views)
+    return ViewEncoder(cfg, image_size, num_views)
 
 
 def cross_view_cosine_loss(cls_tokens: torch.Tensor, anchor: int) -> torch.Tensor:

@@ -69,12 +69,13 @@ def clip_embeddings(tasks: list[str], weights: str | Path, model_name: str = "Vi
     return feats.float().numpy()
 
 
-def write_task_embeddings(url: str, embeddings: np.ndarray, provenance: dict[str, Any]) -> None:
+def write_task_embeddings(url: str, embeddings: np.ndarray, provenance: dict[str, Any],
+                          storage_options: dict[str, Any] | None = None) -> None:
     """Write ``meta/task_embedding`` and its provenance into a store (under the writer's lock)."""
     from raydata.store import StoreWriter
     from raydata.store import format as fmt
 
-    with StoreWriter(url) as writer:
+    with StoreWriter(url, storage_options=storage_options) as writer:
         tasks = writer.info["tasks"]
         if embeddings.shape[0] != len(tasks):
             raise LanguageError(f"{url}: {embeddings.shape[0]} embeddings for {len(tasks)} tasks")

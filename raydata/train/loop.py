@@ -22,7 +22,7 @@ import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -30,9 +30,13 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 
+from raydata.errors import RaydataError
+from raydata.dataset import open_store
 from raydata.store import StoreReader
+from raydata.train.checkpoint import load_checkpoint, save_checkpoint
 from raydata.train.config import ConfigError, TrainConfig
-from raydata.train.data import BatchIndexSampler, StoreDataset, anchor_camera, color_jitter, load_arrays, pick_cameras
+from raydata.train.data import (BatchIndexSampler, StoreDataset, anchor_camera, color_jitter, load_arrays, pick_cameras,
+                                resolve_cache)
 from raydata.train.diffusion import sample_training_sigmas
 from raydata.train.policy import RayViTPolicy
 
@@ -62,6 +66,10 @@ class Dist:
         return self.rank == 0
 
 
+class TrainingError(RaydataError):
+    """Training cannot go on (a non-finite loss)."""
+
+
 def setup_distributed(device: torch.device) -> Dist:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world == 1:
@@ -75,7 +83,7 @@ def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, di
     """The policy for a store, and the metadata a rollout needs to rebuild it without the store."""
     cameras = pick_cameras(reader, cfg.data.cameras)
     anchor = anchor_camera(reader, cameras, cfg.encoder.anchor_camera)
-    if anchor is None and cfg.encoder.cos_weight > 0 and len(cameras) > 1:
+    if anchor is None and cfg.encoder.resolved_cos_weight() > 0 and len(cameras) > 1:
         log.warning("no eye-in-hand camera among %s: cross-view cosine loss disabled (pass --anchor-camera)", cameras)
     stats = reader.stats("action")
     first = reader.cameras[cameras[0]]
@@ -91,7 +99,24 @@ def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, di
     model = RayViTPolicy(cfg, tuple(meta["image_size"]), cameras, meta["action_dim"], anchor,
                          torch.as_tensor(np.asarray(stats.mean)), torch.as_tensor(np.asarray(stats.std)))
     meta["weights_info"] = model.encoder.weights_info
+    patch = getattr(model.encoder, "patch_size", None)
+    if patch is not None:  # rays are fed at the backbone's patch size, whatever the store pooled them at
+        for info in meta["camera_info"].values():
+            info["patch_size"] = patch
+    check_language(cfg, reader)
     return model, meta
+
+
+def check_language(cfg: TrainConfig, reader: StoreReader) -> None:
+    """Refuse placeholder language embeddings (none stored, or ``embed-tasks`` without ``--clip``)
+    unless ``allow_placeholder_language``: the paper conditions on frozen CLIP text embeddings."""
+    if cfg.policy.allow_placeholder_language:
+        return
+    stored = reader.info.get("task_embedding") or {}
+    if reader.task_embeddings() is None or stored.get("placeholder", False):
+        what = "placeholder task embeddings" if stored.get("placeholder") else "no meta/task_embedding"
+        raise ConfigError(f"{reader.url}: {what}; run `raydata embed-tasks {reader.url} --clip WEIGHTS` for CLIP "
+                          "text embeddings, or pass --allow-placeholder-language")
 
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
@@ -147,19 +172,20 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def save_checkpoint(path: Path, **payload: Any) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)  # a kill mid-save never corrupts the previous checkpoint
-
-
 def _model_sections(cfg: TrainConfig) -> dict[str, Any]:
     d = cfg.to_dict()
     enc = {k: v for k, v in d["encoder"].items() if k not in ("weights", "cos_weight")}
     return {"encoder": enc, "policy": d["policy"], "cameras": d["data"]["cameras"]}
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> TrainResult:
+def epoch_checkpoint_name(epoch: int) -> str:
+    return f"epoch_{epoch:03d}.pt"
+
+
+def train(cfg: TrainConfig, resume: bool = False,
+          progress: Callable[[int, int, float | None], None] | bool | None = None) -> TrainResult:
+    """Train ``cfg``; ``progress(step, total_steps, loss or None)`` is called on the main rank after
+    every optimiser step (the CLI draws a bar with it; the library never imports the CLI)."""
     cfg.validate()
     # -- devices and processes ---------------------------------------------------------------------
     device = torch.device(cfg.run.device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -175,25 +201,30 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
         cfg.save(out / "config.json")
 
     # -- data --------------------------------------------------------------------------------------
-    reader = StoreReader(cfg.data.store)
+    reader = open_store(cfg.data.store, cfg.data.storage_options or None, split=cfg.data.split)  # a store or a dataset
     model, meta = build_model(cfg, reader)
     o, p = cfg.optim, cfg.policy
     micro_global = o.batch_size // o.grad_accum               # frames per micro-step, all ranks
     if micro_global % ddp.world:
         raise ConfigError(f"batch {o.batch_size} / grad_accum {o.grad_accum} is not divisible by {ddp.world} ranks")
     local = micro_global // ddp.world
-    cache_dir = cfg.data.cache_dir or str(out / "cache")
-    with_rays = model.encoder.ray_mlp is not None
+    with_rays = model.encoder.uses_rays
+    # None: stream frames from the store (--cache off, or auto when the decoded frames exceed the budget)
+    cache_dir = resolve_cache(reader, meta["cameras"], with_rays, cfg.data.cache,
+                              cfg.data.cache_dir or str(out / "cache"), cfg.data.cache_budget_gb)
 
     def arrays() -> Any:
         return load_arrays(reader, meta["cameras"], p.horizon, with_rays, p.lang_dim, cache_dir,
-                           model.action_mean.numpy(), model.action_std.numpy())
+                           model.action_mean.numpy(), model.action_std.numpy(), stream=cache_dir is None,
+                           patch_size=getattr(model.encoder, "patch_size", None))
 
-    if ddp.world > 1:  # rank 0 decodes the cache, the others then open it
-        if ddp.main:
+    if ddp.world > 1 and cache_dir is not None:
+        # The cache is per node (local disk): each node's LOCAL_RANK 0 decodes it, the node's other
+        # ranks then open it. Every rank reaches the barrier, so no rank waits on another node's disk.
+        if ddp.local_rank == 0:
             data = arrays()
         dist.barrier()
-        if not ddp.main:
+        if ddp.local_rank != 0:
             data = arrays()
     else:
         data = arrays()
@@ -207,7 +238,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
     step = 0
     last = ckpt_dir / LAST
     if resume and last.exists():
-        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(last)
         if _model_sections(TrainConfig.from_dict(ckpt["config"])) != _model_sections(cfg):
             raise ConfigError(f"{last}: checkpoint was trained with a different model config; use another --out")
         model.load_state_dict(ckpt["model"])
@@ -240,12 +271,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
         if cfg.run.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
             tb = SummaryWriter(str(out / "tensorboard"))
-    bar = None
-    if progress and ddp.main:
-        from raydata.cli.common import progress_bar
-        bar = progress_bar()
-        bar.start()
-        task = bar.add_task(f"train {cfg.encoder.name}", total=total_steps, completed=step)
+    report = progress if callable(progress) and ddp.main else None
+    if report is not None:
+        report(step, total_steps, None)
+    # checkpoints/epoch_NNN.pt at the end of each kept epoch (the paper evaluates the best of 30/40/50)
+    keep = {round(e * steps_per_epoch): int(e) for e in cfg.run.keep_epochs if 0 < round(e * steps_per_epoch) <= total_steps}
 
     # -- the loop ----------------------------------------------------------------------------------
     result = TrainResult(out=out, step=step)
@@ -278,9 +308,14 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
             dist.all_reduce(sums)                # NCCL needs the tensor on the GPU, gloo takes either
             sums /= ddp.world
         loss_, loss_il, loss_cos = sums.tolist()
+        if not math.isfinite(loss_):
+            # NaN/inf in the data (a damaged store: rays, K, poses, actions) or a diverged run. Stop
+            # before the checkpoint is overwritten with non-finite weights.
+            raise TrainingError(f"step {step}: loss is {loss_} (L_IL {loss_il}, L_cos {loss_cos}); check the store "
+                                f"with `raydata validate {cfg.data.store}` or lower --lr")
         result.losses.append(loss_)
-        if bar is not None:
-            bar.update(task, completed=step, description=f"train {cfg.encoder.name} loss {loss_:.4f}")
+        if report is not None:
+            report(step, total_steps, loss_)
         if ddp.main and (step % cfg.run.log_every == 0 or step == total_steps):
             rate = samples / max(time.perf_counter() - t0, 1e-9)
             row = {"step": step, "epoch": step / steps_per_epoch, "loss": loss_, "loss_il": loss_il,
@@ -291,16 +326,18 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
                     if k != "step":
                         tb.add_scalar(f"train/{k}", v, step)
             t0, samples = time.perf_counter(), 0
-        if ddp.main and (step % cfg.run.ckpt_every == 0 or step == total_steps):
+        if ddp.main and (step % cfg.run.ckpt_every == 0 or step == total_steps or step in keep):
             payload = {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-                       "step": step, "rng": rng_state(), "config": cfg.to_dict(), "meta": meta}
-            save_checkpoint(last, **payload)
-            result.checkpoint = last
+                       "step": step, "epoch": step / steps_per_epoch, "rng": rng_state(), "config": cfg.to_dict(),
+                       "meta": meta}
+            if step in keep:
+                save_checkpoint(ckpt_dir / epoch_checkpoint_name(keep[step]), payload)
+            if step % cfg.run.ckpt_every == 0 or step == total_steps:
+                save_checkpoint(last, payload)
+                result.checkpoint = last
         if ddp.world > 1 and step % cfg.run.ckpt_every == 0:
             dist.barrier()
 
-    if bar is not None:
-        bar.stop()
     if tb is not None:
         tb.close()
     result.step = step

@@ -11,11 +11,10 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from xlstm import mLSTMBlockConfig, mLSTMLayerConfig, xLSTMBlockStack, xLSTMBlockStackConfig
 
 from raydata.train.config import TrainConfig
 from raydata.train.diffusion import ddim_sample, edm_loss, exponential_sigmas, precondition, sample_training_sigmas
-from raydata.train.encoder import ViewEncoder, cross_view_cosine_loss
+from raydata.train.encoder import build_encoder, cross_view_cosine_loss
 
 
 class SigmaEmbedding(nn.Module):
@@ -33,11 +32,55 @@ class SigmaEmbedding(nn.Module):
         return self.mlp(torch.cat([args.sin(), args.cos()], dim=-1))
 
 
+DECODERS = ("xlstm-large", "mlstm")
+
+
+def xlstm_stack(kind: str, embed_dim: int, num_blocks: int, num_heads: int, seq_len: int) -> nn.Module:
+    """The causal xLSTM block stack of the denoiser: ``(B, S, D) -> (B, S, D)``.
+
+    ``xlstm-large`` is the paper's (X-IL's) block: mLSTM with qk factor 0.5 and no convolution, a
+    SwiGLU feed-forward (x2.67) and RMSNorm, about 7.09M parameters per block at D = 768. It runs the
+    chunkwise kernel in plain PyTorch (no Triton, so CPUs work) with one chunk of the whole sequence,
+    since the kernel needs ``S`` divisible by the chunk size and the sequence is only ``2 + V + H``.
+    ``mlstm`` is the original mLSTM block (causal conv, block-diagonal qkv; 3.6M per block at 768),
+    kept for comparison.
+    """
+    if kind == "xlstm-large":
+        from xlstm.xlstm_large.model import xLSTMLargeBlockStack, xLSTMLargeConfig
+
+        stack = xLSTMLargeBlockStack(xLSTMLargeConfig(
+            embedding_dim=embed_dim, num_heads=num_heads, num_blocks=num_blocks, vocab_size=1,
+            chunkwise_kernel="chunkwise--native_autograd", sequence_kernel="native_sequence__native",
+            step_kernel="native", mode="train", chunk_size=seq_len, return_last_states=True,
+            autocast_kernel_dtype="float32",
+        ))
+        return _FirstOutput(stack)
+    if kind == "mlstm":
+        from xlstm import mLSTMBlockConfig, mLSTMLayerConfig, xLSTMBlockStack, xLSTMBlockStackConfig
+
+        return xLSTMBlockStack(xLSTMBlockStackConfig(
+            mlstm_block=mLSTMBlockConfig(mlstm=mLSTMLayerConfig(conv1d_kernel_size=4, qkv_proj_blocksize=4, num_heads=num_heads)),
+            context_length=seq_len, num_blocks=num_blocks, embedding_dim=embed_dim, add_post_blocks_norm=True,
+        ))
+    raise ValueError(f"decoder {kind!r}: choose one of {', '.join(DECODERS)}")
+
+
+class _FirstOutput(nn.Module):
+    """Drops the recurrent state that xLSTM-large's stack returns beside its outputs."""
+
+    def __init__(self, stack: nn.Module) -> None:
+        super().__init__()
+        self.stack = stack
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.stack(x)[0]
+
+
 class XLSTMDenoiser(nn.Module):
     """EDM's ``F_theta``: (scaled noisy actions, c_noise, observation tokens, language) -> (B, H, A)."""
 
     def __init__(self, obs_dim: int, lang_dim: int, action_dim: int, num_views: int, embed_dim: int,
-                 num_blocks: int, num_heads: int, horizon: int) -> None:
+                 num_blocks: int, num_heads: int, horizon: int, decoder: str = "xlstm-large") -> None:
         super().__init__()
         self.horizon = horizon
         self.sigma_emb = SigmaEmbedding(embed_dim)
@@ -46,10 +89,7 @@ class XLSTMDenoiser(nn.Module):
         self.action_proj = nn.Linear(action_dim, embed_dim)
         seq_len = 2 + num_views + horizon
         self.pos_emb = nn.Parameter(torch.zeros(1, seq_len, embed_dim))
-        self.xlstm = xLSTMBlockStack(xLSTMBlockStackConfig(
-            mlstm_block=mLSTMBlockConfig(mlstm=mLSTMLayerConfig(conv1d_kernel_size=4, qkv_proj_blocksize=4, num_heads=num_heads)),
-            context_length=seq_len, num_blocks=num_blocks, embedding_dim=embed_dim, add_post_blocks_norm=True,
-        ))
+        self.xlstm = xlstm_stack(decoder, embed_dim, num_blocks, num_heads, seq_len)
         self.head = nn.Linear(embed_dim, action_dim)
 
     def forward(self, x: torch.Tensor, c_noise: torch.Tensor, obs: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
@@ -79,9 +119,9 @@ class RayViTPolicy(nn.Module):
         self.image_size = tuple(image_size)
         self.anchor = self.cameras.index(anchor_camera) if anchor_camera is not None else None
         p = cfg.policy
-        self.encoder = ViewEncoder(cfg.encoder, image_size, len(cameras))
+        self.encoder = build_encoder(cfg.encoder, image_size, len(cameras))
         self.denoiser = XLSTMDenoiser(self.encoder.dim, p.lang_dim, action_dim, len(cameras), p.embed_dim,
-                                      p.num_blocks, p.num_heads, p.horizon)
+                                      p.num_blocks, p.num_heads, p.horizon, p.decoder)
         mean = torch.zeros(action_dim) if action_mean is None else torch.as_tensor(action_mean, dtype=torch.float32)
         std = torch.ones(action_dim) if action_std is None else torch.as_tensor(action_std, dtype=torch.float32)
         self.register_buffer("action_mean", mean)
@@ -90,6 +130,7 @@ class RayViTPolicy(nn.Module):
     def param_counts(self) -> dict[str, int]:
         counts = self.encoder.param_counts()
         counts["policy"] = sum(p.numel() for p in self.denoiser.parameters())
+        counts["decoder"] = sum(p.numel() for p in self.denoiser.xlstm.parameters())
         counts["total"] = sum(p.numel() for p in self.parameters())
         return counts
 
@@ -111,8 +152,8 @@ class RayViTPolicy(nn.Module):
         if sigma is None:
             sigma = sample_training_sigmas(actions.shape[0], p.sigma_loc, p.sigma_scale, p.sigma_min, p.sigma_max, actions.device)
         il = edm_loss(lambda x, c: self.denoiser(x, c, enc.tokens, lang), actions.float(), sigma, p.sigma_data, noise)
-        weight = self.cfg.encoder.cos_weight
-        use_cos = weight > 0 and self.anchor is not None
+        weight = self.cfg.encoder.resolved_cos_weight()
+        use_cos = weight > 0 and self.anchor is not None and enc.mid_cls is not None
         cos = cross_view_cosine_loss(enc.mid_cls.float(), self.anchor) if use_cos else il.new_zeros(())
         return LossOutput(il + weight * cos, il.detach(), cos.detach())
 

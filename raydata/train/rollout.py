@@ -15,6 +15,7 @@ import torch
 
 from raydata.errors import RaydataError
 from raydata.geometry import Distortion, patch_rays
+from raydata.train.checkpoint import load_checkpoint
 from raydata.train.config import TrainConfig
 from raydata.train.policy import RayViTPolicy
 
@@ -38,7 +39,7 @@ class Policy:
 
     @classmethod
     def load(cls, checkpoint: str | Path, device: torch.device | str | None = None, ema: bool = True) -> Policy:
-        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(checkpoint)
         cfg = TrainConfig.from_dict(ckpt["config"])
         cfg.encoder.weights = None  # the checkpoint holds the trained backbone
         meta = ckpt["meta"]
@@ -78,7 +79,7 @@ class Policy:
         B = imgs.shape[0]
         lang = np.broadcast_to(self.language(task), (B, self.task_embedding.shape[1]))
         t = lambda a: torch.tensor(np.asarray(a), device=self.device)  # noqa: E731  (copies read-only arrays)
-        use_rays = self.model.encoder.ray_mlp is not None
+        use_rays = self.model.encoder.uses_rays
         z = self.model.sample(t(imgs), t(rays).float() if use_rays else None, t(lang).float(), generator)
         actions = self.model.unnormalize(z).cpu().numpy()
         return actions if batched else actions[0]

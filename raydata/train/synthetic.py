@@ -12,22 +12,11 @@ import os
 
 import numpy as np
 
-from raydata.geometry import intrinsics_from_fovy, make_transform, project_points
-from raydata.store import CameraFrames, CameraInfo, Episode, Frames, StoreWriter
+from raydata.geometry import intrinsics_from_fovy, look_at, project_points
+from raydata.store import CameraFrames, CameraInfo, Episode, Frames, StoreLayout, StoreWriter
 
 STATIC_CAMERAS = {"agentview": (1.0, 0.0, 0.8), "sideview": (0.1, 1.0, 0.7), "frontview": (-0.9, 0.3, 0.9)}
 HAND_CAMERA = "robot0_eye_in_hand"
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """OpenCV ``cam_from_world`` of a camera at ``eye`` looking at ``target`` (x right, y down, z forward)."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    world_from_cam_R = np.stack([x, y, z], axis=1)
-    return make_transform(world_from_cam_R.T, -world_from_cam_R.T @ eye)
 
 
 def render(K: np.ndarray, cam_from_world: np.ndarray, ball: np.ndarray, size: int, tint: np.ndarray) -> np.ndarray:
@@ -48,12 +37,14 @@ def render(K: np.ndarray, cam_from_world: np.ndarray, ball: np.ndarray, size: in
 
 def make_store(url: str | os.PathLike[str], episodes: int = 4, frames: int = 32, size: int = 64,
                patch_size: int = 16, cameras: tuple[str, ...] = ("agentview", "sideview", HAND_CAMERA),
-               tasks: tuple[str, ...] = ("lift the ball", "push the ball"), seed: int = 0) -> str:
-    """Write a synthetic store and return its URL."""
+               tasks: tuple[str, ...] = ("lift the ball", "push the ball"), seed: int = 0,
+               layout: StoreLayout | None = None) -> str:
+    """Write a synthetic store and return its URL (``layout`` picks e.g. the image codec)."""
     rng = np.random.default_rng(seed)
     K = intrinsics_from_fovy(60.0, size, size)
     target = np.array([0.0, 0.0, 0.1])
-    with StoreWriter(url, fps=20, world_frame="table", source={"generator": "raydata.train.synthetic"}) as writer:
+    with StoreWriter(url, fps=20, world_frame="table", source={"generator": "raydata.train.synthetic"},
+                     layout=layout) as writer:
         for e in range(episodes):
             phase, radius = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.25)
             t = np.linspace(0, np.pi, frames + 1)
@@ -64,7 +55,7 @@ def make_store(url: str | os.PathLike[str], episodes: int = 4, frames: int = 32,
             infos: dict[str, CameraInfo] = {}
             for c_i, cam in enumerate(cameras):
                 if cam == HAND_CAMERA:
-                    poses = np.stack([look_at(b + np.array([0.05, 0.0, 0.25]), b, up=np.array([1.0, 0.0, 0.0])) for b in ball])
+                    poses = np.stack([look_at(b + np.array([0.05, 0.0, 0.25]), b, up=(1.0, 0.0, 0.0)) for b in ball])
                 else:
                     jitter = rng.normal(0, 0.02, 3)
                     poses = np.broadcast_to(look_at(np.array(STATIC_CAMERAS[cam]) + jitter, target), (frames, 4, 4))

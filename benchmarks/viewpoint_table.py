@@ -1,0 +1,220 @@
+"""The RayViT paper's viewpoint-robustness table, end to end, at a size this machine can run.
+
+Collects scripted Lift demos (``raydata.sim.collect``), trains ``rgb``, ``rayvit-cls``, ``rayvit``
+and ``campose`` with the same seed and data, and evaluates each under Default and Variant cameras,
+plus the ray ablation (Variant images, rays of the training cameras), with ``raydata eval
+--compare``'s machinery. Two training protocols:
+
+- ``a``: the paper's: demos from the default cameras only (the moving wrist camera is then the
+  only source of varied rays during training);
+- ``b``: demos collected with perturbed static cameras (``collect --perturb``: camera diversity).
+
+Sizes: ``smoke`` proves the pipeline in minutes (its numbers are not a result); ``cpu`` is sized
+for <= 60 minutes on 2 quiet cores; ``gpu`` is the paper preset (random init and placeholder
+language: no DINOv3 / CLIP weights can be fetched offline) sized for ~10 minutes per run on one H100.
+
+    python benchmarks/viewpoint_table.py --size smoke --out /tmp/vt [--workers 2] [--docs docs/results.md]
+
+Prints one JSON line per phase (collect, train, eval: seconds) and writes ``OUT/results.md``; with
+``--docs`` the section of this size in that file is replaced by it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+ENCODERS = ("rgb", "rayvit-cls", "rayvit", "campose")
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+
+
+@dataclass(frozen=True)
+class Size:
+    demos: int
+    image: int              # square image side
+    steps: int
+    batch: int
+    episodes: int           # evaluation episodes per condition
+    width: int              # backbone and decoder width
+    depth: int              # backbone blocks
+    blocks: int             # decoder blocks
+    lr: float
+    preset: str = "tiny"
+    max_steps: int | None = None  # evaluation control steps [default: 2x the task's expert limit]
+
+
+SIZES = {
+    "smoke": Size(demos=4, image=32, steps=60, batch=16, episodes=2, width=64, depth=2, blocks=2, lr=1e-3, max_steps=60),
+    # Measured 1.65 s/step at width 96 / depth 3 on the loaded 2-core VM: the tiny widths keep 8 runs in budget.
+    "cpu": Size(demos=40, image=64, steps=1500, batch=32, episodes=50, width=64, depth=2, blocks=2, lr=1e-3),
+    "gpu": Size(demos=200, image=224, steps=6000, batch=256, episodes=50, width=768, depth=12, blocks=8, lr=1e-4,
+                preset="paper"),
+}
+
+
+def jsonl(**row: Any) -> None:
+    print(json.dumps(row), flush=True)
+
+
+def collect_store(out: Path, size: Size, protocol: str, seed: int) -> Path:
+    from raydata.sim.collect import collect
+    from raydata.sim.perturb import PerturbRanges
+
+    store = out / f"lift_{protocol}.zarr"
+    t0 = time.perf_counter()
+    summary = collect("Lift", size.demos, store, cameras=list(CAMERAS), size=(size.image, size.image), seed=seed,
+                      perturb=PerturbRanges() if protocol == "b" else None, patch_size=16)
+    jsonl(phase="collect", protocol=protocol, demos=size.demos, frames=summary.frames,
+          seconds=round(time.perf_counter() - t0, 1))
+    return store
+
+
+def train_config(store: Path, run: Path, encoder: str, size: Size, seed: int, device: str) -> Any:
+    from raydata.train.config import preset
+
+    cfg = preset(size.preset)
+    cfg.encoder.name = encoder
+    cfg.data.store, cfg.run.out, cfg.run.device = str(store), str(run), device
+    if size.preset == "tiny":
+        cfg.data.num_workers = 0  # the decoded cache is memory-mapped: workers only add processes on 2 cores
+    cfg.optim.steps, cfg.optim.epochs, cfg.optim.batch_size, cfg.optim.lr, cfg.optim.seed = size.steps, None, size.batch, size.lr, seed
+    cfg.run.keep_epochs, cfg.run.tensorboard, cfg.run.log_every = [], False, 50
+    cfg.run.ckpt_every = size.steps
+    cfg.encoder.allow_random_init = True         # offline: no DINOv3 weights (the paper's scratch ablation)
+    cfg.policy.allow_placeholder_language = True  # one task: the instruction embedding is a constant anyway
+    if size.preset == "tiny":
+        heads = max(1, size.width // 32)
+        cfg.encoder.backbone_kwargs = {"embed_dim": size.width, "depth": size.depth, "num_heads": heads}
+        cfg.encoder.cos_layer = size.depth
+        cfg.encoder.ray_heads = heads
+        cfg.policy.embed_dim, cfg.policy.num_blocks, cfg.policy.num_heads = size.width, size.blocks, heads
+    return cfg
+
+
+def train_one(args: tuple[Path, Path, str, Size, int, str, int]) -> dict[str, Any]:
+    import torch
+
+    from raydata.train.loop import train
+
+    store, run, encoder, size, seed, device, threads = args
+    torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    result = train(train_config(store, run, encoder, size, seed, device))
+    tail = result.losses[-50:]
+    return {"phase": "train", "encoder": encoder, "run": str(run), "steps": result.step,
+            "seconds": round(time.perf_counter() - t0, 1), "final_loss": sum(tail) / max(1, len(tail))}
+
+
+def machine() -> str:
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return f"{cpu}, {os.cpu_count()} logical cores, {gpu}; Python {platform.python_version()}, torch {torch.__version__}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", choices=sorted(SIZES), default="smoke")
+    ap.add_argument("--out", type=Path, required=True, help="work folder: stores, runs, tables")
+    ap.add_argument("--protocols", default="a,b", help="a (default cameras), b (perturbed demos), or a,b")
+    ap.add_argument("--encoders", default=",".join(ENCODERS))
+    ap.add_argument("--workers", type=int, default=2, help="parallel trainings and rollout processes")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads per training process")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--docs", type=Path, help="replace this size's section of this Markdown file (docs/results.md)")
+    a = ap.parse_args()
+    size = SIZES[a.size]
+    protocols = a.protocols.split(",")
+    encoders = a.encoders.split(",")
+    a.out.mkdir(parents=True, exist_ok=True)
+    from raydata.eval_compare import compare
+    from raydata.sim.perturb import PerturbRanges
+
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    tables: dict[str, str] = {}
+    for protocol in protocols:
+        t0 = time.perf_counter()
+        store = collect_store(a.out, size, protocol, a.seed)
+        timings[f"collect {protocol}"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jobs = [(store, a.out / protocol / e, e, size, a.seed, a.device, a.threads) for e in encoders]
+        if a.workers > 1:
+            with ProcessPoolExecutor(max_workers=a.workers, mp_context=get_context("spawn")) as pool:
+                for row in pool.map(train_one, jobs):
+                    jsonl(protocol=protocol, **row)
+        else:
+            for job in jobs:
+                jsonl(protocol=protocol, **train_one(job))
+        timings[f"train {protocol}"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        runs = [a.out / protocol / e for e in encoders]  # table rows are named by the folder: the encoder
+        done = []
+
+        def on_done(job: Any, result: dict[str, Any]) -> None:  # progress on stderr; stdout stays JSON lines
+            done.append(job)
+            print(f"eval {protocol}: {len(done)} jobs done ({job.run} {job.cell}: {result['successes']}/"
+                  f"{result['episodes']})", file=sys.stderr, flush=True)
+
+        report = compare(runs, ["Lift"], [a.seed], size.episodes, a.out / f"table_{protocol}", asdict(PerturbRanges()),
+                         a.workers, "last", ["observed", "training"], size.max_steps, a.device, on_done=on_done)
+        timings[f"eval {protocol}"] = time.perf_counter() - t0
+        jsonl(phase="eval", protocol=protocol, episodes=size.episodes, seconds=round(timings[f"eval {protocol}"], 1),
+              table={r: {k: v["mean"] for k, v in report["table"][r]["Lift"].items() if isinstance(v, dict)}
+                     for r in report["runs"]})
+        tables[protocol] = Path(report["markdown"]).read_text()
+    total = time.perf_counter() - t_start
+    jsonl(phase="total", size=a.size, seconds=round(total, 1))
+    command = "python benchmarks/viewpoint_table.py " + " ".join(sys.argv[1:])
+    text = section(a.size, size, command, machine(), tables, timings, total)
+    (a.out / "results.md").write_text(text)
+    if a.docs:
+        replace_section(a.docs, a.size, text)
+
+
+def section(name: str, size: Size, command: str, host: str, tables: dict[str, str], timings: dict[str, float],
+            total: float) -> str:
+    title = {"a": "Protocol (a): demos from the default cameras only",
+             "b": "Protocol (b): demos from perturbed static cameras"}
+    lines = [f"<!-- viewpoint_table:{name} -->", f"### `--size {name}`", "",
+             f"Command: `{command}`", "", f"Machine: {host}", "",
+             f"Settings: {size.demos} Lift demos at {size.image}x{size.image}, cameras {', '.join(CAMERAS)}; "
+             f"{size.preset} preset, width {size.width}, backbone depth {size.depth}, decoder blocks {size.blocks}; "
+             f"{size.steps} steps of batch {size.batch}, lr {size.lr}; {size.episodes} evaluation episodes per condition.",
+             ""]
+    for p, table in tables.items():
+        lines += [f"#### {title[p]}", "", table.strip(), ""]
+    lines += ["Wall time per phase (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + f"; total {total:.0f}.",
+              f"<!-- /viewpoint_table:{name} -->", ""]
+    return "\n".join(lines)
+
+
+def replace_section(path: Path, name: str, text: str) -> None:
+    old = path.read_text() if path.exists() else ""
+    pattern = re.compile(rf"<!-- viewpoint_table:{re.escape(name)} -->.*?<!-- /viewpoint_table:{re.escape(name)} -->\n?", re.S)
+    path.write_text(pattern.sub(lambda m: text, old) if pattern.search(old) else old.rstrip() + "\n\n" + text)
+
+
+if __name__ == "__main__":
+    main()

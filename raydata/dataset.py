@@ -1,0 +1,798 @@
+"""Datasets of shards: many complete raydata stores under one folder or prefix, read as one store.
+
+A dataset is a folder (or object-store prefix) holding shard stores and a small manifest,
+``dataset.json`` (layout in docs/format.md). Shards are ordinary stores, each written by one worker
+with the episode-atomic :class:`~raydata.store.StoreWriter`; only the manifest says which shards, and
+how many of each shard's episodes, belong to the dataset, so a shard becomes part of a dataset in one
+atomic write of the manifest (temporary file + rename locally, one PUT on object stores), made by one
+process (the conversion driver, ``merge``, ``split``, ``filter``) after the shard has committed.
+
+:func:`open_store` returns a :class:`DatasetReader` for a dataset and a
+:class:`~raydata.store.StoreReader` for a single store; a dataset reader *is* a ``StoreReader`` (same
+methods, frame and episode indices concatenated over shards in manifest order), so everything that
+reads a store reads a dataset. A shard's episodes can be selected (``filter``) and marked as
+validation episodes (``split``); both are recorded per shard, by the shard's own episode indices,
+so reordering or adding shards never moves them.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import posixpath
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from raydata.errors import StoreError
+from raydata.store import format as fmt
+from raydata.store.reader import StoreReader
+from raydata.store.stats import RunningStats
+
+MANIFEST = "dataset.json"
+DATASET_FORMAT = "raydata-dataset"
+DATASET_VERSION = 1
+SPLITS = ("train", "val")
+
+
+class DatasetError(StoreError):
+    """A dataset manifest that cannot be read, names a missing shard, or joins incompatible shards."""
+
+
+# -- URLs --------------------------------------------------------------------------------------------
+
+
+def _is_url(path: str) -> bool:
+    return "://" in path and not path.startswith("file://")
+
+
+def _local(path: str) -> str:
+    return path.removeprefix("file://")
+
+
+def shard_url(root: str, path: str) -> str:
+    """Where the manifest entry ``path`` lives: relative to the dataset ``root``, or absolute."""
+    if _is_url(path) or os.path.isabs(path):
+        return path
+    if _is_url(root):
+        return posixpath.normpath(root.rstrip("/") + "/" + path).replace(":/", "://", 1)
+    return os.path.normpath(os.path.join(_local(root), path))
+
+
+def relative_path(root: str, url: str) -> str:
+    """``url`` as a manifest entry of a dataset at ``root``: relative where both are local or share a
+    prefix, else absolute (so a merged dataset may reference shards of other datasets)."""
+    if not _is_url(root) and not _is_url(url):
+        return os.path.relpath(os.path.abspath(_local(url)), os.path.abspath(_local(root)))
+    prefix = root.rstrip("/") + "/"
+    return url[len(prefix):] if url.startswith(prefix) else url
+
+
+def _fs(url: str, storage_options: dict[str, Any] | None) -> tuple[Any, str]:
+    import fsspec
+
+    from raydata.store.group import check_reachable
+
+    check_reachable(url, storage_options)  # a wrong endpoint, credentials or bucket: one line, not botocore's retries
+    return fsspec.core.url_to_fs(url, **(storage_options or {}))
+
+
+def manifest_url(root: str) -> str:
+    return shard_url(root, MANIFEST) if not _is_url(root) else root.rstrip("/") + "/" + MANIFEST
+
+
+def is_dataset(url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> bool:
+    """Whether ``url`` holds a dataset manifest (a plain store does not)."""
+    url = str(url)
+    if not _is_url(url):
+        return (Path(_local(url)) / MANIFEST).is_file()
+    try:
+        fs, path = _fs(manifest_url(url), storage_options)
+        return bool(fs.isfile(path))
+    except (OSError, ValueError):
+        return False
+
+
+def read_manifest(root: str, storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    url = manifest_url(root)
+    try:
+        if _is_url(url):
+            fs, path = _fs(url, storage_options)
+            text = fs.cat_file(path).decode()
+        else:
+            text = Path(url).read_text()
+        manifest = json.loads(text)
+    except FileNotFoundError:
+        raise DatasetError(f"{root}: no {MANIFEST} here (not a dataset)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{url}: cannot read the dataset manifest: {exc}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
+        raise DatasetError(f"{url}: not a raydata dataset manifest (format is not {DATASET_FORMAT!r})")
+    if manifest.get("version") != DATASET_VERSION:
+        raise DatasetError(f"{url}: dataset manifest version {manifest.get('version')} is not supported "
+                           f"(expected {DATASET_VERSION})")
+    shards = manifest.get("shards")
+    if not isinstance(shards, list) or not all(isinstance(s, dict) and isinstance(s.get("path"), str)
+                                               and isinstance(s.get("episodes"), int) for s in shards):
+        raise DatasetError(f"{url}: 'shards' must be a list of {{path, episodes, ...}} entries")
+    return manifest
+
+
+def write_manifest(root: str, manifest: dict[str, Any], storage_options: dict[str, Any] | None = None) -> None:
+    """Replace the manifest in one atomic step: rename of a complete temporary file, or one PUT."""
+    data = json.dumps(manifest, indent=1, sort_keys=False).encode()
+    url = manifest_url(root)
+    if _is_url(url):
+        fs, path = _fs(url, storage_options)
+        fs.pipe_file(path, data)
+        return
+    target = Path(url)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{MANIFEST}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, target)
+
+
+# -- shard summaries (small: metadata only, never frames) ---------------------------------------------
+
+
+def geometry_summary(info: dict[str, Any]) -> dict[str, Any]:
+    """What every shard of a dataset must share, from a store's attrs: cameras and their model,
+    action and state dimensions, world frame."""
+    cams = {cam: {k: c.get(k) for k in ("height", "width", "patch_size", "distortion_model", "has_intrinsics",
+                                          "has_extrinsics")}
+            for cam, c in sorted(info.get("cameras", {}).items())}
+    return {
+        "cameras": cams,
+        "action_dim": info.get("action", {}).get("dim"),
+        "state": {k: v.get("dim") for k, v in sorted(info.get("state", {}).items())},
+        "world_frame": info.get("world_frame"),
+    }
+
+
+def check_compatible(reference: dict[str, Any], summary: dict[str, Any], where: str, ref_where: str) -> None:
+    """Raise :class:`DatasetError` naming the camera and key where ``summary`` differs from ``reference``."""
+    a, b = reference["cameras"], summary["cameras"]
+    if sorted(a) != sorted(b):
+        raise DatasetError(f"{where}: cameras {sorted(b)} differ from {sorted(a)} of {ref_where}")
+    for cam in a:
+        for key, value in a[cam].items():
+            if b[cam].get(key) != value:
+                raise DatasetError(f"{where}: camera {cam!r} has {key} {b[cam].get(key)!r}, but {ref_where} has "
+                                   f"{value!r}")
+    for key in ("action_dim", "state", "world_frame"):
+        if reference.get(key) and summary.get(key) and reference[key] != summary[key]:
+            raise DatasetError(f"{where}: {key} {summary[key]!r} differs from {reference[key]!r} of {ref_where}")
+
+
+def store_digest(reader: StoreReader, episodes: int) -> str:
+    """A content marker of a store's first ``episodes`` episodes: their ends and source ids (metadata,
+    cheap to recompute); a shard rewritten or truncated since the manifest was made no longer matches."""
+    h = hashlib.sha256(np.ascontiguousarray(reader.episode_ends[:episodes], dtype="<i8").tobytes())
+    h.update("\n".join(reader.episode_sources[:episodes]).encode())
+    return "sha256:" + h.hexdigest()[:32]
+
+
+def shard_entry(reader: StoreReader, path: str, sources: Sequence[str] | None = None) -> dict[str, Any]:
+    """The manifest entry of a committed store at ``path`` (relative to the dataset): episode and
+    frame counts, the content marker, geometry summary, tasks and stats; ``sources`` are the source
+    ids it was assigned (a conversion's resume key; defaults to those it holds)."""
+    n = reader.num_episodes
+    keys = ["action"] + [f"state/{k}" for k in reader.state_keys]
+    return {
+        "path": path,
+        "episodes": n,
+        "frames": reader.num_frames,
+        "digest": store_digest(reader, n),
+        "sources": list(sources) if sources is not None else reader.episode_sources,
+        "tasks": reader.tasks,
+        "fps": reader.fps,
+        "geometry": geometry_summary(reader.info),
+        "stats": {key: reader.stats(key).to_dict() for key in keys} if n else {},
+    }
+
+
+def _merged_stats(entries: Iterable[dict[str, Any]]) -> dict[str, Any]:
+    merged: dict[str, RunningStats] = {}
+    for entry in entries:
+        if entry.get("select") is not None:
+            return {}  # a selection's stats need the frames; readers recompute them
+        for key, d in entry.get("stats", {}).items():
+            s = RunningStats.from_dict(d)
+            merged[key] = merged[key].merge(s) if key in merged else s
+    return {key: s.to_dict() for key, s in merged.items()}
+
+
+def build_manifest(entries: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:
+    """A complete manifest from shard entries: totals, the shared geometry, merged tasks and stats."""
+    tasks: list[str] = []
+    for entry in entries:
+        tasks.extend(t for t in entry.get("tasks", []) if t not in tasks)
+    geometry = next((e["geometry"] for e in entries if e.get("episodes")), None)
+    return {
+        "format": DATASET_FORMAT,
+        "version": DATASET_VERSION,
+        "store_format_version": fmt.FORMAT_VERSION,
+        "episodes": sum(len(_selected(e)) for e in entries),
+        "frames": sum(e.get("frames", 0) for e in entries if e.get("select") is None),
+        "fps": next((e.get("fps") for e in entries if e.get("episodes")), None),
+        "geometry": geometry,
+        "tasks": tasks,
+        "stats": _merged_stats(entries),
+        **extra,
+        "shards": entries,
+    }
+
+
+def _selected(entry: dict[str, Any]) -> list[int]:
+    select = entry.get("select")
+    return list(range(entry["episodes"])) if select is None else [int(e) for e in select]
+
+
+# -- reading ------------------------------------------------------------------------------------------
+
+
+class _ConcatArray:
+    """One per-frame array over all shards, as ``StoreReader.array`` returns a zarr array: shape,
+    dtype, ``nbytes_stored()`` and first-axis indexing (ints, slices, integer arrays)."""
+
+    def __init__(self, reader: DatasetReader, path: str) -> None:
+        self.reader, self.path = reader, path
+        first = reader.shards[0][1].array(path)
+        self.shape = (reader.num_frames,) + tuple(first.shape[1:])
+        self.dtype = first.dtype
+        self.chunks = first.chunks
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key: Any) -> np.ndarray:
+        if isinstance(key, tuple):
+            head, rest = key[0], key[1:]
+            return self[head][(slice(None),) + rest] if not isinstance(head, (int, np.integer)) else self[head][rest]
+        if isinstance(key, slice):
+            start, stop, step = key.indices(self.shape[0])
+            out = self.reader.read(self.path, start,
+                                   max(start, stop)) if step == 1 else self[np.arange(start, stop, step)]
+            return out
+        if isinstance(key, (int, np.integer)):
+            i = int(key) + (self.shape[0] if key < 0 else 0)
+            return self.reader.read(self.path, i, i + 1)[0]
+        return self.reader.gather(self.path, np.asarray(key, dtype=np.int64))
+
+    def nbytes_stored(self) -> int:
+        return int(sum(r.array(self.path).nbytes_stored() for _, r in self.reader.shards))
+
+
+class DatasetReader(StoreReader):
+    """A dataset read as one store: episodes of the shards (their selected episodes, in manifest
+    order) concatenated. ``split="train"|"val"`` keeps only that side of the recorded split."""
+
+    def __init__(self, url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None,
+                 split: str | None = None) -> None:
+        self.url = str(url)
+        self.storage_options = storage_options
+        self.manifest = read_manifest(self.url, storage_options)
+        if split is not None and split not in SPLITS:
+            raise DatasetError(f"{self.url}: unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+        if split is not None and "split" not in self.manifest:
+            raise DatasetError(f"{self.url}: no split recorded (run `raydata split {self.url} --val 0.1`)")
+        self.split = split
+        self.shards: list[tuple[dict[str, Any], StoreReader]] = []
+        reference: tuple[dict[str, Any], str] | None = None
+        entries = self.manifest["shards"]
+
+        def opened(entry: dict[str, Any]) -> StoreReader | StoreError:
+            try:
+                return StoreReader(shard_url(self.url, entry["path"]), storage_options)
+            except StoreError as exc:
+                return exc
+
+        # Opening a shard is a few small reads: on an object store, latency-bound, so many at once.
+        with ThreadPoolExecutor(max_workers=min(16, max(1, len(entries)))) as pool:
+            readers = list(pool.map(opened, entries))
+        for entry, reader in zip(entries, readers, strict=True):
+            if isinstance(reader, StoreError):
+                raise DatasetError(f"{self.url}: shard {entry['path']} listed in {MANIFEST} cannot be opened: {reader}")
+            if reader.num_episodes < entry["episodes"]:
+                raise DatasetError(f"{self.url}: shard {entry['path']} has {reader.num_episodes} committed episodes, "
+                                   f"the manifest records {entry['episodes']}")
+            summary = geometry_summary(reader.info)
+            if reference is None and entry["episodes"]:
+                reference = (summary, entry["path"])
+            elif reference is not None and entry["episodes"]:
+                check_compatible(reference[0], summary, f"{self.url}: shard {entry['path']}", f"shard {reference[1]}")
+            self.shards.append((entry, reader))
+        if not any(e["episodes"] for e, _ in self.shards):
+            raise DatasetError(f"{self.url}: the dataset has no episodes")
+        self._build_index()
+        self._lowdim: dict[str, np.ndarray] = {}
+        self.info = self._merged_info()
+        self.root = None  # type: ignore[assignment]  # no single zarr group: use array() / read()
+
+    def _episodes_of(self, entry: dict[str, Any]) -> list[int]:
+        chosen = [e for e in _selected(entry) if 0 <= e < entry["episodes"]]
+        if self.split is None:
+            return chosen
+        val = set(int(e) for e in entry.get("val", []))
+        return [e for e in chosen if (e in val) == (self.split == "val")]
+
+    def _build_index(self) -> None:
+        # One row per stored episode kept: shard, local episode, local frame range; runs of
+        # consecutive episodes of a shard are merged into segments, so a read is one call per shard.
+        rows = []
+        for s, (entry, reader) in enumerate(self.shards):
+            for e in self._episodes_of(entry):
+                a, b = reader.episode_range(e)
+                rows.append((s, e, a, b))
+        if not rows:
+            raise DatasetError(f"{self.url}: the {self.split} split has no episodes")
+        self._episode_rows = rows
+        lengths = np.asarray([b - a for _, _, a, b in rows], dtype=np.int64)
+        self.episode_ends = np.cumsum(lengths)
+        self.episode_starts = np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
+        segments: list[list[int]] = []  # [shard, local start, local stop, global start]
+        for (s, _, a, b), g in zip(rows, self.episode_starts, strict=True):
+            if segments and segments[-1][0] == s and segments[-1][2] == a:
+                segments[-1][2] = b
+            else:
+                segments.append([s, a, b, int(g)])
+        self._segments = segments
+        self._segment_starts = np.asarray([seg[3] for seg in segments], dtype=np.int64)
+
+    def _merged_info(self) -> dict[str, Any]:
+        first = next(r for e, r in self.shards if e["episodes"])
+        info = {k: v for k, v in first.info.items() if k not in ("stats", "tasks", "source")}
+        tasks: list[str] = []
+        for _, reader in self.shards:
+            tasks.extend(t for t in reader.tasks if t not in tasks)
+        info["tasks"] = tasks
+        info["stats"] = {}
+        info["source"] = {"dataset": self.url, "shards": [e["path"] for e, _ in self.shards]}
+        if self.split:
+            info["source"]["split"] = self.split
+        return info
+
+    # -- structure ---------------------------------------------------------------------------------
+    @property
+    def num_shards(self) -> int:
+        return len(self.shards)
+
+    def episode_location(self, episode: int) -> tuple[str, int]:
+        """(shard URL, the shard's own episode index) of dataset episode ``episode``."""
+        s, e, _, _ = self._episode_rows[episode]
+        return self.shards[s][1].url, e
+
+    def has_array(self, path: str) -> bool:
+        return all(r.has_array(path) for _, r in self.shards)
+
+    def array(self, path: str) -> _ConcatArray:  # type: ignore[override]
+        if not self.has_array(path):
+            missing = [e["path"] for e, r in self.shards if not r.has_array(path)]
+            raise StoreError(f"{self.url}: array {path} is missing in shard(s) {missing}")
+        return _ConcatArray(self, path)
+
+    @functools.cached_property
+    def episode_task_index(self) -> np.ndarray:
+        remap = [np.asarray([self.info["tasks"].index(t) for t in r.tasks], dtype=np.int64) for _, r in self.shards]
+        return np.asarray([remap[s][self.shards[s][1].episode_task_index[e]] for s, e, _, _ in self._episode_rows],
+                          dtype=np.int64)
+
+    @functools.cached_property
+    def episode_sources(self) -> list[str]:
+        return [self.shards[s][1].episode_sources[e] for s, e, _, _ in self._episode_rows]
+
+    # -- frames ------------------------------------------------------------------------------------
+    def _pieces(self, start: int, stop: int) -> list[tuple[StoreReader, int, int]]:
+        out = []
+        i = max(int(np.searchsorted(self._segment_starts, start, side="right")) - 1, 0)
+        while i < len(self._segments) and start < stop:
+            s, a, b, g = self._segments[i]
+            lo, hi = a + (start - g), min(b, a + (stop - g))
+            if hi > lo:
+                out.append((self.shards[s][1], lo, hi))
+                start = g + (hi - a)
+            i += 1
+        return out
+
+    def read(self, path: str, start: int, stop: int) -> np.ndarray:
+        if not 0 <= start <= stop <= self.num_frames:
+            raise IndexError(f"{self.url}: frames [{start}, {stop}) outside the committed 0..{self.num_frames}")
+        pieces = [reader.read(path, lo, hi) for reader, lo, hi in self._pieces(start, stop)]
+        if not pieces:
+            first = self.shards[0][1].array(path)
+            return np.empty((0,) + tuple(first.shape[1:]), first.dtype)
+        return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
+
+    def gather(self, path: str, frames: np.ndarray) -> np.ndarray:
+        """Frames at arbitrary indices, one read per contiguous run (sorted runs read forwards)."""
+        frames = np.asarray(frames, dtype=np.int64)
+        arr = self.array(path)
+        out = np.empty((len(frames),) + arr.shape[1:], dtype=arr.dtype)
+        if not len(frames):
+            return out
+        order = np.argsort(frames, kind="stable")
+        sorted_frames = frames[order]
+        breaks = np.flatnonzero(np.diff(sorted_frames) != 1) + 1
+        for run in np.split(np.arange(len(frames)), breaks):
+            lo, hi = int(sorted_frames[run[0]]), int(sorted_frames[run[-1]]) + 1
+            out[order[run]] = self.read(path, lo, hi)
+        return out
+
+    def lowdim(self, path: str) -> np.ndarray:
+        values = self._lowdim.get(path)
+        if values is None:
+            values = self.read(path, 0, self.num_frames)
+            values.setflags(write=False)
+            self._lowdim[path] = values
+        return values
+
+    # -- statistics, tasks ---------------------------------------------------------------------------
+    def stats(self, key: str = "action") -> RunningStats:
+        """Merged exactly from the shards' stats when whole shards are read; else from the frames."""
+        if self.split is None and all(e.get("select") is None for e, _ in self.shards):
+            merged: RunningStats | None = None
+            for entry, reader in self.shards:
+                if entry["episodes"] != reader.num_episodes:
+                    break  # the shard holds more than the manifest: its stats cover too much
+                if entry["episodes"]:
+                    s = reader.stats(key)
+                    merged = s if merged is None else merged.merge(s)
+            else:
+                if merged is not None:
+                    return merged
+        path = fmt.ACTION if key == "action" else f"data/{key}"
+        return RunningStats.of(self.lowdim(path))
+
+    def task_embeddings(self) -> np.ndarray | None:
+        rows: dict[str, np.ndarray] = {}
+        for _, reader in self.shards:
+            table = reader.task_embeddings()
+            if table is None:
+                return None
+            rows.update({t: table[i] for i, t in enumerate(reader.tasks) if i < len(table)})
+        if any(t not in rows for t in self.tasks):
+            return None
+        return np.stack([rows[t] for t in self.tasks])
+
+    def nbytes_stored(self) -> int:
+        return int(sum(r.nbytes_stored() for _, r in self.shards))
+
+
+def open_store(url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None,
+               split: str | None = None) -> StoreReader:
+    """A reader for a single store or a dataset of shards at ``url`` (same interface).
+
+    ``split`` (``"train"`` or ``"val"``) reads one side of a dataset's recorded split.
+    """
+    if is_dataset(url, storage_options):
+        return DatasetReader(url, storage_options, split=split)
+    if split is not None:
+        raise DatasetError(f"{url}: a single store has no recorded split; make a dataset first "
+                           f"(`raydata merge {url} -o DATASET`, then `raydata split DATASET`)")
+    return StoreReader(url, storage_options)
+
+
+def store_urls(url: str, storage_options: dict[str, Any] | None = None) -> list[str]:
+    """The stores behind ``url``: its shards for a dataset, else ``[url]`` (for per-store tools such
+    as ``raydata rays``)."""
+    if not is_dataset(url, storage_options):
+        return [url]
+    return [shard_url(url, e["path"]) for e in read_manifest(url, storage_options)["shards"]]
+
+
+# -- validation ---------------------------------------------------------------------------------------
+
+
+def validate_dataset(url: str, storage_options: dict[str, Any] | None = None, check_rays: bool = True,
+                     **checks: Any) -> list[Any]:
+    """Problems of a dataset: its manifest, each listed shard (missing: one line; else every check of
+    :func:`~raydata.store.validate_store`, prefixed by the shard), content markers and compatibility."""
+    from raydata.store.validate import Problem, validate_store
+
+    try:
+        manifest = read_manifest(url, storage_options)
+    except DatasetError as exc:
+        where = manifest_url(url)
+        return [Problem("error", where, str(exc).removeprefix(f"{where}: ").removeprefix(f"{url}: "))]
+    problems: list[Problem] = []
+    reference: tuple[dict[str, Any], str] | None = None
+    seen_sources: dict[str, str] = {}
+    for entry in manifest["shards"]:
+        where = f"{MANIFEST}: shard {entry['path']}"
+        target = shard_url(url, entry["path"])
+        try:
+            reader = StoreReader(target, storage_options)
+        except StoreError as exc:
+            missing = "no zarr store here" in str(exc)
+            problems.append(Problem("error", where,
+                                    "missing (listed in the manifest, not on storage)" if missing else str(exc)))
+            continue
+        for p in validate_store(target, storage_options, check_rays=check_rays, **checks):
+            problems.append(Problem(p.severity, f"shard {entry['path']}: {p.where}", p.message))
+        n = entry["episodes"]
+        if reader.num_episodes < n:
+            problems.append(Problem("error", where,
+                                    f"{reader.num_episodes} committed episodes, the manifest records {n}"))
+            continue
+        if entry.get("digest") and store_digest(reader, n) != entry["digest"]:
+            problems.append(Problem("error", where, "episode ends or sources differ from the manifest's digest "
+                                                    "(the shard was rewritten after it was recorded)"))
+        bad = [e for e in list(entry.get("select") or []) + list(entry.get("val", [])) if not 0 <= int(e) < n]
+        if bad:
+            problems.append(Problem("error", where, f"selected/val episode {bad[0]} outside the shard's {n} episodes"))
+        if n:
+            summary = geometry_summary(reader.info)
+            if reference is None:
+                reference = (summary, entry["path"])
+            else:
+                try:
+                    check_compatible(reference[0], summary, where, f"shard {reference[1]}")
+                except DatasetError as exc:
+                    problems.append(Problem("error", where, str(exc).removeprefix(f"{where}: ")))
+            for e in _selected(entry):
+                if 0 <= e < reader.num_episodes:
+                    source = reader.episode_sources[e]
+                    if source in seen_sources:
+                        problems.append(Problem("error", where,
+                                                f"episode {e} ({source}) is also in shard {seen_sources[source]}"))
+                    seen_sources[source] = entry["path"]
+    return problems
+
+
+def validate_any(url: str, storage_options: dict[str, Any] | None = None, check_rays: bool = True,
+                 **checks: Any) -> list[Any]:
+    """:func:`validate_dataset` for a dataset, :func:`~raydata.store.validate_store` for a store;
+    ``checks`` (``quick``, ``progress``) go to each store's validation."""
+    if is_dataset(url, storage_options):
+        return validate_dataset(url, storage_options, check_rays, **checks)
+    from raydata.store.validate import validate_store
+
+    return validate_store(url, storage_options, check_rays=check_rays, **checks)
+
+
+# -- editing ------------------------------------------------------------------------------------------
+
+
+def refresh_manifest(url: str, storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Re-read every shard's counts, geometry and stats into the manifest (after an in-place edit such
+    as ``raydata rays --patch-size``), keeping what only the manifest knows (sources, selection, split)."""
+    manifest = read_manifest(url, storage_options)
+    entries = []
+    for entry in manifest["shards"]:
+        reader = StoreReader(shard_url(url, entry["path"]), storage_options)
+        fresh = shard_entry(reader, entry["path"], entry.get("sources"))
+        fresh["episodes"], fresh["frames"] = entry["episodes"], entry.get("frames", fresh["frames"])
+        fresh["digest"] = store_digest(reader, entry["episodes"])
+        if entry["episodes"] != reader.num_episodes:
+            fresh["stats"] = entry.get("stats", {})
+        entries.append({**entry, **{k: fresh[k] for k in ("digest", "geometry", "stats", "tasks", "fps")}})
+    extra = {k: v for k, v in manifest.items() if k in ("split",)}
+    manifest = build_manifest(entries, **extra)
+    write_manifest(url, manifest, storage_options)
+    return manifest
+
+
+def recompute_dataset_rays(url: str, cameras: list[str] | None = None, patch_size: int | None = None,
+                           progress: Any = None, storage_options: dict[str, Any] | None = None) -> dict[str, int]:
+    """:func:`~raydata.store.recompute_rays` over a store, or over every shard of a dataset (then
+    the manifest's geometry is refreshed); returns frames recomputed per camera."""
+    from raydata.store.update import recompute_rays
+
+    if not is_dataset(url, storage_options):
+        return recompute_rays(url, cameras, patch_size, progress=progress, storage_options=storage_options)
+    done: dict[str, int] = {}
+    for shard in store_urls(url, storage_options):
+        for cam, n in recompute_rays(shard, cameras, patch_size, progress=progress,
+                                     storage_options=storage_options).items():
+            done[cam] = done.get(cam, 0) + n
+    refresh_manifest(url, storage_options)
+    return done
+
+
+def _inputs_entries(url: str, out: str, storage_options: dict[str, Any] | None) -> list[tuple[str, dict[str, Any]]]:
+    """(name for messages, manifest entry rebased onto a dataset at ``out``) for each store of ``url``."""
+    if is_dataset(url, storage_options):
+        return [(f"{url} shard {entry['path']}", {**entry, "path": relative_path(out, shard_url(url, entry["path"]))})
+                for entry in read_manifest(url, storage_options)["shards"]]
+    try:
+        reader = StoreReader(url, storage_options)
+    except StoreError as exc:
+        raise DatasetError(f"{url}: neither a dataset nor a store: {exc}") from None
+    return [(url, shard_entry(reader, relative_path(out, url)))]
+
+
+def _check_entries(out: str, entries: list[tuple[str, dict[str, Any]]], storage_options: dict[str, Any] | None) -> None:
+    """Refuse, by name, stores whose cameras, patch size or dimensions differ, or an episode listed twice."""
+    reference: tuple[dict[str, Any], str] | None = None
+    seen: dict[str, str] = {}
+    for name, entry in entries:
+        reader = StoreReader(shard_url(out, entry["path"]), storage_options)
+        summary = geometry_summary(reader.info)
+        if reference is None:
+            reference = (summary, name)
+        else:
+            check_compatible(reference[0], summary, name, reference[1])
+        for e in _selected(entry):
+            source = reader.episode_sources[e]
+            if source in seen:
+                raise DatasetError(f"episode {source} is in both {seen[source]} and {name}")
+            seen[source] = name
+
+
+def _refuse_existing(out: str, storage_options: dict[str, Any] | None) -> None:
+    """A new manifest goes only where a store writer could write: a new location or an empty directory
+    (never a file, a path under a file, or among a directory's files)."""
+    from raydata.store.target import STORE, check_target
+
+    if is_dataset(out, storage_options):
+        raise DatasetError(f"{out}: a dataset exists here already; choose a new output")
+    if check_target(out, storage_options) == STORE:
+        raise DatasetError(f"{out}: a store exists here; choose a new output")
+
+
+def merge(inputs: Sequence[str], out: str, storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A dataset at ``out`` referencing every shard of ``inputs`` (stores or datasets), in order.
+
+    Nothing is copied: the manifest lists the input stores (relative paths where possible). Task
+    lists are joined by name when read. Shards with other cameras, image sizes, patch sizes,
+    distortion model, dimensions or world frame are refused by name, as is an episode in two inputs.
+    """
+    if not inputs:
+        raise DatasetError("merge needs at least one input")
+    _refuse_existing(out, storage_options)
+    named = [e for url in inputs for e in _inputs_entries(url, out, storage_options)]
+    _check_entries(out, named, storage_options)
+    manifest = build_manifest([entry for _, entry in named])
+    write_manifest(out, manifest, storage_options)
+    return manifest
+
+
+def parse_episodes(text: str) -> list[int]:
+    """``"0,3,5-9"`` -> ``[0, 3, 5, 6, 7, 8, 9]``."""
+    out: list[int] = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        try:
+            if "-" in part[1:]:
+                a, b = part.split("-", 1) if not part.startswith("-") else (part, "")
+                out.extend(range(int(a), int(b) + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise DatasetError(f"--episodes: {part!r} is not an episode number or range like 5-9") from None
+    return out
+
+
+def filter_episodes(url: str, out: str, episodes: Sequence[int] | None = None, tasks: Sequence[str] | None = None,
+                    storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A dataset at ``out`` holding the chosen episodes of ``url`` (a store or dataset), by dataset
+    episode index and/or task name, as per-shard selections (nothing is copied)."""
+    if episodes is None and tasks is None:
+        raise DatasetError("filter needs --episodes or --task")
+    _refuse_existing(out, storage_options)
+    reader = open_store(url, storage_options)
+    keep = np.ones(reader.num_episodes, dtype=bool)
+    if episodes is not None:
+        bad = [e for e in episodes if not 0 <= e < reader.num_episodes]
+        if bad:
+            raise DatasetError(f"{url}: episode {bad[0]} out of range (0..{reader.num_episodes - 1})")
+        chosen = np.zeros_like(keep)
+        chosen[list(episodes)] = True
+        keep &= chosen
+    if tasks is not None:
+        unknown = [t for t in tasks if t not in reader.tasks]
+        if unknown:
+            raise DatasetError(f"{url}: no task {unknown[0]!r}; tasks are {reader.tasks}")
+        wanted = [reader.tasks.index(t) for t in tasks]
+        keep &= np.isin(reader.episode_task_index, wanted)
+    if not keep.any():
+        raise DatasetError(f"{url}: no episode matches the filter")
+    by_url = {shard_url(out, e["path"]): e for _, e in _inputs_entries(url, out, storage_options)}
+    picked: dict[str, list[int]] = {}
+    for e in np.flatnonzero(keep):
+        where, local = reader.episode_location(int(e)) if isinstance(reader, DatasetReader) else (reader.url, int(e))
+        picked.setdefault(os.path.normpath(where) if not _is_url(where) else where, []).append(local)
+    result = []
+    for target, entry in by_url.items():
+        key = os.path.normpath(target) if not _is_url(target) else target
+        if key in picked:
+            entry = {**entry, "select": sorted(picked[key])}
+            entry["val"] = [v for v in entry.get("val", []) if v in entry["select"]]
+            if not entry["val"]:
+                entry.pop("val")
+            result.append(entry)
+    manifest = build_manifest(result)
+    write_manifest(out, manifest, storage_options)
+    filtered = DatasetReader(out, storage_options)
+    keys = ["action"] + [f"state/{k}" for k in filtered.state_keys]
+    manifest["stats"] = {k: filtered.stats(k).to_dict() for k in keys}
+    manifest["frames"] = filtered.num_frames
+    write_manifest(out, manifest, storage_options)
+    return manifest
+
+
+def split(url: str, val: float, seed: int = 0, storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Record a random episode split in the dataset's manifest: ``round(val x episodes)`` validation
+    episodes (at least one, and at least one left to train on), drawn from ``seed``. Recorded per
+    shard by the shard's own episode numbers; ``open_store(url, split="train"|"val")`` reads a side."""
+    if not 0 < val < 1:
+        raise DatasetError(f"--val must be a fraction between 0 and 1 (exclusive), got {val}")
+    if not is_dataset(url, storage_options):
+        raise DatasetError(f"{url}: not a dataset; make one first (`raydata merge {url} -o DATASET`)")
+    reader = DatasetReader(url, storage_options)  # without a split: every episode, whatever was recorded
+    manifest = reader.manifest
+    n = reader.num_episodes
+    if n < 2:
+        raise DatasetError(f"{url}: {n} episode; a split needs at least 2")
+    n_val = min(max(1, round(val * n)), n - 1)
+    chosen = np.sort(np.random.default_rng(seed).permutation(n)[:n_val])
+    per_shard: dict[str, list[int]] = {}
+    for e in chosen:
+        where, local = reader.episode_location(int(e))
+        per_shard.setdefault(where, []).append(local)
+    for entry, shard in reader.shards:
+        entry.pop("val", None)
+        if shard.url in per_shard:
+            entry["val"] = sorted(per_shard[shard.url])
+    manifest["split"] = {"val_fraction": val, "seed": seed, "train_episodes": n - n_val, "val_episodes": n_val}
+    write_manifest(url, manifest, storage_options)
+    return manifest
+
+
+# -- streaming training reads ---------------------------------------------------------------------------
+
+
+class SegmentedFrames:
+    """A dataset's per-frame array for the streaming loader: one per-store batch reader per shard
+    (``make(shard_reader, path)``, e.g. :class:`raydata.train.data.StreamedFrames`), dataset frames
+    mapped to their shard's frames, so a batch is still one batched read per shard and camera.
+    Picklable when the per-shard readers are (DataLoader workers reopen their shards)."""
+
+    def __init__(self, reader: DatasetReader, path: str, make: Any) -> None:
+        used = sorted({seg[0] for seg in reader._segments})
+        self.parts = {s: make(reader.shards[s][1], path) for s in used}
+        first = self.parts[used[0]]
+        self.shape = (reader.num_frames,) + tuple(first.shape[1:])
+        self.dtype = np.dtype(first.dtype)
+        seg = np.asarray(reader._segments, dtype=np.int64).reshape(-1, 4)
+        self._shard, self._local, self._global = seg[:, 0], seg[:, 1], seg[:, 3]
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def read_into(self, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+        idx = np.asarray(idx, dtype=np.int64)
+        if len(idx) and not 0 <= int(idx.min()) <= int(idx.max()) < self.shape[0]:
+            raise IndexError(f"frames outside the dataset's 0..{self.shape[0]}")
+        seg = np.searchsorted(self._global, idx, side="right") - 1
+        shard = self._shard[seg]
+        local = self._local[seg] + idx - self._global[seg]
+        for s in np.unique(shard):
+            rows = np.flatnonzero(shard == s)
+            if len(rows) == len(idx):
+                self.parts[int(s)].read_into(local, out)
+                return out
+            part = np.empty((len(rows),) + self.shape[1:], self.dtype)
+            self.parts[int(s)].read_into(local[rows], part)
+            out[rows] = part
+        return out
+
+    def __getitem__(self, idx: Any) -> np.ndarray:
+        one = np.ndim(idx) == 0 and not isinstance(idx, slice)
+        frames = np.arange(self.shape[0])[idx] if isinstance(idx, slice) else np.atleast_1d(np.asarray(idx, np.int64))
+        out = np.empty((len(frames),) + self.shape[1:], self.dtype)
+        self.read_into(frames, out)
+        return out[0] if one else out
+
+
+def streamed_frames(reader: StoreReader, path: str, make: Any) -> Any:
+    """``make(reader, path)`` for a store; a :class:`SegmentedFrames` over its shards for a dataset."""
+    return SegmentedFrames(reader, path, make) if isinstance(reader, DatasetReader) else make(reader, path)

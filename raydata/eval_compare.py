@@ -1,0 +1,320 @@
+"""``raydata eval --compare``: the RayViT paper's Table 1 for any set of runs.
+
+Per task and run: the Default and Variant success rates, their drop, and (with the ray ablation)
+the Variant rate with the training cameras' rays; the average row over tasks; each as mean ± std
+over seeds, with the binomial standard error of the pooled rate beside it. Rollouts run in
+parallel processes (spawned: robosuite, MuJoCo's EGL context and torch do not survive a fork),
+one torch thread each, one job per (run, checkpoint, task, seed, condition). A job's episodes
+depend only on (seed, episode), so splitting the work by condition changes no result.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+EXPERT = "expert"
+# Table columns: (key, condition, ray mode, header)
+CELLS = {
+    "default": ("default", "observed", "Default"),
+    "variant": ("variant", "observed", "Variant"),
+    "variant_training_rays": ("variant", "training", "Variant, training rays"),
+}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One rollout batch: a picklable description, rebuilt into a policy inside the worker."""
+
+    run: str
+    checkpoint: str | None  # None: the task's scripted expert
+    task: str
+    seed: int
+    cell: str
+    episodes: int
+    ranges: dict[str, float]
+    max_steps: int | None = None
+    device: str | None = None
+    world_frame: str | None = None
+    expert_cameras: tuple[str, ...] = ()
+    expert_size: tuple[int, int] = (128, 128)
+
+
+def _init_worker() -> None:
+    import torch
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    torch.set_num_threads(1)  # W workers on W cores: intra-op threads would only contend
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """Evaluate one job; returns its counts (picklable)."""
+    from raydata.evaluate import ExpertPolicy, TrainedPolicy, evaluate
+    from raydata.sim.env import DEFAULT_CAMERAS
+    from raydata.sim.perturb import PerturbRanges
+
+    condition, rays, _ = CELLS[job.cell]
+    if job.checkpoint is None:
+        frame = {"world_frame": job.world_frame} if job.world_frame else {}
+        policy: Any = ExpertPolicy(job.expert_cameras or DEFAULT_CAMERAS, job.expert_size, **frame)
+    else:
+        policy = TrainedPolicy.load(job.checkpoint, device=job.device, world_frame=job.world_frame)
+    result = evaluate(policy, job.task, job.episodes, [condition], PerturbRanges(**job.ranges), job.seed,
+                      job.max_steps, rays=rays)
+    records = result.records
+    return {"job": asdict(job), "successes": sum(r.success for r in records), "episodes": len(records),
+            "mean_steps": float(np.mean([r.steps for r in records])),
+            "episode_seconds": float(sum(r.seconds for r in records))}
+
+
+def run_jobs(jobs: Sequence[Job], workers: int, on_done: Callable[[Job, dict[str, Any]], None] | None = None
+             ) -> list[dict[str, Any]]:
+    """Run ``jobs`` (in ``workers`` spawned processes when > 1); results in job order."""
+    if workers <= 1:
+        _init_worker()
+        out = []
+        for job in jobs:
+            out.append(run_job(job))
+            if on_done:
+                on_done(job, out[-1])
+        return out
+    os.environ.setdefault("MUJOCO_GL", "egl")  # children inherit the environment
+    results: dict[int, dict[str, Any]] = {}
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_init_worker) as pool:
+        futures = {pool.submit(run_job, job): i for i, job in enumerate(jobs)}
+        from concurrent.futures import as_completed
+
+        for fut in as_completed(futures):
+            i = futures[fut]
+            results[i] = fut.result()  # a worker's RaydataError re-raises here, one line at the CLI
+            if on_done:
+                on_done(jobs[i], results[i])
+    return [results[i] for i in range(len(jobs))]
+
+
+def run_names(runs: Sequence[str | Path]) -> list[str]:
+    """Table names of run folders: their folder names, with parents added until they are unique."""
+    paths = [Path(r) for r in runs]
+    depth = 1
+    while True:
+        names = ["/".join(p.resolve().parts[-depth:]) if str(p) != EXPERT else EXPERT for p in paths]
+        if len(set(names)) == len(names) or depth > 8:
+            return names
+        depth += 1
+
+
+@dataclass
+class Stat:
+    """A success rate over seeds: per-seed rates, their mean and std, and the pooled binomial SE."""
+
+    per_seed: list[float]
+    successes: int
+    episodes: int
+    mean: float = field(init=False)
+    std: float = field(init=False)
+    se: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.per_seed, dtype=float)
+        self.mean = float(a.mean())
+        self.std = float(a.std(ddof=1)) if len(a) > 1 else 0.0  # sample std over seeds
+        p = self.successes / self.episodes
+        self.se = math.sqrt(p * (1 - p) / self.episodes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mean": self.mean, "std": self.std, "se": self.se, "per_seed": self.per_seed,
+                "successes": self.successes, "episodes": self.episodes}
+
+
+def _diff(a: Stat, b: Stat) -> dict[str, Any]:
+    d = np.asarray(a.per_seed) - np.asarray(b.per_seed)
+    return {"mean": float(d.mean()), "std": float(d.std(ddof=1)) if len(d) > 1 else 0.0,
+            "se": math.sqrt(a.se ** 2 + b.se ** 2), "per_seed": d.tolist()}
+
+
+def aggregate(results: list[dict[str, Any]], runs: list[str], tasks: list[str], seeds: list[int],
+              cells: list[str]) -> dict[str, Any]:
+    """``{run: {task | "average": {cell: Stat dict, "drop": ...}}}`` from job results."""
+    counts: dict[tuple[str, str, str, int], tuple[int, int]] = {}
+    for r in results:
+        j = r["job"]
+        counts[(j["run"], j["task"], j["cell"], j["seed"])] = (r["successes"], r["episodes"])
+    table: dict[str, Any] = {}
+    for run in runs:
+        rows: dict[str, Any] = {}
+        for task in [*tasks, "average"]:
+            row: dict[str, Any] = {}
+            stats: dict[str, Stat] = {}
+            for cell in cells:
+                keys = [(run, t, cell, s) for t in (tasks if task == "average" else [task]) for s in seeds]
+                if not all(k in counts for k in keys):
+                    continue  # e.g. the ray ablation of the expert, which has no rays
+                per_seed = []
+                for s in seeds:
+                    ks = [k for k in keys if k[3] == s]
+                    per_seed.append(float(np.mean([counts[k][0] / counts[k][1] for k in ks])))
+                stats[cell] = Stat(per_seed, sum(counts[k][0] for k in keys), sum(counts[k][1] for k in keys))
+                row[cell] = stats[cell].to_dict()
+            if "default" in stats and "variant" in stats:
+                row["drop"] = _diff(stats["default"], stats["variant"])
+            if "variant" in stats and "variant_training_rays" in stats:
+                row["ray_ablation_drop"] = _diff(stats["variant"], stats["variant_training_rays"])
+            rows[task] = row
+        table[run] = rows
+    return table
+
+
+def _fmt(stat: dict[str, Any] | None, seeds: int) -> str:
+    if stat is None:
+        return "n/a"
+    text = f"{100 * stat['mean']:.1f}"
+    if seeds > 1:
+        text += f" ± {100 * stat['std']:.1f}"
+    return text + f" [{100 * stat['se']:.1f}]"
+
+
+def markdown(report: dict[str, Any]) -> str:
+    cells, seeds = report["cells"], len(report["seeds"])
+    headers = [CELLS[c][2] for c in cells if c != "variant_training_rays"] + ["Drop"]
+    ablation = "variant_training_rays" in cells
+    if ablation:
+        headers += [CELLS["variant_training_rays"][2], "Variant − ablation"]
+    lines = [
+        f"Success rate (%) over {report['episodes']} episodes per task, condition and seed; seeds "
+        f"{', '.join(map(str, report['seeds']))}. Cells: mean" + (" ± std over seeds" if seeds > 1 else "")
+        + " [binomial standard error of the pooled rate]. Drop = Default − Variant.",
+        "",
+        "| Task | Run | " + " | ".join(headers) + " |",
+        "|" + "---|" * (len(headers) + 2),
+    ]
+    for task in [*report["tasks"], "average"]:
+        for run in report["runs"]:
+            row = report["table"][run][task]
+            vals = [_fmt(row.get(c), seeds) for c in cells if c != "variant_training_rays"] + [_fmt(row.get("drop"), seeds)]
+            if ablation:
+                vals += [_fmt(row.get("variant_training_rays"), seeds), _fmt(row.get("ray_ablation_drop"), seeds)]
+            name = "**Average**" if task == "average" else task
+            lines.append(f"| {name} | {run} | " + " | ".join(vals) + " |")
+    if report.get("selected"):
+        lines += ["", "Checkpoints: " + "; ".join(f"{r}: {Path(p).name}" for r, p in report["selected"].items())]
+    return "\n".join(lines) + "\n"
+
+
+def bar_chart(report: dict[str, Any], out: Path) -> Path:
+    """Grouped bars: one panel per task (and the average), one group per run, one bar per column;
+    error bars are the std over seeds (several seeds) or the binomial standard error (one)."""
+    from raydata.viz import new_figure, save_figure
+
+    groups = [*report["tasks"], "average"]
+    cells, runs = report["cells"], report["runs"]
+    fig = new_figure(((1.2 + 0.3 * len(runs) * len(cells)) * len(groups), 3.4))
+    colors = {"default": "tab:blue", "variant": "tab:orange", "variant_training_rays": "tab:gray"}
+    width = 0.8 / len(cells)
+    for g, task in enumerate(groups):
+        ax = fig.add_subplot(1, len(groups), g + 1)
+        for k, cell in enumerate(cells):
+            xs, ys, errs = [], [], []
+            for i, run in enumerate(runs):
+                stat = report["table"][run][task].get(cell)
+                if stat is None:
+                    continue
+                xs.append(i + (k - (len(cells) - 1) / 2) * width)
+                ys.append(100 * stat["mean"])
+                errs.append(100 * (stat["std"] if len(report["seeds"]) > 1 else stat["se"]))
+            ax.bar(xs, ys, width, yerr=errs, capsize=2, color=colors[cell], label=CELLS[cell][2])
+        ax.set_xticks(range(len(runs)), runs, rotation=30, ha="right", fontsize=7)
+        ax.set_ylim(0, 105)
+        ax.set_title("Average" if task == "average" else task, fontsize=9)
+        if g == 0:
+            ax.set_ylabel("success rate (%)")
+            ax.legend(fontsize=7, loc="upper right")
+    fig.suptitle(f"{report['episodes']} episodes x {len(report['seeds'])} seed(s) per bar", fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, out)
+
+
+def compare(runs: Sequence[str | Path], tasks: Sequence[str], seeds: Sequence[int], episodes: int, out: Path,
+            ranges: dict[str, float], workers: int = 1, select: str = "last", rays: Sequence[str] = ("observed",),
+            max_steps: int | None = None, device: str | None = None, world_frame: str | None = None,
+            expert_cameras: Sequence[str] = (), expert_size: tuple[int, int] = (128, 128),
+            on_done: Callable[[Job, dict[str, Any]], None] | None = None,
+            on_plan: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Evaluate every run (a run folder, a ``.pt`` file, or ``"expert"``) and write ``table.md``,
+    ``table.json`` and ``table.png`` under ``out``. ``select`` picks each run's checkpoint as in
+    :func:`raydata.evaluate.select_checkpoints`; ``best-of`` first evaluates Default for every kept
+    checkpoint (all tasks and seeds) and keeps :func:`raydata.evaluate.best_of`'s pick, whose
+    Default results are then reused. ``on_plan(n)`` is told each batch's number of jobs."""
+    from raydata.evaluate import EvalError, best_of, select_checkpoints
+    from raydata.sim.tasks import get_task
+
+    for t in tasks:
+        get_task(t, need_expert=False)
+    unknown = [r for r in rays if r not in ("observed", "training")]
+    if unknown:
+        raise EvalError(f"--rays {unknown}: choose observed, training")
+    names = run_names(runs)
+    if len(set(names)) != len(names):
+        raise EvalError(f"runs {list(runs)} do not have distinct names")
+    cells = ["default", "variant"] + (["variant_training_rays"] if "training" in rays else [])
+    candidates = {n: (None if str(r) == EXPERT else select_checkpoints(r, select)) for n, r in zip(names, runs)}
+    common = dict(episodes=episodes, ranges=dict(ranges), max_steps=max_steps, device=device, world_frame=world_frame,
+                  expert_cameras=tuple(expert_cameras), expert_size=tuple(expert_size))
+
+    def jobs_for(run: str, ckpt: Path | None, cell_names: list[str]) -> list[Job]:
+        return [Job(run, None if ckpt is None else str(ckpt), t, s, c, **common)
+                for t in tasks for s in seeds for c in cell_names]
+
+    results: list[dict[str, Any]] = []
+    selected: dict[str, str] = {}
+    selection: dict[str, dict[str, float]] = {}
+    # Pass 1 (best-of with several kept checkpoints): Default of each candidate.
+    first = [j for n, c in candidates.items() if c is not None and len(c) > 1 for ck in c for j in jobs_for(n, ck, ["default"])]
+    if first:
+        if on_plan:
+            on_plan(len(first))
+        done = run_jobs(first, workers, on_done)
+        for n, c in candidates.items():
+            if c is None or len(c) == 1:
+                continue
+            rates = {}
+            for ck in c:
+                mine = [r for r in done if r["job"]["run"] == n and r["job"]["checkpoint"] == str(ck)]
+                rates[ck] = sum(r["successes"] for r in mine) / sum(r["episodes"] for r in mine)
+            best = best_of(rates)
+            selection[n] = {str(k): v for k, v in rates.items()}
+            candidates[n] = [best]
+            results += [r for r in done if r["job"]["checkpoint"] == str(best)]
+    second: list[Job] = []
+    for n, c in candidates.items():
+        ckpt = None if c is None else c[0]
+        if ckpt is not None:
+            selected[n] = str(ckpt)
+        wanted = [x for x in cells if not (ckpt is None and x == "variant_training_rays")]  # the expert has no rays
+        if n in selection:
+            wanted = [x for x in wanted if x != "default"]
+        second += jobs_for(n, ckpt, wanted)
+    if on_plan:
+        on_plan(len(second))
+    results += run_jobs(second, workers, on_done)
+
+    report: dict[str, Any] = {
+        "runs": names, "tasks": list(tasks), "seeds": list(seeds), "episodes": episodes, "cells": cells,
+        "ranges": dict(ranges), "select": select, "selected": selected, "selection": selection,
+        "selection_rule": "best-of: highest Default success rate over all tasks and seeds; ties go to the later epoch",
+        "table": aggregate(results, names, list(tasks), list(seeds), cells),
+        "jobs": results,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(markdown(report))
+    (out / "table.json").write_text(json.dumps(report, indent=2))
+    report["figure"] = str(bar_chart(report, out / "table.png"))
+    report["markdown"] = str(out / "table.md")
+    return report

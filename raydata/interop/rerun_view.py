@@ -1,0 +1,122 @@
+"""One episode of a store as a rerun recording (``.rrd``), for the rerun viewer.
+
+Entities (world = the store's world frame, e.g. the robot base; z up as robosuite and ROS have it):
+
+    world                          ViewCoordinates RIGHT_HAND_Z_UP, static
+    world/axes                     the world frame's x y z arrows, static
+    world/cameras/<cam>            Transform3D from cam_from_world, every frame (child-from-parent)
+    world/cameras/<cam>/image      Pinhole (K of the stored image, resolution, camera_xyz RDF = OpenCV
+                                   axes) and the rgb frames
+    rays/<cam>                     the patch-pooled ray directions coloured as (d + 1) / 2
+    action/<name>, state/<key>/<name>   Scalars series
+
+Timelines: ``frame`` (index within the episode) and ``time`` (seconds since the episode's first
+frame). Uncalibrated cameras get images only. rerun's Pinhole has no lens distortion: for a camera
+with distortion the overlay of 3D content on the image is approximate.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from raydata.dataset import open_store
+from raydata.interop import InteropError
+from raydata.optional import require_package
+from raydata.store import StoreReader
+from raydata.store import format as fmt
+from raydata.viz import ray_map_rgb
+
+BLOCK = 64  # frames read from the store at a time
+
+
+def _names(reader: StoreReader, section: dict[str, Any], dim: int) -> list[str]:
+    names = section.get("names")
+    return [str(n) for n in names] if names and len(names) == dim else [str(i) for i in range(dim)]
+
+
+def _entity(name: str) -> str:
+    """An entity path part: rerun splits paths at '/', so it may not appear inside a name."""
+    return name.replace("/", "_").strip() or "_"
+
+
+def write_rrd(url: str | os.PathLike[str], out: str | os.PathLike[str], episode: int = 0,
+              on_progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Write ``episode`` of the store at ``url`` to the rerun recording ``out``; returns a summary."""
+    require_package("rerun", "viz", "writing rerun recordings")  # one line naming the extra if absent
+    import rerun as rr
+
+    reader = open_store(str(url))
+    if not 0 <= episode < reader.num_episodes:
+        raise InteropError(f"{reader.url}: no episode {episode} (the store has {reader.num_episodes})")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    start, stop = reader.episode_range(episode)
+    n = stop - start
+    rec = rr.RecordingStream("raydata", recording_id=f"{Path(reader.url).name}#episode_{episode}")
+    tmp = out.with_name(f".{out.name}.partial")
+    rec.save(str(tmp))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.log("world/axes", rr.Arrows3D(origins=np.zeros((3, 3)), vectors=np.eye(3) * 0.1,
+                                      colors=[[230, 40, 40], [40, 200, 40], [40, 90, 230]], labels=["x", "y", "z"]),
+            static=True)
+    ts = np.asarray(reader.lowdim(fmt.TIMESTAMP)[start:stop], dtype=np.int64)
+    seconds = (ts - ts[0]) / 1e9
+    frame_col = rr.TimeColumn("frame", sequence=np.arange(n))
+    time_col = rr.TimeColumn("time", duration=seconds)
+    action = reader.lowdim(fmt.ACTION)[start:stop]
+    action_names = _names(reader, reader.info.get("action", {}), action.shape[1])
+    series = {f"action/{_entity(nm)}": action[:, i] for i, nm in enumerate(action_names)}
+    for key in reader.state_keys:
+        values = reader.lowdim(fmt.state_array(key))[start:stop]
+        for i, nm in enumerate(_names(reader, reader.info["state"][key], values.shape[1])):
+            series[f"state/{_entity(key)}/{_entity(nm)}"] = values[:, i]
+    for path, values in series.items():
+        rec.send_columns(path, indexes=[frame_col, time_col],
+                         columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
+    cams = {}
+    for cam, c in reader.cameras.items():
+        base = f"world/cameras/{_entity(cam)}"
+        cams[cam] = base
+        if c.get("has_extrinsics"):
+            poses = reader.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop]
+            rec.send_columns(base, indexes=[frame_col, time_col], columns=rr.Transform3D.columns(
+                translation=poses[:, :3, 3], mat3x3=poses[:, :3, :3],
+                relation=[rr.TransformRelation.ChildFromParent] * n))
+        if c.get("has_intrinsics"):
+            K = reader.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop]
+            static = bool(np.all(K[0] == K))
+            if static:
+                rec.log(f"{base}/image", rr.Pinhole(image_from_camera=K[0], resolution=[c["width"], c["height"]],
+                                                    camera_xyz=rr.ViewCoordinates.RDF), static=True)
+            else:
+                for i in range(n):
+                    rec.set_time("frame", sequence=i)
+                    rec.set_time("time", duration=float(seconds[i]))
+                    rec.log(f"{base}/image", rr.Pinhole(image_from_camera=K[i], resolution=[c["width"], c["height"]],
+                                                        camera_xyz=rr.ViewCoordinates.RDF))
+    done = 0
+    for a in range(start, stop, BLOCK):
+        b = min(a + BLOCK, stop)
+        for cam, c in reader.cameras.items():
+            rgb = reader.read(fmt.camera_array(cam, "rgb"), a, b)
+            rays = reader.rays(cam, a, b) if c.get("calibrated") else None
+            for i in range(b - a):
+                f = a - start + i
+                rec.set_time("frame", sequence=f)
+                rec.set_time("time", duration=float(seconds[f]))
+                rec.log(f"{cams[cam]}/image", rr.Image(rgb[i]))
+                if rays is not None:
+                    rec.log(f"rays/{_entity(cam)}", rr.Image(ray_map_rgb(rays[i])))
+        done = b - start
+        if on_progress is not None:
+            on_progress(done, n)
+    rec.flush()
+    rec.disconnect()
+    os.replace(tmp, out)
+    return {"out": str(out), "episode": episode, "frames": n, "cameras": {c: p for c, p in cams.items()},
+            "series": sorted(series)}

@@ -1,0 +1,116 @@
+"""Training checkpoints that cannot run code when loaded.
+
+A checkpoint is a ``torch.save`` of tensors and plain containers only (dicts, lists, tuples, str,
+int, float, bool, None): model / EMA / optimiser state dicts, the step, RNG states and the resolved
+config and rollout metadata as plain data. It is loaded with ``torch.load(weights_only=True)``,
+whose unpickler refuses every other object, so a crafted ``.pt`` file (``__reduce__`` payloads) is
+rejected instead of executed. NumPy arrays (the task-embedding table, NumPy's RNG state) are stored
+as tensors and turned back on load.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from raydata.errors import RaydataError
+
+FORMAT = "raydata-checkpoint"
+VERSION = 1
+
+
+class CheckpointError(RaydataError):
+    """A checkpoint file that is missing, unreadable, hostile or not a raydata checkpoint."""
+
+
+def _plain_numpy_state(state: tuple[Any, ...]) -> dict[str, Any]:
+    name, keys, pos, has_gauss, cached = state
+    return {"name": name, "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
+
+
+def _numpy_state(plain: dict[str, Any]) -> tuple[Any, ...]:
+    return (plain["name"], plain["keys"].numpy().astype(np.uint32), plain["pos"], plain["has_gauss"],
+            plain["cached_gaussian"])
+
+
+def _saveable(value: Any) -> Any:
+    """``value`` with NumPy arrays / scalars turned into tensors / Python numbers, recursively."""
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(value))
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {k: _saveable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_saveable(v) for v in value)
+    return value
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` atomically (temp file + rename: a kill mid-save keeps the previous file).
+
+    ``payload["rng"]["numpy"]``, if present, is NumPy's legacy ``get_state()`` tuple.
+    """
+    path = Path(path)
+    data = dict(payload)
+    rng = data.get("rng")
+    if isinstance(rng, dict) and "numpy" in rng:
+        data["rng"] = {**rng, "numpy": _plain_numpy_state(rng["numpy"])}
+    data = _saveable(data)
+    data["format"], data["version"] = FORMAT, VERSION
+    tmp = path.with_suffix(".tmp")
+    torch.save(data, tmp)
+    os.replace(tmp, path)
+
+
+def safe_torch_load(path: str | Path, what: str = "file") -> Any:
+    """``torch.load(path, weights_only=True)`` with every failure as one :class:`CheckpointError` line.
+
+    ``weights_only=True`` makes torch's unpickler refuse any global other than tensors, storages and
+    plain containers, so a hostile file is refused before any of its code can run.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: {what} not found")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # weights_only's unpickler names the global it refused: that is the foreign or hostile object.
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        why = next((line for line in lines if "GLOBAL" in line or "Unsupported" in line), lines[0] if lines else "")
+        raise CheckpointError(f"{path}: refused to load this {what}: it holds objects other than tensors and plain "
+                              f"data (a foreign or hostile file): {why[:200]}") from None
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError, AttributeError,
+            IndexError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: not a readable {what} (truncated or corrupt): {first}") from None
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint`, refusing anything that is not plain data.
+
+    Raises :class:`CheckpointError` (one line naming the file) for a missing, truncated, garbage or
+    hostile file, or one of another program.
+    """
+    data = safe_torch_load(path, "checkpoint")
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a raydata checkpoint (no 'format': '{FORMAT}' entry)")
+    if data.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {data.get('version')}, this raydata reads {VERSION}")
+    missing = [k for k in ("model", "config", "meta") if k not in data]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {missing}")
+    rng = data.get("rng")
+    if isinstance(rng, dict) and isinstance(rng.get("numpy"), dict):
+        data["rng"] = {**rng, "numpy": _numpy_state(rng["numpy"])}
+    meta = data["meta"]
+    if isinstance(meta, dict) and isinstance(meta.get("task_embedding"), torch.Tensor):
+        meta["task_embedding"] = meta["task_embedding"].numpy()
+    return data

@@ -1,0 +1,103 @@
+"""The one list of encoder names (timm's ``register_model`` / ``list_models`` style).
+
+Config validation, the ``--encoder`` choices and :func:`raydata.train.encoder.build_encoder` all read
+this registry. Built-in encoders are switches of :class:`raydata.train.encoder.ViewEncoder`; a third
+party registers either another combination of switches or its own module::
+
+    from raydata.train.registry import register_encoder
+
+    @register_encoder("my-encoder", uses_rays=True, description="...")
+    def build(cfg, image_size, num_views):      # -> nn.Module, see EncoderSpec.build
+        ...
+
+or through the ``raydata.encoders`` entry-point group (the entry point is imported, and registers
+itself, the first time the registry is listed). This module imports no torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from typing import Any, Callable
+
+from raydata.train.config import ConfigError
+
+
+@dataclass(frozen=True)
+class EncoderSpec:
+    """What an encoder name switches on.
+
+    ``ray_cls``: the class token is replaced by a ray-conditioned one (gated cross-attention over ray
+    patch features). ``ray_patches``: ray patch features are added to the patch tokens before block 1.
+    ``late_rays``: a ray token (ray patch features, mean-pooled) is concatenated with the final class
+    token and projected back to the width (CamPose's late fusion). ``build(cfg, image_size,
+    num_views)``, when given, builds a custom module instead of :class:`ViewEncoder`; it must take
+    ``(images (B, V, H, W, 3) uint8, rays (B, V, h, w, 6) | None)`` and return an
+    :class:`raydata.train.encoder.EncoderOutput`, and expose ``dim``, ``uses_rays``, ``weights_info``
+    and ``param_counts()``.
+    """
+
+    ray_cls: bool = False
+    ray_patches: bool = False
+    late_rays: bool = False
+    description: str = ""
+    build: Callable[..., Any] | None = None
+    custom_uses_rays: bool = False
+
+    @property
+    def uses_rays(self) -> bool:
+        return self.ray_cls or self.ray_patches or self.late_rays or self.custom_uses_rays
+
+
+_REGISTRY: dict[str, EncoderSpec] = {}
+_plugins_loaded = False
+
+
+def register_encoder(name: str, spec: EncoderSpec | None = None, *, uses_rays: bool = False,
+                     description: str = "") -> Any:
+    """Register ``spec`` under ``name``; without ``spec``, a decorator registering a builder function.
+
+    Re-registering a name replaces it (a plugin may override a built-in deliberately).
+    """
+    if spec is not None:
+        _REGISTRY[name] = spec
+        return spec
+
+    def decorator(build: Callable[..., Any]) -> Callable[..., Any]:
+        _REGISTRY[name] = EncoderSpec(description=description or (build.__doc__ or "").strip().split("\n")[0],
+                                      build=build, custom_uses_rays=uses_rays)
+        return build
+
+    return decorator
+
+
+def _load_plugins() -> None:
+    global _plugins_loaded
+    if _plugins_loaded:
+        return
+    _plugins_loaded = True
+    for ep in entry_points(group="raydata.encoders"):
+        ep.load()
+
+
+def list_encoders() -> list[str]:
+    """Registered encoder names, built-ins first."""
+    _load_plugins()
+    return list(_REGISTRY)
+
+
+def get_encoder_spec(name: str) -> EncoderSpec:
+    _load_plugins()
+    if name not in _REGISTRY:
+        raise ConfigError(f"encoder {name!r}: choose one of {', '.join(_REGISTRY)}")
+    return _REGISTRY[name]
+
+
+register_encoder("rayvit", EncoderSpec(ray_cls=True, ray_patches=True,
+                                       description="ray class token + ray patch features added before block 1"))
+register_encoder("rayvit-cls", EncoderSpec(ray_cls=True, description="ray-conditioned class token only"))
+register_encoder("rgb", EncoderSpec(description="plain backbone, no rays"))
+register_encoder("campose", EncoderSpec(late_rays=True, description=(
+    "CamPose baseline (Jiang et al. 2025): plain backbone; a ray token fused late with its class token")))
+
+__all__ = ["EncoderSpec", "get_encoder_spec", "list_encoders", "register_encoder"]
