@@ -78,7 +78,8 @@ class ConvertOptions:
             raise ConversionError("perturbation must be a PerturbRequest or None, got "
                                   f"{type(self.perturbation).__name__}")
         # NaN, inf or 1e12 Hz would build an unallocatable clock; 100000x100000 an unallocatable image.
-        problem = (fps_problem(self.fps) if self.fps is not None else None) or size_problem(self.size)
+        problem = ((fps_problem(self.fps) if self.fps is not None else None)
+                   or size_problem(self.size, self.patch_size))
         if problem:
             raise ConversionError(problem)
 

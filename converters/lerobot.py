@@ -98,7 +98,7 @@ class LeRobotDataset:
         if self.version not in SUPPORTED:
             raise ConversionError(f"{self.root / INFO}: codebase_version {self.version!r} is not supported "
                                   f"(supported: {', '.join(SUPPORTED)})")
-        fps = self.info.get("fps")
+        fps: Any = self.info.get("fps")  # a JSON value: fps_problem says what is wrong with it
         problem = fps_problem(fps)
         if problem is not None:
             raise ConversionError(f"{self.root / INFO}: fps: {problem}")

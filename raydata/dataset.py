@@ -656,18 +656,34 @@ def merge(inputs: Sequence[str], out: str, storage_options: dict[str, Any] | Non
     return manifest
 
 
-def parse_episodes(text: str) -> list[int]:
-    """``"0,3,5-9"`` -> ``[0, 3, 5, 6, 7, 8, 9]``."""
+#: More episodes than one selection can name: a range beyond it is a typo, not a dataset.
+MAX_SELECTED_EPISODES = 10_000_000
+
+
+def parse_episodes(text: str, count: int | None = None) -> list[int]:
+    """``"0,3,5-9"`` -> ``[0, 3, 5, 6, 7, 8, 9]``.
+
+    Ranges are checked before they are expanded: an empty one (``9-5``) is refused, and so is one
+    reaching past ``count - 1`` when ``count`` (the episodes there are) is given, or spanning more
+    than :data:`MAX_SELECTED_EPISODES`, so ``0-99999999999`` is one line, not a list of that length.
+    """
     out: list[int] = []
     for part in filter(None, (p.strip() for p in text.split(","))):
         try:
             if "-" in part[1:]:
                 a, b = part.split("-", 1) if not part.startswith("-") else (part, "")
-                out.extend(range(int(a), int(b) + 1))
+                lo, hi = int(a), int(b)
             else:
-                out.append(int(part))
+                lo = hi = int(part)
         except ValueError:
             raise DatasetError(f"--episodes: {part!r} is not an episode number or range like 5-9") from None
+        if hi < lo:
+            raise DatasetError(f"--episodes: {part!r} is an empty range (write it low-high, like {hi}-{lo})")
+        if count is not None and not (lo >= 0 and hi < count):
+            raise DatasetError(f"--episodes: {part!r} is out of range (there are episodes 0..{count - 1})")
+        if hi - lo >= MAX_SELECTED_EPISODES:
+            raise DatasetError(f"--episodes: {part!r} spans more than {MAX_SELECTED_EPISODES:,} episodes")
+        out.extend(range(lo, hi + 1))
     return out
 
 
@@ -725,6 +741,8 @@ def split(url: str, val: float, seed: int = 0, storage_options: dict[str, Any] |
     shard by the shard's own episode numbers; ``open_store(url, split="train"|"val")`` reads a side."""
     if not 0 < val < 1:
         raise DatasetError(f"--val must be a fraction between 0 and 1 (exclusive), got {val}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise DatasetError(f"--seed must be a non-negative integer, got {seed!r}")
     if not is_dataset(url, storage_options):
         raise DatasetError(f"{url}: not a dataset; make one first (`raydata merge {url} -o DATASET`)")
     reader = DatasetReader(url, storage_options)  # without a split: every episode, whatever was recorded

@@ -20,8 +20,10 @@ MIN_KEPT_FRACTION = 0.5
 MAX_UPSCALE = 2.0
 
 
-def size_problem(size: tuple[int, int] | None) -> str | None:
-    """Why ``size = (H, W)`` cannot be a stored image size (``None`` if it can)."""
+def size_problem(size: object, patch_size: int | None = None) -> str | None:
+    """Why ``size = (H, W)`` cannot be a stored image size (``None`` if it can); with ``patch_size``,
+    also when the ray-map patches do not tile it (checked before any input is read, as every
+    recording or demo would otherwise fail alike after its work was done)."""
     if size is None:
         return None
     if (not isinstance(size, (tuple, list)) or len(size) != 2
@@ -29,6 +31,9 @@ def size_problem(size: tuple[int, int] | None) -> str | None:
         return f"image size must be (height, width) integers, got {size!r}"
     if not all(0 < v <= MAX_IMAGE_SIDE for v in size):
         return f"image size {size[0]}x{size[1]}: each side must be between 1 and {MAX_IMAGE_SIDE} pixels"
+    if patch_size is not None and (size[0] % patch_size or size[1] % patch_size):
+        return (f"image size {size[0]}x{size[1]} is not divisible by patch size {patch_size}; "
+                "pick a --size that is a multiple of --patch-size")
     return None
 
 

@@ -29,7 +29,7 @@ MAX_FPS = 1000.0
 MAX_CLOCK_TICKS = 10_000_000
 
 
-def fps_problem(fps: float) -> str | None:
+def fps_problem(fps: object) -> str | None:
     """Why ``fps`` cannot be a frame rate (``None`` if it can): it must be finite, > 0 and <= :data:`MAX_FPS`."""
     if isinstance(fps, bool) or not isinstance(fps, (int, float, np.floating, np.integer)):
         return f"frame rate must be a number, got {fps!r}"

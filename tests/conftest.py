@@ -7,7 +7,8 @@ pyproject.toml puts ``tests`` on pytest's ``pythonpath``.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -40,3 +41,25 @@ def corpus_path() -> Callable[[str], Path]:
 def store_url(tmp_path: Path) -> str:
     """A fresh local store path."""
     return str(tmp_path / "store.zarr")
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    """One torch thread per test where a test module uses torch: small CPU ops on a shared 2-core
+    machine are far faster without OpenMP thread contention (tests without torch never import it)."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """A trainer store: 2 episodes x 24 frames, 3 cameras (one eye-in-hand) at 32x32, 2x2 ray patches per view."""
+    from raydata.train.synthetic import make_store
+
+    return str(make_store(tmp_path_factory.mktemp("train") / "synthetic.zarr", episodes=2, frames=24, size=32))

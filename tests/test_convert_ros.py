@@ -339,7 +339,8 @@ def test_corpus_real_intrinsics(tmp_path: Path, rel: str, size: tuple[int, int],
                                 corpus_path: Callable[[str], Path]) -> None:
     path = corpus_path(rel)
     out = str(tmp_path / "o.zarr")
-    summary = convert([path], out, ConvertOptions(size=size))
+    # patch 8: 360 rows are not a multiple of 16, and a size the patches do not tile is refused
+    summary = convert([path], out, ConvertOptions(size=size, patch_size=8))
     assert not summary.failed, summary.failed[0].error
     r = StoreReader(out)
     got = r.lowdim(fmt.camera_array(camera, "intrinsics"))[0]

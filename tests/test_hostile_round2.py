@@ -249,3 +249,85 @@ class TestCameraCodecNames:
         if as_json:
             summary = json.loads(result.stdout[result.stdout.index("{"):])
             assert any("frnt" in w for w in summary["warnings"])
+
+
+class TestEpisodeSelections:
+    """``--episodes 0-99999999999`` built the whole list (MemoryError traceback after eating the
+    machine's memory); ``3-1`` or ``,`` exported an empty robomimic file with exit 0. Ranges are
+    checked before they are expanded, and a selection of nothing is refused."""
+
+    CASES = {"huge": "0-99999999999", "reversed": "3-1", "nothing": ",", "past-the-end": "0-7"}
+
+    @pytest.mark.parametrize("spec", list(CASES))
+    @pytest.mark.parametrize("command", ["export-robomimic", "export-dp", "filter"])
+    def test_refused_in_one_line(self, tmp_path: Path, command: str, spec: str) -> None:
+        src = write_sim_like_store(tmp_path / "s.zarr", episodes=2, T=4)
+        if command == "filter":
+            if spec == "nothing":
+                pytest.skip("filter of nothing is refused as 'no episode matches' already")
+            args = ["filter", str(src), "-o", str(tmp_path / "out")]
+        else:
+            fmt_name = "robomimic" if command == "export-robomimic" else "diffusion-policy"
+            args = ["export", str(src), "--format", fmt_name, "-o", str(tmp_path / "out")]
+        code, out, exc = _invoke([*args, "--episodes", self.CASES[spec]])
+        assert exc is None and code == 1, out
+        assert self.CASES[spec] in out or "out of range" in out
+        assert not (tmp_path / "out").exists()
+
+
+class TestSeeds:
+    """``--seed -1`` (or 2**32) reached numpy's seeding as a ValueError traceback (``sim collect``,
+    ``split``); every --seed is a click range now."""
+
+    @pytest.mark.parametrize("seed", ["-1", str(2**32)])
+    @pytest.mark.parametrize("command", [["sim", "collect", "Lift", "--episodes", "1", "-o", "x.zarr"],
+                                         ["demo", "-o", "demo"], ["split", "ds", "--val", "0.5"],
+                                         ["convert", "rec.mcap", "-o", "x.zarr", "--perturb"]])
+    def test_out_of_range_seed_is_a_usage_error(self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                command: list[str], seed: str) -> None:
+        monkeypatch.chdir(tmp_path)
+        code, out, exc = _invoke([*command, "--seed", seed])
+        assert exc is None and code == 2, out
+        assert "--seed" in out and "4294967295" in out
+        assert list(tmp_path.iterdir()) == []
+
+
+class TestUrlOutputs:
+    """``export/sheet/view -o s3://bucket/x`` wrote a local folder named ``s3:`` and said it had
+    written the URL; these commands write local files only and say so."""
+
+    @pytest.mark.parametrize("command", ["export-lerobot", "export-robomimic", "export-dp", "sheet", "view"])
+    def test_refused_and_no_local_folder(self, store: Path, tmp_path: Path, command: str,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch.chdir(tmp_path)
+        code, out, exc = _invoke([*TestOutputTargets.COMMANDS[command](str(store)), "-o", "s3://bucket/out.png"])
+        assert exc is None and code == 1, out
+        assert "local" in out
+        assert list(tmp_path.iterdir()) == []
+
+
+class TestSizeAgainstPatch:
+    """``--size 33x32`` with patch size 16 failed every recording alike, each after its pass 1 (and
+    ``demo`` left ``demo.hdf5`` behind): refused once, before any input is read or output made."""
+
+    @pytest.mark.parametrize("command", ["convert", "sim-collect", "demo"])
+    def test_refused_once_before_anything(self, tmp_path: Path, command: str,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch.chdir(tmp_path)
+        if command == "convert":
+            (tmp_path / "recs").mkdir()
+            for name in ("a", "b"):
+                F.write_recording("ros2_mcap", tmp_path / "recs", name)
+            args = ["convert", "recs", "-o", "out.zarr"]
+        elif command == "sim-collect":
+            pytest.importorskip("robosuite")
+            args = ["sim", "collect", "Lift", "--episodes", "1", "-o", "out.zarr"]
+        else:
+            pytest.importorskip("robosuite")
+            args = ["demo", "-o", "out", "--episodes", "1"]
+        before = _snapshot(tmp_path)
+        code, out, exc = _invoke([*args, "--size", "33x32"])
+        assert exc is None and code == 1, out
+        assert "33x32" in out and "patch size 16" in out
+        assert not any(line.startswith("failed ") for line in out.splitlines())
+        assert _snapshot(tmp_path) == before

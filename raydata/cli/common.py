@@ -130,6 +130,8 @@ def joined_names(ctx: click.Context, param: click.Parameter, values: tuple[list[
 
 #: A positive count: ``--episodes``, ``--workers``, ``--patch-size``, ``--stride``.
 POSITIVE = click.IntRange(min=1)
+#: Every --seed: numpy seeds (and robosuite's global np.random.seed([seed, k])) take 0 .. 2**32 - 1.
+SEED = click.IntRange(0, 2**32 - 1)
 
 
 class PositiveFloat(click.ParamType):

@@ -14,6 +14,7 @@ from converters import ConvertOptions, Source, converter_for
 from raydata.cli.common import (
     NAMES,
     POSITIVE,
+    SEED,
     console,
     console_err,
     image_codec_options,
@@ -58,7 +59,7 @@ from raydata.store.group import check_reachable
               help="Tries again for a shard task whose worker died or failed.")
 @click.option("--perturb", is_flag=True, help="Simulator demos: re-render with perturbed static cameras (a Variant).")
 @perturb_range_options
-@click.option("--seed", type=int, default=0, show_default=True, help="--perturb seed (demo N draws from (seed, N)).")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="--perturb seed (demo N draws from (seed, N)).")
 @image_codec_options()
 @storage_options_option
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")

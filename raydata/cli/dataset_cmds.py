@@ -6,7 +6,7 @@ from typing import Any
 
 import click
 
-from raydata.cli.common import console, print_json, storage_options_option
+from raydata.cli.common import SEED, console, print_json, storage_options_option
 from raydata.dataset import filter_episodes, parse_episodes
 from raydata.dataset import merge as merge_datasets
 from raydata.dataset import split as split_dataset
@@ -39,7 +39,8 @@ def merge(inputs: tuple[str, ...], out: str, as_json: bool, storage_options: dic
 @click.argument("dataset")
 @click.option("--val", type=click.FloatRange(0, 1, min_open=True, max_open=True), required=True,
               help="Fraction of episodes for validation.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the random episode choice.")
+@click.option("--seed", type=SEED, default=0, show_default=True,
+              help="Seed of the random episode choice.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @storage_options_option
 def split(dataset: str, val: float, seed: int, as_json: bool, storage_options: dict[str, Any]) -> None:

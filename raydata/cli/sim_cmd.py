@@ -10,6 +10,7 @@ import click
 from raydata.cli.common import (
     NAMES,
     POSITIVE,
+    SEED,
     console,
     image_codec_options,
     parse_size,
@@ -36,7 +37,7 @@ def sim() -> None:
 @click.option("--cameras", type=NAMES,
               help="Comma-separated MuJoCo camera names [default: agentview,sideview,robot0_eye_in_hand].")
 @click.option("--size", default="128x128", show_default=True, help="Rendered image size HxW.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of placements and perturbations.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Seed of placements and perturbations.")
 @click.option("--hdf5", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write robomimic-compatible HDF5 here (appended to; demos not in the store are dropped).")
 @click.option("--perturb", is_flag=True,
@@ -104,7 +105,7 @@ def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size:
               help="Folder for demo.zarr, demo.hdf5 and contact_sheet.png.")
 @click.option("--episodes", type=POSITIVE, default=2, show_default=True, help="Scripted Lift demos to collect.")
 @click.option("--size", default="128x128", show_default=True, help="Rendered image size HxW.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=SEED, default=0, show_default=True)
 @image_codec_options(with_camera_codecs=False)
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def demo(out_dir: Path, episodes: int, size: str, seed: int, image_codec: str, jpeg_quality: int,

@@ -80,7 +80,9 @@ def parse_episodes(spec: str | None, total: int) -> list[int]:
         return list(range(total))
     from raydata.dataset import parse_episodes as parse
 
-    out = parse(spec)
+    out = parse(spec, total)
+    if not out:
+        raise InteropError(f"--episodes {spec!r}: selects no episode")
     bad = [e for e in out if not 0 <= e < total]
     if bad:
         raise InteropError(f"--episodes {spec!r}: episodes {bad} are out of range (the store has 0..{total - 1})")

@@ -13,7 +13,9 @@ import mujoco
 import numpy as np
 
 from raydata.errors import StoreInputError
+from raydata.imageops import size_problem
 from raydata.sim.env import DEFAULT_CAMERAS, SimEnv
+from raydata.sim.errors import SimError
 from raydata.sim.frames import ROBOT_BASE
 from raydata.sim.hdf5 import RobomimicWriter
 from raydata.sim.modelxml import CameraSpec
@@ -178,6 +180,9 @@ def collect(
     keeps exact rendered pixels whatever the codec); a resumed store keeps its own.
     """
     layout = StoreLayout(rgb_codec=check_image_codec(image_codec, jpeg_quality)[0], jpeg_quality=jpeg_quality)
+    problem = size_problem(tuple(size) if isinstance(size, (tuple, list)) else size, patch_size)
+    if problem:
+        raise SimError(problem)
     task = get_task(task_name)
     series = series_id(task.name, seed)
     config = {"cameras": list(cameras), "size": list(size), "patch_size": patch_size, "max_steps": max_steps,

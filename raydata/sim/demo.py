@@ -13,8 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from raydata.imageops import size_problem
 from raydata.sim.collect import Attempt, collect
 from raydata.sim.env import DEFAULT_CAMERAS
+from raydata.sim.errors import SimError
 from raydata.store import StoreReader, validate_store
 
 
@@ -34,6 +36,9 @@ def run_demo(out_dir: str | Path, episodes: int = 2, size: tuple[int, int] = (12
     from raydata.viz import contact_sheet
 
     t0 = time.perf_counter()
+    problem = size_problem(size, 16)  # collect()'s default patch size; checked before out_dir is made
+    if problem:
+        raise SimError(problem)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     store, hdf5, sheet = out / "demo.zarr", out / "demo.hdf5", out / "contact_sheet.png"
