@@ -56,7 +56,8 @@ class Size:
 
 
 SIZES = {
-    "smoke": Size(demos=4, image=32, steps=60, batch=16, episodes=2, width=64, depth=2, blocks=2, lr=1e-3, max_steps=60),
+    "smoke": Size(demos=4, image=32, steps=60, batch=16, episodes=2, width=64, depth=2, blocks=2, lr=1e-3,
+                  max_steps=60),
     # Measured 1.65 s/step at width 96 / depth 3 on the loaded 2-core VM: the tiny widths keep 8 runs in budget.
     "cpu": Size(demos=40, image=64, steps=1500, batch=32, episodes=50, width=64, depth=2, blocks=2, lr=1e-3),
     "gpu": Size(demos=200, image=224, steps=6000, batch=256, episodes=50, width=768, depth=12, blocks=8, lr=1e-4,
@@ -89,7 +90,8 @@ def train_config(store: Path, run: Path, encoder: str, size: Size, seed: int, de
     cfg.data.store, cfg.run.out, cfg.run.device = str(store), str(run), device
     if size.preset == "tiny":
         cfg.data.num_workers = 0  # the decoded cache is memory-mapped: workers only add processes on 2 cores
-    cfg.optim.steps, cfg.optim.epochs, cfg.optim.batch_size, cfg.optim.lr, cfg.optim.seed = size.steps, None, size.batch, size.lr, seed
+    cfg.optim.steps, cfg.optim.epochs, cfg.optim.batch_size = size.steps, None, size.batch
+    cfg.optim.lr, cfg.optim.seed = size.lr, seed
     cfg.run.keep_epochs, cfg.run.tensorboard, cfg.run.log_every = [], False, 50
     cfg.run.ckpt_every = size.steps
     cfg.encoder.allow_random_init = True         # offline: no DINOv3 weights (the paper's scratch ablation)
@@ -129,7 +131,8 @@ def machine() -> str:
     except OSError:
         pass
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return f"{cpu}, {os.cpu_count()} logical cores, {gpu}; Python {platform.python_version()}, torch {torch.__version__}"
+    return (f"{cpu}, {os.cpu_count()} logical cores, {gpu}; Python {platform.python_version()}, "
+            f"torch {torch.__version__}")
 
 
 def main() -> None:
@@ -172,7 +175,8 @@ def main() -> None:
         runs = [a.out / protocol / e for e in encoders]  # table rows are named by the folder: the encoder
         done = []
 
-        def on_done(job: Any, result: dict[str, Any]) -> None:  # progress on stderr; stdout stays JSON lines
+        def on_done(job: Any, result: dict[str, Any], done: list[Any] = done, protocol: str = protocol) -> None:
+            # progress on stderr; stdout stays JSON lines
             done.append(job)
             print(f"eval {protocol}: {len(done)} jobs done ({job.run} {job.cell}: {result['successes']}/"
                   f"{result['episodes']})", file=sys.stderr, flush=True)
@@ -201,18 +205,21 @@ def section(name: str, size: Size, command: str, host: str, tables: dict[str, st
              f"Command: `{command}`", "", f"Machine: {host}", "",
              f"Settings: {size.demos} Lift demos at {size.image}x{size.image}, cameras {', '.join(CAMERAS)}; "
              f"{size.preset} preset, width {size.width}, backbone depth {size.depth}, decoder blocks {size.blocks}; "
-             f"{size.steps} steps of batch {size.batch}, lr {size.lr}; {size.episodes} evaluation episodes per condition.",
+             f"{size.steps} steps of batch {size.batch}, lr {size.lr}; {size.episodes} evaluation episodes per "
+             "condition.",
              ""]
     for p, table in tables.items():
         lines += [f"#### {title[p]}", "", table.strip(), ""]
-    lines += ["Wall time per phase (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + f"; total {total:.0f}.",
+    phases = ", ".join(f"{k} {v:.0f}" for k, v in timings.items())
+    lines += [f"Wall time per phase (s): {phases}; total {total:.0f}.",
               f"<!-- /viewpoint_table:{name} -->", ""]
     return "\n".join(lines)
 
 
 def replace_section(path: Path, name: str, text: str) -> None:
     old = path.read_text() if path.exists() else ""
-    pattern = re.compile(rf"<!-- viewpoint_table:{re.escape(name)} -->.*?<!-- /viewpoint_table:{re.escape(name)} -->\n?", re.S)
+    pattern = re.compile(rf"<!-- viewpoint_table:{re.escape(name)} -->.*?<!-- /viewpoint_table:{re.escape(name)} "
+                         r"-->\n?", re.S)
     path.write_text(pattern.sub(lambda m: text, old) if pattern.search(old) else old.rstrip() + "\n\n" + text)
 
 

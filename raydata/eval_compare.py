@@ -13,11 +13,12 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -198,7 +199,8 @@ def markdown(report: dict[str, Any]) -> str:
     for task in [*report["tasks"], "average"]:
         for run in report["runs"]:
             row = report["table"][run][task]
-            vals = [_fmt(row.get(c), seeds) for c in cells if c != "variant_training_rays"] + [_fmt(row.get("drop"), seeds)]
+            vals = [_fmt(row.get(c),
+                         seeds) for c in cells if c != "variant_training_rays"] + [_fmt(row.get("drop"), seeds)]
             if ablation:
                 vals += [_fmt(row.get("variant_training_rays"), seeds), _fmt(row.get("ray_ablation_drop"), seeds)]
             name = "**Average**" if task == "average" else task
@@ -264,9 +266,11 @@ def compare(runs: Sequence[str | Path], tasks: Sequence[str], seeds: Sequence[in
     if len(set(names)) != len(names):
         raise EvalError(f"runs {list(runs)} do not have distinct names")
     cells = ["default", "variant"] + (["variant_training_rays"] if "training" in rays else [])
-    candidates = {n: (None if str(r) == EXPERT else select_checkpoints(r, select)) for n, r in zip(names, runs)}
-    common = dict(episodes=episodes, ranges=dict(ranges), max_steps=max_steps, device=device, world_frame=world_frame,
-                  expert_cameras=tuple(expert_cameras), expert_size=tuple(expert_size))
+    candidates = {n: (None if str(r) == EXPERT else select_checkpoints(r, select))
+                  for n, r in zip(names, runs, strict=True)}
+    common: dict[str, Any] = dict(episodes=episodes, ranges=dict(ranges), max_steps=max_steps, device=device,
+                                  world_frame=world_frame, expert_cameras=tuple(expert_cameras),
+                                  expert_size=tuple(expert_size))
 
     def jobs_for(run: str, ckpt: Path | None, cell_names: list[str]) -> list[Job]:
         return [Job(run, None if ckpt is None else str(ckpt), t, s, c, **common)
@@ -276,7 +280,8 @@ def compare(runs: Sequence[str | Path], tasks: Sequence[str], seeds: Sequence[in
     selected: dict[str, str] = {}
     selection: dict[str, dict[str, float]] = {}
     # Pass 1 (best-of with several kept checkpoints): Default of each candidate.
-    first = [j for n, c in candidates.items() if c is not None and len(c) > 1 for ck in c for j in jobs_for(n, ck, ["default"])]
+    first = [j for n, c in candidates.items() if c is not None and len(c) > 1 for ck in c for j in jobs_for(n, ck,
+                                                                                                            ["default"])]
     if first:
         if on_plan:
             on_plan(len(first))

@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # mujoco picks its GL backend at import: headless EGL unless MUJOCO_GL is set
 
@@ -82,7 +83,7 @@ class ExpertPolicy:
     def __init__(self, cameras: Sequence[str] = DEFAULT_CAMERAS, image_size: tuple[int, int] = (128, 128),
                  world_frame: str = ROBOT_BASE) -> None:
         self.name = "scripted expert"
-        self.cameras = list(cameras)
+        self.cameras: Sequence[str] = list(cameras)
         self.image_size = image_size
         self.world_frame = world_frame
         self._expert: Callable[[dict[str, Any]], np.ndarray] | None = None
@@ -105,7 +106,7 @@ class TrainedPolicy:
 
         self.policy = policy
         self.name = name
-        self.cameras = list(policy.cameras)
+        self.cameras: Sequence[str] = list(policy.cameras)
         self.image_size = tuple(policy.meta["image_size"])
         self.world_frame = world_frame
         self._generator = torch.Generator(device=policy.device)
@@ -186,7 +187,8 @@ def select_checkpoints(run: str | Path, select: str = "last") -> list[Path]:
         target = _checkpoint_folder(run) / epoch_checkpoint_name(int(select[6:]))
         if not target.is_file():
             kept = [f.name for f in sorted(_checkpoint_folder(run).glob("epoch_*.pt"))]
-            raise EvalError(f"{run}: no checkpoint {target.name}; kept: {', '.join(kept) or 'none (train with --keep-epochs)'}")
+            raise EvalError(f"{run}: no checkpoint {target.name}; kept: "
+                            f"{', '.join(kept) or 'none (train with --keep-epochs)'}")
         return [target]
     raise EvalError(f"--select {select!r}: choose {SELECTIONS}")
 
@@ -202,6 +204,9 @@ def _store_world_frame(meta: dict[str, Any], checkpoint: Path, storage_options: 
     from raydata.dataset import open_store
 
     store = meta.get("store")
+    if store is None:
+        raise EvalError(f"{checkpoint}: its metadata has no world_frame and names no training store; pass "
+                        f"--world-frame (e.g. {ROBOT_BASE} or {MUJOCO_WORLD})")
     try:
         return str(open_store(store, storage_options).info["world_frame"])
     except Exception as exc:  # gone, moved or unreadable: the user must say which frame
@@ -256,7 +261,8 @@ class EvalResult:
         for c in self.conditions:
             rows = [r for r in self.records if r.condition == c]
             summary[c] = {"success_rate": self.success_rate(c), "successes": sum(r.success for r in rows),
-                          "episodes": len(rows), "mean_steps": float(np.mean([r.steps for r in rows])) if rows else None}
+                          "episodes": len(rows),
+                          "mean_steps": float(np.mean([r.steps for r in rows])) if rows else None}
         return {"task": self.task, "policy": self.policy, "episodes": self.episodes, "seed": self.seed,
                 "max_steps": self.max_steps, "world_frame": self.world_frame, "rays": self.rays,
                 "ranges": asdict(self.ranges),
@@ -269,7 +275,8 @@ class _Session:
     def __init__(self, task: SimTask, policy: ChunkPolicy, condition: str, ranges: PerturbRanges, seed: int,
                  rays: str = "observed") -> None:
         try:
-            self.sim = SimEnv(task, list(policy.cameras), tuple(policy.image_size), seed=seed,
+            height, width = policy.image_size
+            self.sim = SimEnv(task, list(policy.cameras), (height, width), seed=seed,
                               perturb=ranges if condition == "variant" else None)
         except SimError as exc:
             raise EvalError(f"{policy.name} cannot observe {task.name}: {exc}") from None

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from train_fixtures import tiny_cfg
 
 from raydata.cli import main
 from raydata.train.checkpoint import CheckpointError, load_checkpoint, safe_torch_load, save_checkpoint
-from train_fixtures import one_thread, store, tiny_cfg  # noqa: F401  (fixtures)
 
 
 class _Payload:
@@ -34,7 +34,8 @@ def _hostile(path: Path, marker: Path, how: str) -> Path:
     elif how == "pickle":
         path.write_bytes(pickle.dumps(_Payload(marker)))
     else:
-        torch.save({"format": "raydata-checkpoint", "version": 1, "model": {}, "config": {}, "meta": _Payload(marker)}, path)
+        torch.save({"format": "raydata-checkpoint", "version": 1, "model": {}, "config": {}, "meta": _Payload(marker)},
+                   path)
     return path
 
 

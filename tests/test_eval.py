@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 pytest.importorskip("robosuite")
 torch = pytest.importorskip("torch")
 
@@ -24,7 +22,6 @@ from raydata.store import format as fmt  # noqa: E402
 from raydata.train.config import preset  # noqa: E402
 from raydata.train.loop import train  # noqa: E402
 from raydata.train.rollout import Policy  # noqa: E402
-from train_fixtures import one_thread  # noqa: E402,F401  (autouse: one torch thread per test)
 
 CAMS = ["agentview", "sideview", "robot0_eye_in_hand"]
 STATIC = ["agentview", "sideview"]
@@ -93,11 +90,13 @@ def test_trained_checkpoint_end_to_end_sees_perturbed_rays(run_dir, tmp_path, mo
 
     def spy(self, intrinsics, cam_from_world):  # records what the model is given; computes as usual
         rays = original(self, intrinsics, cam_from_world)
-        seen.append(({c: np.copy(k) for c, k in intrinsics.items()}, {c: np.copy(t) for c, t in cam_from_world.items()}, rays))
+        seen.append(({c: np.copy(k) for c, k in intrinsics.items()}, {c: np.copy(t) for c, t in cam_from_world.items()},
+                     rays))
         return rays
 
     monkeypatch.setattr(Policy, "rays", spy)
-    res = CliRunner().invoke(main, ["eval", "--checkpoint", str(run_dir / "run"), "--episodes", "1", "--max-steps", "10",
+    res = CliRunner().invoke(main,
+                             ["eval", "--checkpoint", str(run_dir / "run"), "--episodes", "1", "--max-steps", "10",
                                     "--seed", "1", "--json", "--out", str(tmp_path / "ev"), "--device", "cpu"])
     assert res.exit_code == 0, res.output
     report = json.loads(res.output[res.output.index("{"):])
@@ -177,7 +176,8 @@ def test_world_frame_the_env_lacks_is_one_clear_error():
     from raydata.evaluate import EvalError
 
     with pytest.raises(EvalError, match=r"world frame 'ground_station', which Lift lacks"):
-        evaluate(ExpertPolicy(["agentview"], (32, 32), world_frame="ground_station"), "Lift", episodes=1, conditions=["default"])
+        evaluate(ExpertPolicy(["agentview"], (32, 32), world_frame="ground_station"), "Lift", episodes=1,
+                 conditions=["default"])
 
 
 @pytest.fixture(scope="module")
@@ -267,7 +267,8 @@ def test_compare_writes_table_one_with_expert_and_two_checkpoints(run_dir, secon
     (["--compare", "--expert"], 2, "needs --out"),
     (["somewhere", "--expert"], 2, "go with --compare"),
     (["--expert", "--task", "Lift,Stack"], 2, "one task without --compare"),
-    (["--compare", "--expert", "--rays", "sideways", "--out", "t"], 1, "--rays ['sideways']: choose observed, training"),
+    (["--compare", "--expert", "--rays", "sideways", "--out", "t"], 1,
+     "--rays ['sideways']: choose observed, training"),
     (["--compare", "nope", "--out", "t"], 1, "not found"),
     (["--checkpoint", "nope", "--select", "worst"], 1, "choose last, best-of or epoch:N"),
 ])

@@ -10,15 +10,22 @@ import pytest
 import torch
 from click.testing import CliRunner
 from torch.utils.data import DataLoader
+from train_fixtures import tiny_cfg
 
 from raydata.cli import main
 from raydata.store import StoreLayout, StoreReader
 from raydata.store import format as fmt
-from raydata.train.data import (BatchIndexSampler, DecodedCache, StoreDataset, StreamedFrames, decoded_bytes, load_arrays,
-                                resolve_cache)
+from raydata.train.data import (
+    BatchIndexSampler,
+    DecodedCache,
+    StoreDataset,
+    StreamedFrames,
+    decoded_bytes,
+    load_arrays,
+    resolve_cache,
+)
 from raydata.train.loop import train
 from raydata.train.synthetic import make_store
-from train_fixtures import one_thread, tiny_cfg  # noqa: F401  (fixtures)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +53,7 @@ def test_streamed_batches_equal_cached(stores: dict[str, str], codec: str, worke
     loaders = [DataLoader(StoreDataset(a), batch_size=None, num_workers=workers,
                           sampler=BatchIndexSampler(80, 16, seed=1)) for a in (streamed, cached)]
     reader = StoreReader(url)
-    for _, (s, c) in zip(range(6), zip(*loaders)):
+    for _, (s, c) in zip(range(6), zip(*loaders, strict=True), strict=False):  # the first 6 batches
         assert s.keys() == c.keys()
         for key in s:
             assert torch.equal(s[key], c[key]), key
@@ -57,7 +64,8 @@ def test_streamed_batches_equal_cached(stores: dict[str, str], codec: str, worke
 
 def test_jpeg_stream_close_to_raw_pixels(stores: dict[str, str]) -> None:
     idx = [0, 5, 39, 40, 63, 64, 79]
-    jpeg, raw = StoreDataset(_arrays(stores["jpeg"], None, True))[idx], StoreDataset(_arrays(stores["raw"], None, True))[idx]
+    jpeg, raw = StoreDataset(_arrays(stores["jpeg"], None,
+                                     True))[idx], StoreDataset(_arrays(stores["raw"], None, True))[idx]
     diff = (jpeg["images"].float() - raw["images"].float()).abs()
     assert 0 < diff.mean() < 3
     for key in ("rays", "actions", "lang", "frame"):

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from train_fixtures import tiny_cfg
 
 from raydata.cli import main
 from raydata.train.config import ConfigError, apply_config_file, apply_overrides, preset
-from train_fixtures import one_thread, store, tiny_cfg  # noqa: F401  (fixtures)
 
 
 def test_dotted_overrides_reach_every_section() -> None:

@@ -14,6 +14,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 from torch.utils.data import DataLoader
+from train_fixtures import read_metrics, tiny_cfg
 
 from raydata.cli import main
 from raydata.store import StoreReader
@@ -22,7 +23,6 @@ from raydata.train.data import BatchIndexSampler, DecodedCache, StoreDataset, ga
 from raydata.train.loop import train
 from raydata.train.rollout import Policy
 from raydata.train.synthetic import HAND_CAMERA
-from train_fixtures import one_thread, read_metrics, store, tiny_cfg  # noqa: F401  (fixtures)
 
 
 def test_batches_come_from_the_store(store: str, tmp_path: Path) -> None:
@@ -36,11 +36,13 @@ def test_batches_come_from_the_store(store: str, tmp_path: Path) -> None:
     assert batch["images"].shape == (3, 3, 32, 32, 3) and batch["images"].dtype == torch.uint8
     assert batch["rays"].shape == (3, 3, 2, 2, 6)
     for v, cam in enumerate(cams):
-        np.testing.assert_array_equal(batch["images"][2, v].numpy(), reader.read(fmt.camera_array(cam, "rgb"), 30, 31)[0])
+        np.testing.assert_array_equal(batch["images"][2, v].numpy(),
+                                      reader.read(fmt.camera_array(cam, "rgb"), 30, 31)[0])
         np.testing.assert_array_equal(batch["rays"][1, v].numpy(), reader.rays(cam, last - 2, last - 1)[0])
     actions = reader.lowdim(fmt.ACTION)
     np.testing.assert_array_equal(batch["actions"][1, :3].numpy(), actions[last - 2 : last + 1])
-    np.testing.assert_array_equal(batch["actions"][1, 3:].numpy(), np.repeat(actions[last : last + 1], 7, 0))  # end padding
+    np.testing.assert_array_equal(batch["actions"][1, 3:].numpy(),
+                                  np.repeat(actions[last : last + 1], 7, 0))  # end padding
     # a DataLoader worker gathers into shared memory: same batch, and no copy on the way to this process
     shared = gather_views(arrays.rgb, np.array([0, last - 2, 30]), shared=True)
     assert shared.is_shared() and torch.equal(shared, batch["images"])

@@ -10,12 +10,17 @@ import torch
 from torch import nn
 
 from raydata.train.config import EncoderConfig, preset
-from raydata.train.diffusion import (ddim_sample, edm_loss, edm_scalings, exponential_sigmas, precondition,
-                                     sample_training_sigmas)
+from raydata.train.diffusion import (
+    ddim_sample,
+    edm_loss,
+    edm_scalings,
+    exponential_sigmas,
+    precondition,
+    sample_training_sigmas,
+)
 from raydata.train.encoder import ViewEncoder, cross_view_cosine_loss
 from raydata.train.gated_attention import GatedCrossAttention, RayClassToken, RayPatchMLP
 from raydata.train.policy import RayViTPolicy
-from train_fixtures import one_thread  # noqa: F401  (autouse fixture)
 
 
 def tiny_encoder(name: str, **kw) -> ViewEncoder:
@@ -70,7 +75,7 @@ def test_rayvit_cls_patch_tokens_ignore_rays_but_rayvit_does_not() -> None:
         enc = tiny_encoder(name)
         bb = enc.backbones[0]
         seen: list[torch.Tensor] = []
-        hook = bb.blocks[0].register_forward_pre_hook(lambda m, args: seen.append(args[0].clone()))
+        hook = bb.blocks[0].register_forward_pre_hook(lambda m, args, seen=seen: seen.append(args[0].clone()))
         with torch.no_grad():
             enc(images, rays)
             enc(images, rays * 2)
@@ -241,12 +246,15 @@ def test_paper_preset_dry_run_reports_the_papers_decoder_and_refuses_scratch(tmp
     rayvit = json.loads(runner.invoke(main, ok).output)
     assert rayvit["config"]["encoder"]["cos_weight"] == 0.01
     assert within(rayvit["parameters"]["ray_cls"], 3.85) and within(rayvit["parameters"]["backbone"], 21.6)
-    assert json.loads(runner.invoke(main, ok + ["--encoder", "rgb", "--cos-weight", "0.02"]).output)["config"]["encoder"]["cos_weight"] == 0.02
+    assert json.loads(runner.invoke(main,
+                                    ok + ["--encoder", "rgb", "--cos-weight",
+                                          "0.02"]).output)["config"]["encoder"]["cos_weight"] == 0.02
     mlstm = json.loads(runner.invoke(main, ok + ["--decoder", "mlstm"]).output)
     assert within(mlstm["parameters"]["decoder"], 29.1, tol=0.02)
 
 
-@pytest.mark.parametrize("backbone, kwargs", [("vit_small_patch16_dinov3", {"embed_dim": 64, "depth": 2, "num_heads": 2}),
+@pytest.mark.parametrize("backbone, kwargs",
+                         [("vit_small_patch16_dinov3", {"embed_dim": 64, "depth": 2, "num_heads": 2}),
                                               ("vit_tiny_patch16_224", {"depth": 2})])
 def test_rgb_encoder_is_timms_own_forward(backbone: str, kwargs: dict) -> None:
     """Our unrolled forward (needed to inject rays before block 1) equals timm's public
@@ -268,7 +276,7 @@ def test_campose_fuses_rays_late() -> None:
         a = enc(images, rays).tokens
         b = enc(images, rays + torch.randn_like(rays)).tokens
         plain = enc.backbones[0].forward_features(
-            ((images.flatten(0, 1).permute(0, 3, 1, 2).float() - enc.mean) / enc.std))[:, 0]
+            (images.flatten(0, 1).permute(0, 3, 1, 2).float() - enc.mean) / enc.std)[:, 0]
     assert a.shape == (2, 3, enc.dim) and not torch.allclose(a, b)
     assert enc.uses_rays and "late_fusion" in enc.param_counts() and enc.ray_cls is None
     # the image stream itself never sees the rays: fusing the plain class token reproduces the output

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from train_fixtures import tiny_cfg
 
 from raydata.geometry import patch_rays
 from raydata.store import StoreReader
@@ -17,7 +18,6 @@ from raydata.train.checkpoint import load_checkpoint
 from raydata.train.data import GeometryRays, StoreDataset, load_arrays
 from raydata.train.loop import train
 from raydata.train.synthetic import make_store
-from train_fixtures import one_thread, tiny_cfg  # noqa: F401  (fixture)
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from train_fixtures import tiny_cfg
 
 from raydata.train.loop import train, use_bf16
-from train_fixtures import one_thread, store, tiny_cfg  # noqa: F401  (fixtures)
 
 
 def test_bf16_autocast_trains_on_cpu_with_float32_master_weights(store: str, tmp_path: Path) -> None:

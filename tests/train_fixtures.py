@@ -1,4 +1,5 @@
-"""Shared helpers of the trainer tests (tests/test_train_*.py): thread pinning, a small store, tiny configs."""
+"""Helpers of the trainer tests (tests/test_train_*.py): tiny configs, metrics files (their fixtures,
+one torch thread and a small store, are in conftest.py)."""
 
 from __future__ import annotations
 
@@ -6,26 +7,7 @@ import csv
 from pathlib import Path
 from typing import Any
 
-import pytest
-import torch
-
 from raydata.train.config import TrainConfig, preset
-from raydata.train.synthetic import make_store
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small CPU ops on a shared 2-core machine are far faster without OpenMP thread contention."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def store(tmp_path_factory) -> str:
-    """2 episodes x 24 frames, 3 cameras (one eye-in-hand) at 32x32: 2x2 ray patches per view."""
-    return make_store(tmp_path_factory.mktemp("train") / "synthetic.zarr", episodes=2, frames=24, size=32)
 
 
 def tiny_cfg(store: str, out: Path, steps: int, **optim: Any) -> TrainConfig:

@@ -4,13 +4,24 @@ builds the paper's Table 1 for several runs, tasks and seeds."""
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
 import click
+from rich.progress import TaskID
 
-from raydata.cli.common import NAMES, POSITIVE, console, parse_size, perturb_range_options, perturb_ranges, print_json, progress_bar
-from raydata.cli.common import storage_options_option
+from raydata.cli.common import (
+    NAMES,
+    POSITIVE,
+    console,
+    parse_size,
+    perturb_range_options,
+    perturb_ranges,
+    print_json,
+    progress_bar,
+    storage_options_option,
+)
 
 
 def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> list[int] | None:
@@ -27,7 +38,8 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 
 @click.command("eval")
 @click.argument("runs", nargs=-1, type=click.Path(path_type=Path))
-@click.option("--checkpoint", type=click.Path(path_type=Path), help="Checkpoint .pt or run folder (uses checkpoints/last.pt).")
+@click.option("--checkpoint", type=click.Path(path_type=Path),
+              help="Checkpoint .pt or run folder (uses checkpoints/last.pt).")
 @click.option("--expert", is_flag=True, help="Evaluate the task's scripted expert instead (validates the harness); "
               "with --compare, adds it as the run named 'expert'.")
 @click.option("--compare", is_flag=True, help="Evaluate every RUNS folder (and --expert) on every --task and --seeds; "
@@ -38,17 +50,20 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 @click.option("--task", type=NAMES, default="Lift", show_default=True,
               help="robosuite task: Lift, Stack, PickPlaceCan, ... (--compare: comma-separated).")
 @click.option("--episodes", type=POSITIVE, default=10, show_default=True, help="Episodes per condition (and seed).")
-@click.option("--conditions", type=NAMES, default="default,variant", show_default=True, help="Comma-separated: default, variant.")
+@click.option("--conditions", type=NAMES, default="default,variant", show_default=True,
+              help="Comma-separated: default, variant.")
 @click.option("--rays", type=NAMES, default="observed", show_default=True,
               help="observed: rays from the cameras the images come from; training: the ray ablation (Variant images, "
                    "rays of the training cameras). --compare takes observed,training (adds the ablation column).")
 @perturb_range_options
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of placements, perturbations and policy noise.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of placements, perturbations and policy noise.")
 @click.option("--seeds", callback=_seeds, help="--compare: comma-separated seeds, e.g. 0,1,2 [default: --seed].")
 @click.option("--workers", type=POSITIVE, default=1, show_default=True,
               help="--compare: rollout processes (spawned, one torch thread each).")
 @click.option("--max-steps", type=POSITIVE, help="Control steps per episode [default: 2 x the task's expert limit].")
-@click.option("--cameras", type=NAMES, help="--expert only: cameras to render [default: agentview,sideview,robot0_eye_in_hand].")
+@click.option("--cameras", type=NAMES,
+              help="--expert only: cameras to render [default: agentview,sideview,robot0_eye_in_hand].")
 @click.option("--size", help="--expert only: image size HxW [default: 128x128].")
 @click.option("--world-frame", help="Override the checkpoint's world frame (a body name, or mujoco_world).")
 @click.option("--device", help="cpu, cuda [default: cuda when available].")
@@ -107,39 +122,55 @@ def eval_cmd(runs: tuple[Path, ...], checkpoint: Path | None, expert: bool, comp
 
 def _single(checkpoint: Path | None, expert: bool, select: str, task: str, episodes: int, conditions: list[str],
             rays: str, ranges, seed: int, max_steps: int | None, cameras: list[str] | None, size: str | None,
-            world_frame: str | None, device: str | None, out: Path | None, storage_options: dict, as_json: bool) -> None:
-    from raydata.evaluate import (EpisodeRecord, ExpertPolicy, TrainedPolicy, best_of, eval_figure, evaluate,
-                                  select_checkpoints)
+            world_frame: str | None, device: str | None, out: Path | None, storage_options: dict,
+            as_json: bool) -> None:
+    from raydata.evaluate import (
+        EpisodeRecord,
+        EvalResult,
+        ExpertPolicy,
+        TrainedPolicy,
+        best_of,
+        eval_figure,
+        evaluate,
+        select_checkpoints,
+    )
     from raydata.sim.env import DEFAULT_CAMERAS
 
+    candidates: Sequence[Path | None]  # None: the scripted expert
     if expert:
         frame = {"world_frame": world_frame} if world_frame else {}
         candidates = [None]
+    elif checkpoint is None:
+        raise click.UsageError("give exactly one of --checkpoint DIR and --expert")
     else:
         candidates = select_checkpoints(checkpoint, select)
         if len(candidates) > 1 and "default" not in conditions:
             from raydata.evaluate import EvalError
 
             raise EvalError("--select best-of picks by Default success: include default in --conditions")
-    evaluated = []
+    evaluated: list[tuple[Path | None, ExpertPolicy | TrainedPolicy, EvalResult]] = []
     with progress_bar() as bar:
         for ckpt in candidates:
+            policy: ExpertPolicy | TrainedPolicy
             if ckpt is None:
                 policy = ExpertPolicy(cameras or DEFAULT_CAMERAS, parse_size(size) or (128, 128), **frame)
             else:
                 # The options reach the checkpoint's training store, read when it names no world frame.
-                policy = TrainedPolicy.load(ckpt, device=device, world_frame=world_frame, storage_options=storage_options)
+                policy = TrainedPolicy.load(ckpt, device=device, world_frame=world_frame,
+                                            storage_options=storage_options)
             label = f"{task} {ckpt.name}" if ckpt is not None and len(candidates) > 1 else task
             tids = {c: bar.add_task(f"{label} {c}", total=episodes) for c in conditions}
 
-            def on_episode(r: EpisodeRecord) -> None:
+            def on_episode(r: EpisodeRecord, tids: dict[str, TaskID] = tids) -> None:
                 bar.advance(tids[r.condition])
 
             evaluated.append((ckpt, policy, evaluate(policy, task, episodes, conditions, ranges, seed, max_steps,
                                                      on_episode, rays=rays)))
     pick = 0
     if len(evaluated) > 1:
-        rates = {ck: res.success_rate("default") for ck, _, res in evaluated}
+        # Several candidates are checkpoints (never the expert), all evaluated on Default (checked above).
+        rates = {ck: rate for ck, _, res in evaluated
+                 if ck is not None and (rate := res.success_rate("default")) is not None}
         best = best_of(rates)
         pick = [ck for ck, _, _ in evaluated].index(best)
     ckpt, policy, result = evaluated[pick]
@@ -152,19 +183,21 @@ def _single(checkpoint: Path | None, expert: bool, select: str, task: str, episo
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "eval.json").write_text(json.dumps(report, indent=2))
-        patch = policy.policy.meta["camera_info"][policy.cameras[0]]["patch_size"] if isinstance(policy, TrainedPolicy) else 16
+        patch = policy.policy.meta["camera_info"][policy.cameras[0]]["patch_size"] if isinstance(policy,
+                                                                                                 TrainedPolicy) else 16
         report["figure"] = str(eval_figure(result, out / "eval_cameras.png", patch))
     if as_json:
         print_json(report)
         return
     if "selection" in report:
         for cand in report["selection"]["candidates"]:
-            rates = ", ".join(f"{c} {v:.0%}" for c, v in cand.items() if c != "checkpoint")
-            console.print(f"{Path(cand['checkpoint']).name}: {rates}")
+            cand_rates = ", ".join(f"{c} {v:.0%}" for c, v in cand.items() if c != "checkpoint")
+            console.print(f"{Path(cand['checkpoint']).name}: {cand_rates}")
         console.print(f"selected {Path(str(ckpt)).name} (highest Default success; ties: the later epoch)")
     for c, s in report["conditions"].items():
+        note = " [rays of the training cameras]" if rays == "training" else ""
         console.print(f"{task} {c:>7}: {s['successes']}/{s['episodes']} = {s['success_rate']:.0%} "
-                      f"(mean {s['mean_steps']:.0f} steps)" + (" [rays of the training cameras]" if rays == "training" else ""))
+                      f"(mean {s['mean_steps']:.0f} steps){note}")
     if report["drop"] is not None:
         console.print(f"drop default - variant: {100 * report['drop']:+.1f} points")
     if "figure" in report:
@@ -182,7 +215,8 @@ def _compare(runs: list, tasks: list[str], seeds: list[int], episodes: int, out:
         def on_plan(n: int) -> None:
             state["tid"] = bar.add_task("rollout jobs" if not state else "rollout jobs (selected checkpoints)", total=n)
 
-        report = compare(runs, tasks, seeds, episodes, out, ranges, workers, select, rays, max_steps, device, world_frame,
+        report = compare(runs, tasks, seeds, episodes, out, ranges, workers, select, rays, max_steps, device,
+                         world_frame,
                          cameras or (), size or (128, 128), on_done=lambda job, r: bar.advance(state["tid"]),
                          on_plan=on_plan)
     if as_json:

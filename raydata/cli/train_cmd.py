@@ -38,7 +38,8 @@ def train_group() -> None:
 @click.option("--encoder", type=EncoderName(), default=None,
               help="A registered encoder: rayvit, rayvit-cls, rgb, campose, or a plugin's [default: rayvit].")
 @click.option("--backbone", default=None, help="timm model name [default: vit_small_patch16_dinov3].")
-@click.option("--weights", type=click.Path(dir_okay=False), default=None, help="Backbone state dict (.safetensors/.pt).")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None,
+              help="Backbone state dict (.safetensors/.pt).")
 @click.option("--allow-random-init", is_flag=True, default=False,
               help="Train without pretrained backbone weights (the paper's scratch ablation).")
 @click.option("--allow-placeholder-language", is_flag=True, default=False,
@@ -64,7 +65,8 @@ def train_group() -> None:
 @click.option("--cache-dir", default=None, help="Where --cache auto puts the decoded cache [default: OUT/cache].")
 @click.option("--augment/--no-augment", default=None, help="Colour jitter.")
 @click.option("--split", "data_split", type=click.Choice(["train", "val"]), default=None,
-              help="Train on one side of the dataset's recorded split (`raydata split DATASET --val 0.1`) [default: all episodes].")
+              help="Train on one side of the dataset's recorded split (`raydata split DATASET --val 0.1`) [default: "
+                   "all episodes].")
 @click.option("--compile/--no-compile", "compile_", default=None, help="torch.compile the model.")
 @click.option("--bf16/--no-bf16", default=None,
               help="bfloat16 autocast [default: on CUDA only; --bf16 also on CPU].")
@@ -83,7 +85,8 @@ def train_group() -> None:
 @click.option("--dry-run", is_flag=True, help="Resolve the config and build the model, do not train.")
 @storage_options_option
 @click.option("--json", "as_json", is_flag=True,
-              help="Print JSON: with --dry-run the config and parameter counts, else the run summary (out, step, checkpoint, final loss).")
+              help="Print JSON: with --dry-run the config and parameter counts, else the run summary (out, step, "
+                   "checkpoint, final loss).")
 def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | None, weights: str | None,
                allow_random_init: bool, allow_placeholder_language: bool, decoder: str | None,
                steps: int | None, epochs: float | None, batch_size: int | None, grad_accum: int | None,
@@ -156,9 +159,8 @@ def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | Non
             console_err.print(f"backbone weights: {meta['weights_info']}")
         return
 
-    from raydata.train.loop import train
-
     from raydata.cli.common import progress_bar
+    from raydata.train.loop import train
 
     with progress_bar() as bar:
         task = bar.add_task(f"train {cfg.encoder.name}", total=None)
@@ -183,7 +185,8 @@ def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | Non
 @click.option("--model", "model_name", default="ViT-B-32", show_default=True, help="open_clip model name.")
 @storage_options_option
 @click.option("--json", "as_json", is_flag=True, help="Print the store, tasks, embedding shape and provenance as JSON.")
-def embed_tasks_cmd(store: str, clip_weights: str | None, model_name: str, storage_options: dict, as_json: bool) -> None:
+def embed_tasks_cmd(store: str, clip_weights: str | None, model_name: str, storage_options: dict,
+                    as_json: bool) -> None:
     """Write frozen CLIP text embeddings of the store's tasks into meta/task_embedding.
 
     Without --clip a deterministic PLACEHOLDER embedding (hash-seeded, not a language model) is written

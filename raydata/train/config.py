@@ -126,7 +126,10 @@ class TrainConfig:
                 raise ConfigError(f"unknown config section {key!r}")
             kwargs[key] = value if key == "preset" else _section(key, value)
         cfg = cls(**kwargs)
-        cfg.optim.betas = tuple(cfg.optim.betas)  # JSON turns tuples into lists
+        betas = tuple(cfg.optim.betas)  # JSON turns tuples into lists
+        if len(betas) != 2:
+            raise ConfigError(f"optim.betas must be two numbers, got {list(betas)}")
+        cfg.optim.betas = (betas[0], betas[1])
         return cfg
 
     def save(self, path: str | Path) -> None:
@@ -143,7 +146,8 @@ class TrainConfig:
         if self.optim.steps is None and self.optim.epochs is None:
             raise ConfigError("give --steps or --epochs")
         if self.optim.grad_accum < 1 or self.optim.batch_size % self.optim.grad_accum:
-            raise ConfigError(f"batch size {self.optim.batch_size} is not divisible by grad_accum {self.optim.grad_accum}")
+            raise ConfigError(f"batch size {self.optim.batch_size} is not divisible by grad_accum "
+                              f"{self.optim.grad_accum}")
         if self.encoder.cos_weight is not None and self.encoder.cos_weight < 0:
             raise ConfigError("cos_weight must be >= 0")
         self.encoder.cos_weight = self.encoder.resolved_cos_weight()
@@ -160,13 +164,16 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be a finite number above 0, got {value}")
         if self.data.num_workers < 0:
             raise ConfigError(f"data.num_workers must be >= 0, got {self.data.num_workers}")
+        if len(o.betas) != 2:
+            raise ConfigError(f"optim.betas must be two numbers, got {list(o.betas)}")
         if not 0 <= o.ema_decay < 1:
             raise ConfigError(f"optim.ema_decay must be in [0, 1), got {o.ema_decay}")
         if any(not (math.isfinite(e) and e > 0) for e in r.keep_epochs):
             raise ConfigError(f"run.keep_epochs must be positive epochs, got {r.keep_epochs}")
 
 
-_SECTIONS = {"encoder": EncoderConfig, "policy": PolicyConfig, "data": DataConfig, "optim": OptimConfig, "run": RunConfig}
+_SECTIONS = {"encoder": EncoderConfig, "policy": PolicyConfig, "data": DataConfig, "optim": OptimConfig,
+             "run": RunConfig}
 
 
 def _section(name: str, values: dict[str, Any]) -> Any:
@@ -243,13 +250,12 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             if origin is tuple and args and args[-1] is not Ellipsis:
                 if len(value) != len(args):
                     raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
-                return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+                return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
             item = args[0] if args else Any
             out = [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
             return tuple(out) if origin is tuple else out
-    elif origin is dict:
-        if isinstance(value, dict):
-            return dict(value)
+    elif origin is dict and isinstance(value, dict):
+        return dict(value)
     name = getattr(hint, "__name__", str(hint))
     raise ConfigError(f"{where}: expected {name}, got {value!r}")
 

@@ -22,22 +22,23 @@ import hashlib
 import json
 import logging
 import os
-from dataclasses import dataclass
 import shutil
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler, get_worker_info
 
+from raydata.dataset import streamed_frames
 from raydata.errors import StoreError
 from raydata.geometry import Distortion, patch_rays
-from raydata.dataset import streamed_frames
 from raydata.store import StoreReader
 from raydata.store import format as fmt
 from raydata.store.codecs import FrameBatchReader
-from raydata.store.group import open_group
+from raydata.store.group import array_at, open_group
 from raydata.train.language import placeholder_embeddings
 
 log = logging.getLogger(__name__)
@@ -47,7 +48,8 @@ class DecodedCache:
     """Decoded copies of per-frame store arrays as memory-mapped ``.npy`` files in a local folder.
 
     The folder is keyed by the store URL, its attrs and its committed episode ends, so appending
-    episodes, editing camera geometry (or a different store) gets a fresh cache. Files are written under a temporary name and renamed, so
+    episodes, editing camera geometry (or a different store) gets a fresh cache. Files are written under a temporary
+    name and renamed, so
     concurrent builders (DDP ranks) and killed runs never leave a partial file behind.
     """
 
@@ -76,8 +78,9 @@ class DecodedCache:
             return target
         self.folder.mkdir(parents=True, exist_ok=True)
         n = self.reader.num_frames
-        shape, dtype = (source.shape, source.dtype) if source is not None else (None, None)
-        if source is None:
+        if source is not None:
+            shape, dtype = tuple(source.shape), source.dtype
+        else:
             stored = self.reader.array(array)
             shape, dtype = (n,) + tuple(stored.shape[1:]), stored.dtype
         tmp = target.with_suffix(f".tmp{os.getpid()}.npy")
@@ -123,7 +126,8 @@ class StreamedFrames:
 
     def _reader(self) -> FrameBatchReader:
         if self._frames is None or self._pid != os.getpid():
-            self._frames = FrameBatchReader(open_group(self.url, "r", self.storage_options)[self.path], self.shape[0])
+            self._frames = FrameBatchReader(array_at(open_group(self.url, "r", self.storage_options), self.path),
+                                            self.shape[0])
             self._pid = os.getpid()
         return self._frames
 
@@ -191,7 +195,8 @@ def decoded_bytes(reader: StoreReader, cameras: list[str], with_rays: bool) -> i
     return total
 
 
-def resolve_cache(reader: StoreReader, cameras: list[str], with_rays: bool, cache: str, default_dir: str | os.PathLike[str],
+def resolve_cache(reader: StoreReader, cameras: list[str], with_rays: bool, cache: str,
+                  default_dir: str | os.PathLike[str],
                   budget_gb: float) -> Path | None:
     """Where frames are cached, or None to stream them from the store.
 
@@ -236,7 +241,8 @@ def pick_cameras(reader: StoreReader, cameras: list[str] | None) -> list[str]:
         raise StoreError(f"{reader.url}: no camera(s) {missing}; cameras are {sorted(reader.cameras)}")
     sizes = {(reader.cameras[c]["height"], reader.cameras[c]["width"]) for c in names}
     if len(sizes) != 1:
-        raise StoreError(f"{reader.url}: cameras {names} have different image sizes {sorted(sizes)}; the encoder needs one size")
+        raise StoreError(f"{reader.url}: cameras {names} have different image sizes {sorted(sizes)}; the encoder needs "
+                         "one size")
     return names
 
 
@@ -275,12 +281,15 @@ def load_arrays(reader: StoreReader, cameras: list[str], horizon: int, with_rays
         if uncalibrated:
             raise StoreError(f"{reader.url}: camera(s) {uncalibrated} have no rays (uncalibrated); "
                              "calibrate them or train the rgb encoder")
+    get: Callable[[str], Any]
     if stream:
-        def get(path: str) -> Any:
+        def get_streamed(path: str) -> Any:
             return streamed_frames(reader, path, StreamedFrames)  # per shard for a dataset
+        get = get_streamed
     elif cache_dir is None:
-        def get(path: str) -> np.ndarray:
+        def get_whole(path: str) -> np.ndarray:
             return reader.read(path, 0, reader.num_frames)
+        get = get_whole
     else:
         cache = DecodedCache(reader, cache_dir)
         get = cache.open
@@ -357,7 +366,7 @@ def gather_views(views: list[Any], idx: np.ndarray, shared: bool = False) -> tor
     dtype = torch.from_numpy(np.empty(0, dtype_np)).dtype
     if shared:
         nbytes = int(np.prod(shape)) * dtype_np.itemsize
-        out = torch.empty(0, dtype=dtype).set_(torch.UntypedStorage._new_shared(nbytes), 0, shape)
+        out = torch.empty(0, dtype=dtype).set_(torch.UntypedStorage._new_shared(nbytes)).view(shape)
     else:
         out = torch.empty(shape, dtype=dtype)
     dst = out.numpy()

@@ -7,12 +7,13 @@ Karras et al. 2022 ("EDM") as used by BESO / X-IL; equation numbers refer to the
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
 
-def edm_scalings(sigma: torch.Tensor, sigma_data: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def edm_scalings(sigma: torch.Tensor,
+                 sigma_data: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``c_skip, c_out, c_in, c_noise`` of EDM Table 1 (Eq. 7); ``c_noise = log(sigma) / 4``."""
     var = sigma**2 + sigma_data**2
     c_skip = sigma_data**2 / var
@@ -41,7 +42,8 @@ def edm_loss(net: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], actions:
 
 
 def sample_training_sigmas(n: int, loc: float, scale: float, sigma_min: float, sigma_max: float,
-                           device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> torch.Tensor:
+                           device: torch.device | str = "cpu",
+                           generator: torch.Generator | None = None) -> torch.Tensor:
     """Truncated log-logistic: ``log sigma ~ Logistic(loc, scale)`` restricted to [sigma_min, sigma_max]
     by inverse-CDF sampling between the two CDF values (BESO's ``rand_log_logistic``)."""
     lo = 1 / (1 + math.exp(-(math.log(sigma_min) - loc) / scale))
@@ -50,7 +52,8 @@ def sample_training_sigmas(n: int, loc: float, scale: float, sigma_min: float, s
     return (torch.logit(u) * scale + loc).exp()
 
 
-def exponential_sigmas(steps: int, sigma_min: float, sigma_max: float, device: torch.device | str = "cpu") -> torch.Tensor:
+def exponential_sigmas(steps: int, sigma_min: float, sigma_max: float,
+                       device: torch.device | str = "cpu") -> torch.Tensor:
     """``exp(linspace(log sigma_max, log sigma_min, steps))`` followed by a final 0 (``steps + 1`` values)."""
     sigmas = torch.linspace(math.log(sigma_max), math.log(sigma_min), steps, device=device).exp()
     return torch.cat([sigmas, sigmas.new_zeros(1)])
@@ -65,7 +68,7 @@ def ddim_sample(denoiser: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
     ``x <- (sigma_next / sigma) x + (1 - sigma_next / sigma) D(x; sigma)``; the final sigma 0 returns D.
     """
     ones = x.new_ones(x.shape[0])
-    for sigma, sigma_next in zip(sigmas[:-1], sigmas[1:]):
+    for sigma, sigma_next in zip(sigmas[:-1], sigmas[1:], strict=True):
         denoised = denoiser(x, sigma * ones)
         ratio = sigma_next / sigma                     # = exp(-h)
         x = ratio * x + (1 - ratio) * denoised

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import logging
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Protocol
 
 import timm
 import torch
@@ -30,8 +31,11 @@ log = logging.getLogger(__name__)
 
 
 # -- backbone ------------------------------------------------------------------------------------
-def create_backbone(name: str, image_size: tuple[int, int], kwargs: dict[str, Any] | None = None) -> nn.Module:
-    """A timm ViT (Eva / DINOv3 or VisionTransformer) without head, built for ``image_size`` (H, W)."""
+def create_backbone(name: str, image_size: tuple[int, int], kwargs: dict[str, Any] | None = None) -> Any:
+    """A timm ViT (Eva / DINOv3 or VisionTransformer) without head, built for ``image_size`` (H, W).
+
+    Typed ``Any``: timm returns a bare ``nn.Module``, and the attributes read here (``blocks``,
+    ``patch_embed``, ``_pos_embed``...) differ between its ViT classes."""
     try:
         model = timm.create_model(name, pretrained=False, num_classes=0, img_size=tuple(image_size), **(kwargs or {}))
     except RuntimeError as exc:  # timm's "Unknown model"
@@ -117,34 +121,56 @@ class EncoderOutput:
     mid_cls: torch.Tensor | None    # (B, V, D) class token after block ``cos_layer`` (pre-norm)
 
 
+class Encoder(Protocol):
+    """What the policy needs of a view encoder: a :class:`ViewEncoder`, or the module of a registered
+    builder (see :class:`raydata.train.registry.EncoderSpec`)."""
+
+    dim: int
+    weights_info: str
+
+    @property
+    def uses_rays(self) -> bool: ...
+
+    def param_counts(self) -> dict[str, int]: ...
+
+    def __call__(self, images: torch.Tensor, rays: torch.Tensor | None) -> EncoderOutput: ...
+
+
 class ViewEncoder(nn.Module):
     """Encodes ``V`` camera views. Images (B, V, H, W, 3) uint8, rays (B, V, H/p, W/p, 6) float."""
+
+    mean: torch.Tensor  # (1, 3, 1, 1) buffers: the backbone's pixel normalisation, in 0..255
+    std: torch.Tensor
 
     def __init__(self, cfg: EncoderConfig, image_size: tuple[int, int], num_views: int) -> None:
         super().__init__()
         self.spec = get_encoder_spec(cfg.name)
         self.cos_layer = cfg.cos_layer
         copies = 1 if cfg.shared_backbone else num_views
-        self.backbones = nn.ModuleList(create_backbone(cfg.backbone, image_size, cfg.backbone_kwargs) for _ in range(copies))
+        self.backbones = nn.ModuleList(create_backbone(cfg.backbone, image_size,
+                                                       cfg.backbone_kwargs) for _ in range(copies))
         self.weights_info = [init_backbone_weights(b, cfg.weights) for b in self.backbones][0]
         if self.weights_info.startswith("RANDOM INIT") and not cfg.allow_random_init:
             raise ConfigError(f"backbone {cfg.backbone}: no pretrained weights (pass --weights FILE with the "
                               "DINOv3 safetensors, see docs/train.md), or --allow-random-init to train the "
                               "paper's scratch ablation")
         log.info("backbone %s: %s", cfg.backbone, self.weights_info)
-        first = self.backbones[0]
+        first: Any = self.backbones[0]  # a timm ViT, see create_backbone
         depth = len(first.blocks)
         if not 1 <= cfg.cos_layer <= depth:
             raise ConfigError(f"cos_layer {cfg.cos_layer} outside the backbone's blocks 1..{depth}")
         self.dim = int(first.embed_dim)
         self.uses_rope = hasattr(first, "rope")
         data_cfg = first.pretrained_cfg
-        self.register_buffer("mean", torch.tensor(data_cfg.get("mean", (0.5, 0.5, 0.5))).view(1, 3, 1, 1) * 255, persistent=False)
-        self.register_buffer("std", torch.tensor(data_cfg.get("std", (0.5, 0.5, 0.5))).view(1, 3, 1, 1) * 255, persistent=False)
+        self.register_buffer("mean", torch.tensor(data_cfg.get("mean", (0.5, 0.5, 0.5))).view(1, 3, 1, 1) * 255,
+                             persistent=False)
+        self.register_buffer("std", torch.tensor(data_cfg.get("std", (0.5, 0.5, 0.5))).view(1, 3, 1, 1) * 255,
+                             persistent=False)
         self.ray_mlp = RayPatchMLP(self.dim) if self.spec.uses_rays else None
         # CamPose: [class token; mean ray feature] -> width, after the backbone's final norm
         self.late_fuse = nn.Linear(2 * self.dim, self.dim) if self.spec.late_rays else None
-        self.ray_cls = RayClassToken(self.dim, cfg.ray_heads, cfg.ray_blocks, cfg.ray_mlp_ratio) if self.spec.ray_cls else None
+        self.ray_cls = RayClassToken(self.dim, cfg.ray_heads, cfg.ray_blocks,
+                                     cfg.ray_mlp_ratio) if self.spec.ray_cls else None
         if self.ray_cls is not None:
             # Start the ray query at the (pretrained) class token: a small step from the backbone's stream.
             with torch.no_grad():
@@ -157,14 +183,16 @@ class ViewEncoder(nn.Module):
     @property
     def patch_size(self) -> int:
         """The backbone's patch size: one ray patch per image token."""
-        p = self.backbones[0].patch_embed.patch_size
+        backbone: Any = self.backbones[0]
+        p = backbone.patch_embed.patch_size
         return int(p[0] if isinstance(p, (tuple, list)) else p)
 
     def param_counts(self) -> dict[str, int]:
         def count(m: nn.Module | None) -> int:
             return sum(p.numel() for p in m.parameters()) if m is not None else 0
 
-        counts = {"backbone": count(self.backbones), "ray_patch_mlp": count(self.ray_mlp), "ray_cls": count(self.ray_cls)}
+        counts = {"backbone": count(self.backbones), "ray_patch_mlp": count(self.ray_mlp),
+                  "ray_cls": count(self.ray_cls)}
         if self.late_fuse is not None:
             counts["late_fusion"] = count(self.late_fuse)
         return counts
@@ -190,15 +218,17 @@ class ViewEncoder(nn.Module):
         tokens = tokens.view(B, V, -1)
         if self.late_fuse is not None:
             # CamPose fuses the geometry after the backbone: the image stream never sees the rays.
+            assert ray_feat is not None  # late fusion is a ray encoder: ray_mlp ran above
             ray_token = ray_feat.view(B, V, -1, self.dim).mean(dim=2)
             tokens = self.late_fuse(torch.cat([tokens, ray_token], dim=-1))
         return EncoderOutput(tokens, mid.view(B, V, -1))
 
     def _forward_backbone(
-        self, bb: nn.Module, x: torch.Tensor, ray_feat: torch.Tensor | None
+        self, bb: Any, x: torch.Tensor, ray_feat: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         x = bb.patch_embed(x)                                  # (n, N, D), or (n, h, w, D) with dynamic size
         if self.spec.ray_patches:
+            assert ray_feat is not None  # ray patches make a ray encoder: forward ran ray_mlp
             x = x + ray_feat.view(x.shape)                     # ray positional features, same row-major order
         out = bb._pos_embed(x)                                                # prepends class + register tokens
         x, rope = out if isinstance(out, tuple) else (out, None)
@@ -218,7 +248,7 @@ class ViewEncoder(nn.Module):
         return bb.norm(x)[:, 0], mid
 
 
-def build_encoder(cfg: EncoderConfig, image_size: tuple[int, int], num_views: int) -> nn.Module:
+def build_encoder(cfg: EncoderConfig, image_size: tuple[int, int], num_views: int) -> Encoder:
     """The encoder registered as ``cfg.name``: a :class:`ViewEncoder` with its switches, or the
     registered builder's own module."""
     spec = get_encoder_spec(cfg.name)

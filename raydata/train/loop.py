@@ -20,9 +20,10 @@ import math
 import os
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -30,13 +31,20 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 
-from raydata.errors import RaydataError
 from raydata.dataset import open_store
+from raydata.errors import RaydataError
 from raydata.store import StoreReader
 from raydata.train.checkpoint import load_checkpoint, save_checkpoint
 from raydata.train.config import ConfigError, TrainConfig
-from raydata.train.data import (BatchIndexSampler, StoreDataset, anchor_camera, color_jitter, load_arrays, pick_cameras,
-                                resolve_cache)
+from raydata.train.data import (
+    BatchIndexSampler,
+    StoreDataset,
+    anchor_camera,
+    color_jitter,
+    load_arrays,
+    pick_cameras,
+    resolve_cache,
+)
 from raydata.train.diffusion import sample_training_sigmas
 from raydata.train.policy import RayViTPolicy
 
@@ -87,10 +95,11 @@ def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, di
         log.warning("no eye-in-hand camera among %s: cross-view cosine loss disabled (pass --anchor-camera)", cameras)
     stats = reader.stats("action")
     first = reader.cameras[cameras[0]]
-    meta = {
+    meta: dict[str, Any] = {
         "cameras": cameras, "anchor": anchor, "image_size": [first["height"], first["width"]],
         "action_dim": int(np.asarray(stats.mean).size),
-        "camera_info": {c: {"patch_size": reader.cameras[c]["patch_size"], "distortion": reader.cameras[c].get("distortion")}
+        "camera_info": {c: {"patch_size": reader.cameras[c]["patch_size"],
+                            "distortion": reader.cameras[c].get("distortion")}
                         for c in cameras},
         "tasks": reader.tasks, "store": reader.url,
         # Rollouts must express camera poses in the frame the rays were trained in.
@@ -127,17 +136,17 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Adam
     rest = [p for n, p in named if not (n.endswith("weight") and p.dim() >= 2)]
     o = cfg.optim
     return torch.optim.AdamW([{"params": decay, "weight_decay": o.weight_decay}, {"params": rest, "weight_decay": 0.0}],
-                             lr=o.lr, betas=tuple(o.betas))
+                             lr=o.lr, betas=(o.betas[0], o.betas[1]))
 
 
 @torch.no_grad()
 def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
     """EMA with warm-up (timm ModelEmaV3): the decay ramps as (1 + step) / (10 + step) up to ``decay``."""
     decay = min(decay, (1 + step) / (10 + step))
-    for e, p in zip(ema.parameters(), model.parameters()):
+    for e, p in zip(ema.parameters(), model.parameters(), strict=True):
         e.lerp_(p.detach(), 1 - decay)
-    for e, b in zip(ema.buffers(), model.buffers()):
-        e.copy_(b)
+    for eb, b in zip(ema.buffers(), model.buffers(), strict=True):
+        eb.copy_(b)
 
 
 def use_bf16(cfg: TrainConfig, device: torch.device) -> bool:
@@ -252,11 +261,17 @@ def train(cfg: TrainConfig, resume: bool = False,
 
     sampler = BatchIndexSampler(len(dataset), micro_global, o.seed, ddp.rank, ddp.world, start=step * o.grad_accum)
     steps_per_epoch = max(1, sampler.batches_per_epoch // o.grad_accum)
-    total_steps = o.steps if o.steps is not None else math.ceil(o.epochs * steps_per_epoch)
+    if o.steps is not None:
+        total_steps = o.steps
+    elif o.epochs is not None:
+        total_steps = math.ceil(o.epochs * steps_per_epoch)
+    else:
+        raise ConfigError("give --steps or --epochs")
     loader = DataLoader(dataset, batch_size=None, sampler=sampler, num_workers=cfg.data.num_workers,
                         pin_memory=device.type == "cuda", persistent_workers=cfg.data.num_workers > 0,
                         prefetch_factor=4 if cfg.data.num_workers > 0 else None)
-    train_model: torch.nn.Module = model
+    # torch.compile's stubs return a plain callable (an OptimizedModule, at run time)
+    train_model: torch.nn.Module | Callable[..., Any] = model
     if ddp.world > 1:
         train_model = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
     if cfg.run.compile:
@@ -275,7 +290,8 @@ def train(cfg: TrainConfig, resume: bool = False,
     if report is not None:
         report(step, total_steps, None)
     # checkpoints/epoch_NNN.pt at the end of each kept epoch (the paper evaluates the best of 30/40/50)
-    keep = {round(e * steps_per_epoch): int(e) for e in cfg.run.keep_epochs if 0 < round(e * steps_per_epoch) <= total_steps}
+    keep = {round(e * steps_per_epoch): int(e) for e in cfg.run.keep_epochs
+            if 0 < round(e * steps_per_epoch) <= total_steps}
 
     # -- the loop ----------------------------------------------------------------------------------
     result = TrainResult(out=out, step=step)
@@ -293,7 +309,8 @@ def train(cfg: TrainConfig, resume: bool = False,
             sync = micro == o.grad_accum - 1 or ddp.world == 1
             ctx = train_model.no_sync() if not sync and isinstance(train_model, DDP) else contextlib.nullcontext()
             with ctx, autocast:
-                loss = train_model(images, batch.get("rays"), batch["lang"], batch["actions"], noise["sigma"], noise["noise"])
+                loss = train_model(images, batch.get("rays"), batch["lang"], batch["actions"], noise["sigma"],
+                                   noise["noise"])
             (loss.loss / o.grad_accum).backward()
             sums += torch.stack([loss.loss.detach(), loss.il, loss.cos]).float() / o.grad_accum
             samples += local * ddp.world

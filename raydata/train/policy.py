@@ -14,7 +14,7 @@ from torch import nn
 
 from raydata.train.config import TrainConfig
 from raydata.train.diffusion import ddim_sample, edm_loss, exponential_sigmas, precondition, sample_training_sigmas
-from raydata.train.encoder import build_encoder, cross_view_cosine_loss
+from raydata.train.encoder import Encoder, build_encoder, cross_view_cosine_loss
 
 
 class SigmaEmbedding(nn.Module):
@@ -59,7 +59,8 @@ def xlstm_stack(kind: str, embed_dim: int, num_blocks: int, num_heads: int, seq_
         from xlstm import mLSTMBlockConfig, mLSTMLayerConfig, xLSTMBlockStack, xLSTMBlockStackConfig
 
         return xLSTMBlockStack(xLSTMBlockStackConfig(
-            mlstm_block=mLSTMBlockConfig(mlstm=mLSTMLayerConfig(conv1d_kernel_size=4, qkv_proj_blocksize=4, num_heads=num_heads)),
+            mlstm_block=mLSTMBlockConfig(mlstm=mLSTMLayerConfig(conv1d_kernel_size=4, qkv_proj_blocksize=4,
+                                                                num_heads=num_heads)),
             context_length=seq_len, num_blocks=num_blocks, embedding_dim=embed_dim, add_post_blocks_norm=True,
         ))
     raise ValueError(f"decoder {kind!r}: choose one of {', '.join(DECODERS)}")
@@ -110,6 +111,9 @@ class LossOutput:
 class RayViTPolicy(nn.Module):
     """Encoder + diffusion head. Works in z-scored action space; ``action_mean/std`` undo it."""
 
+    action_mean: torch.Tensor  # (A,) buffers, saved with the weights
+    action_std: torch.Tensor
+
     def __init__(self, cfg: TrainConfig, image_size: tuple[int, int], cameras: list[str], action_dim: int,
                  anchor_camera: str | None, action_mean: torch.Tensor | None = None,
                  action_std: torch.Tensor | None = None) -> None:
@@ -119,7 +123,7 @@ class RayViTPolicy(nn.Module):
         self.image_size = tuple(image_size)
         self.anchor = self.cameras.index(anchor_camera) if anchor_camera is not None else None
         p = cfg.policy
-        self.encoder = build_encoder(cfg.encoder, image_size, len(cameras))
+        self.encoder: Encoder = build_encoder(cfg.encoder, image_size, len(cameras))
         self.denoiser = XLSTMDenoiser(self.encoder.dim, p.lang_dim, action_dim, len(cameras), p.embed_dim,
                                       p.num_blocks, p.num_heads, p.horizon, p.decoder)
         mean = torch.zeros(action_dim) if action_mean is None else torch.as_tensor(action_mean, dtype=torch.float32)
@@ -150,11 +154,14 @@ class RayViTPolicy(nn.Module):
         enc = self.encoder(images, rays)
         p = self.cfg.policy
         if sigma is None:
-            sigma = sample_training_sigmas(actions.shape[0], p.sigma_loc, p.sigma_scale, p.sigma_min, p.sigma_max, actions.device)
+            sigma = sample_training_sigmas(actions.shape[0], p.sigma_loc, p.sigma_scale, p.sigma_min, p.sigma_max,
+                                           actions.device)
         il = edm_loss(lambda x, c: self.denoiser(x, c, enc.tokens, lang), actions.float(), sigma, p.sigma_data, noise)
         weight = self.cfg.encoder.resolved_cos_weight()
-        use_cos = weight > 0 and self.anchor is not None and enc.mid_cls is not None
-        cos = cross_view_cosine_loss(enc.mid_cls.float(), self.anchor) if use_cos else il.new_zeros(())
+        if weight > 0 and self.anchor is not None and enc.mid_cls is not None:
+            cos = cross_view_cosine_loss(enc.mid_cls.float(), self.anchor)
+        else:
+            cos = il.new_zeros(())
         return LossOutput(il + weight * cos, il.detach(), cos.detach())
 
     @torch.no_grad()
@@ -164,7 +171,9 @@ class RayViTPolicy(nn.Module):
         p = self.cfg.policy
         obs = self.encoder(images, rays).tokens
         B = images.shape[0]
-        x = torch.randn((B, p.horizon, self.action_mean.numel()), device=images.device, generator=generator) * p.sigma_max
+        x = torch.randn((B, p.horizon, self.action_mean.numel()), device=images.device,
+                        generator=generator) * p.sigma_max
         sigmas = exponential_sigmas(p.sampling_steps, p.sigma_min, p.sigma_max, images.device)
-        return ddim_sample(lambda xt, s: precondition(lambda xi, c: self.denoiser(xi, c, obs, lang), xt, s, p.sigma_data),
+        return ddim_sample(lambda xt, s: precondition(lambda xi, c: self.denoiser(xi, c, obs, lang), xt, s,
+                                                      p.sigma_data),
                            x, sigmas)

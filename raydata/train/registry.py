@@ -16,9 +16,10 @@ itself, the first time the registry is listed). This module imports no torch.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
-from typing import Any, Callable
+from typing import Any
 
 from raydata.train.config import ConfigError
 

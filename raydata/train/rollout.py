@@ -7,8 +7,9 @@ the same geometry code the store writer uses (:func:`raydata.geometry.patch_rays
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -58,7 +59,8 @@ class Policy:
         """Patch rays (V, [B,] h, w, 6) float32 for the given cameras."""
         H, W = self.meta["image_size"]
         return np.stack([
-            patch_rays(intrinsics[c], cam_from_world[c], H, W, self.meta["camera_info"][c]["patch_size"], self._distortion[c])
+            patch_rays(intrinsics[c], cam_from_world[c], H, W, self.meta["camera_info"][c]["patch_size"],
+                       self._distortion[c])
             for c in self.cameras
         ])
 
