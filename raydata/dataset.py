@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from raydata.errors import DatasetError as DatasetError
 from raydata.errors import StoreError
 from raydata.store import format as fmt
 from raydata.store.reader import StoreReader
@@ -38,10 +39,6 @@ MANIFEST = "dataset.json"
 DATASET_FORMAT = "raydata-dataset"
 DATASET_VERSION = 1
 SPLITS = ("train", "val")
-
-
-class DatasetError(StoreError):
-    """A dataset manifest that cannot be read, names a missing shard, or joins incompatible shards."""
 
 
 # -- URLs --------------------------------------------------------------------------------------------

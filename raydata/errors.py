@@ -25,6 +25,26 @@ class InputError(RaydataError):
     """An input path that cannot be read safely: missing, a symlink loop, a FIFO or device, too large."""
 
 
+class DatasetError(StoreError):
+    """A dataset manifest that cannot be read, names a missing shard, or joins incompatible shards."""
+
+
+class TFError(ConversionError):
+    """No path between two frames, or a lookup outside the recorded time span."""
+
+
+class GeometryError(RaydataError, ValueError):
+    """A camera or transform that violates the conventions (bad rotation, bad K, bad shape)."""
+
+
+class EvalError(RaydataError):
+    """An evaluation that cannot run: unknown task or condition, missing checkpoint, camera or frame mismatch."""
+
+
+class MissingDependencyError(RaydataError):
+    """An optional package a feature needs is not installed (the message says which extra brings it)."""
+
+
 _POSITION = re.compile(r"line \d+, column \d+")
 
 

@@ -27,7 +27,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # mujoco picks its GL backend at impo
 import mujoco
 import numpy as np
 
-from raydata.errors import RaydataError
+from raydata.errors import EvalError as EvalError
 from raydata.sim.cameras import CameraRig
 from raydata.sim.env import DEFAULT_CAMERAS, SimEnv
 from raydata.sim.errors import SimError
@@ -37,10 +37,6 @@ from raydata.sim.tasks import SimTask, get_task
 
 CONDITIONS = ("default", "variant")
 RAY_MODES = ("observed", "training")  # rays from the observed cameras, or from the training cameras (ablation)
-
-
-class EvalError(RaydataError):
-    """An evaluation that cannot run: unknown task or condition, missing checkpoint, camera or frame mismatch."""
 
 
 @dataclass

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from raydata.errors import RaydataError
+from raydata.errors import GeometryError as GeometryError
 
 __all__ = [
     "CAMERA_ATOL",
@@ -59,10 +59,6 @@ __all__ = [
     "validate_transform",
     "xyz_quat_from_transform",
 ]
-
-
-class GeometryError(RaydataError, ValueError):
-    """A camera or transform that violates the conventions (bad rotation, bad K, bad shape)."""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -278,7 +274,7 @@ def validate_rotation(rotation: np.ndarray, what: str = "rotation", atol: float 
 
     >>> validate_rotation(np.diag([1.0, -1.0, 1.0]), "R")
     Traceback (most recent call last):
-    raydata.geometry.GeometryError: R: det < 0, a reflection, not a rotation
+    raydata.errors.GeometryError: R: det < 0, a reflection, not a rotation
     """
     _raise_first(rotation_faults(_matrices(rotation, 3, what), atol), what)
 
@@ -294,7 +290,7 @@ def validate_transform(transform: np.ndarray, what: str = "transform", atol: flo
     >>> batch[2, 0, 1] = 0.3
     >>> validate_transform(batch, "pose")
     Traceback (most recent call last):
-    raydata.geometry.GeometryError: pose: not orthonormal (max |R Rᵀ - I| > 1e-05) at index (2,)
+    raydata.errors.GeometryError: pose: not orthonormal (max |R Rᵀ - I| > 1e-05) at index (2,)
     """
     _raise_first(transform_faults(_matrices(transform, 4, what), atol), what)
 
@@ -309,7 +305,7 @@ def validate_intrinsics(K: np.ndarray, what: str = "intrinsics") -> None:
     >>> validate_intrinsics(intrinsics_from_fovy(60, 48, 64))
     >>> validate_intrinsics(np.diag([-1.0, 1.0, 1.0]), "K")
     Traceback (most recent call last):
-    raydata.geometry.GeometryError: K: focal lengths must be positive
+    raydata.errors.GeometryError: K: focal lengths must be positive
     """
     _raise_first(intrinsics_faults(_matrices(K, 3, what)), what)
 

@@ -12,11 +12,7 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-from raydata.errors import RaydataError
-
-
-class MissingDependencyError(RaydataError):
-    """An optional package a feature needs is not installed (the message says which extra brings it)."""
+from raydata.errors import MissingDependencyError as MissingDependencyError
 
 
 def require_package(module: str, extra: str, purpose: str) -> ModuleType:

@@ -12,12 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from raydata.errors import ConversionError
+from raydata.errors import TFError as TFError
 from raydata.geometry import interpolate_transforms, invert_transform
-
-
-class TFError(ConversionError):
-    """No path between two frames, or a lookup outside the recorded time span."""
 
 
 @dataclass

@@ -16,7 +16,7 @@ class EncoderName(click.ParamType):
     name = "encoder"
 
     def convert(self, value: str, param: click.Parameter | None, ctx: click.Context | None) -> str:
-        from raydata.train.config import ConfigError
+        from raydata.train.errors import ConfigError
         from raydata.train.registry import get_encoder_spec
 
         try:

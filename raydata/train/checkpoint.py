@@ -19,14 +19,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from raydata.errors import RaydataError
+from raydata.train.errors import CheckpointError as CheckpointError
 
 FORMAT = "raydata-checkpoint"
 VERSION = 1
-
-
-class CheckpointError(RaydataError):
-    """A checkpoint file that is missing, unreadable, hostile or not a raydata checkpoint."""
 
 
 def _plain_numpy_state(state: tuple[Any, ...]) -> dict[str, Any]:

@@ -15,11 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from raydata.errors import RaydataError
-
-
-class ConfigError(RaydataError, ValueError):
-    """A training option is missing, unknown or inconsistent."""
+from raydata.train.errors import ConfigError as ConfigError
 
 
 @dataclass

@@ -14,13 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from raydata.errors import RaydataError
+from raydata.train.errors import LanguageError as LanguageError
 
 CLIP_DIM = 512
-
-
-class LanguageError(RaydataError):
-    """CLIP weights missing, unreadable, or no CLIP library installed."""
 
 
 def placeholder_embeddings(tasks: list[str], dim: int = CLIP_DIM) -> np.ndarray:

@@ -32,7 +32,6 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 
 from raydata.dataset import open_store
-from raydata.errors import RaydataError
 from raydata.store import StoreReader
 from raydata.train.checkpoint import load_checkpoint, save_checkpoint
 from raydata.train.config import ConfigError, TrainConfig
@@ -46,6 +45,7 @@ from raydata.train.data import (
     resolve_cache,
 )
 from raydata.train.diffusion import sample_training_sigmas
+from raydata.train.errors import TrainingError as TrainingError
 from raydata.train.policy import RayViTPolicy
 
 log = logging.getLogger(__name__)
@@ -72,10 +72,6 @@ class Dist:
     @property
     def main(self) -> bool:
         return self.rank == 0
-
-
-class TrainingError(RaydataError):
-    """Training cannot go on (a non-finite loss)."""
 
 
 def setup_distributed(device: torch.device) -> Dist:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any
 
-from raydata.train.config import ConfigError
+from raydata.train.errors import ConfigError
 
 
 @dataclass(frozen=True)
