@@ -32,6 +32,7 @@ import numpy as np
 from raydata.errors import DatasetError as DatasetError
 from raydata.errors import StoreError
 from raydata.store import format as fmt
+from raydata.store.codecs import IndexedFrames
 from raydata.store.reader import StoreReader
 from raydata.store.stats import RunningStats
 
@@ -765,7 +766,7 @@ def split(url: str, val: float, seed: int = 0, storage_options: dict[str, Any] |
 # -- streaming training reads ---------------------------------------------------------------------------
 
 
-class SegmentedFrames:
+class SegmentedFrames(IndexedFrames):
     """A dataset's per-frame array for the streaming loader: one per-store batch reader per shard
     (``make(shard_reader, path)``, e.g. :class:`raydata.train.data.StreamedFrames`), dataset frames
     mapped to their shard's frames, so a batch is still one batched read per shard and camera.
@@ -800,12 +801,6 @@ class SegmentedFrames:
             out[rows] = part
         return out
 
-    def __getitem__(self, idx: Any) -> np.ndarray:
-        one = np.ndim(idx) == 0 and not isinstance(idx, slice)
-        frames = np.arange(self.shape[0])[idx] if isinstance(idx, slice) else np.atleast_1d(np.asarray(idx, np.int64))
-        out = np.empty((len(frames),) + self.shape[1:], self.dtype)
-        self.read_into(frames, out)
-        return out[0] if one else out
 
 
 def streamed_frames(reader: StoreReader, path: str, make: Any) -> Any:

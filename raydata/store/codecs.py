@@ -529,3 +529,21 @@ __all__ = [
     "register_codecs",
     "unknown_codec_message",
 ]
+
+
+class IndexedFrames:
+    """``obj[idx]`` (an int, a slice or an index array) for a batch reader of per-frame arrays that
+    defines ``shape``, ``dtype`` and ``read_into(frames, out)``; the loaders' numpy-like face."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype[Any]
+
+    def read_into(self, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def __getitem__(self, idx: Any) -> np.ndarray:
+        one = np.ndim(idx) == 0 and not isinstance(idx, slice)
+        frames = np.arange(self.shape[0])[idx] if isinstance(idx, slice) else np.atleast_1d(np.asarray(idx, np.int64))
+        out = np.empty((len(frames),) + self.shape[1:], self.dtype)
+        self.read_into(frames, out)
+        return out[0] if one else out

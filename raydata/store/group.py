@@ -134,15 +134,22 @@ def check_reachable(url: str, storage_options: dict[str, Any] | None = None) -> 
     _checked.add(key)
 
 
+def _prepare(url: str, storage_options: dict[str, Any] | None) -> bool:
+    """Whether ``url`` is local; a remote one is checked reachable (one quick request) and its
+    filesystem package present, so zarr's own slow retries and import errors never reach the user."""
+    if is_local(url):
+        return True
+    check_reachable(url, storage_options)
+    if scheme(url) in S3_SCHEMES:
+        _s3fs()
+    return False
+
+
 def open_group(url: str | os.PathLike[str], mode: Literal["r", "r+"],
                storage_options: dict[str, Any] | None = None) -> zarr.Group:
     """Open a zarr v3 group at a local path or any fsspec URL (``memory://``, ``s3://``...)."""
     url = str(url)
-    local = is_local(url)
-    if not local:
-        check_reachable(url, storage_options)
-        if scheme(url) in S3_SCHEMES:
-            _s3fs()
+    local = _prepare(url, storage_options)
     try:
         return zarr.open_group(store=url, mode=mode, storage_options=None if local else storage_options, zarr_format=3)
     except FileNotFoundError as exc:
@@ -160,11 +167,7 @@ def create_group(url: str | os.PathLike[str], attributes: dict[str, Any],
                  storage_options: dict[str, Any] | None = None) -> zarr.Group:
     """Create a zarr v3 group with ``attributes`` at ``url``, metadata and attributes in one write."""
     url = str(url)
-    local = is_local(url)
-    if not local:
-        check_reachable(url, storage_options)
-        if scheme(url) in S3_SCHEMES:
-            _s3fs()
+    local = _prepare(url, storage_options)
     try:
         return zarr.create_group(store=url, attributes=attributes, storage_options=None if local else storage_options,
                                  zarr_format=3)

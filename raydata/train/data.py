@@ -37,7 +37,7 @@ from raydata.errors import StoreError
 from raydata.geometry import Distortion, patch_rays
 from raydata.store import StoreReader
 from raydata.store import format as fmt
-from raydata.store.codecs import FrameBatchReader
+from raydata.store.codecs import FrameBatchReader, IndexedFrames
 from raydata.store.group import array_at, open_group
 from raydata.train.language import placeholder_embeddings
 
@@ -102,7 +102,7 @@ class DecodedCache:
         return all(self.path(fmt.camera_array(c, n)).exists() for c in cameras for n in names)
 
 
-class StreamedFrames:
+class StreamedFrames(IndexedFrames):
     """A per-frame store array (``rgb`` or ``rays``) read batch-wise from the store, never decoded whole.
 
     Picklable: DataLoader workers each reopen the array on first use (a zarr handle holds an event
@@ -136,13 +136,6 @@ class StreamedFrames:
             raise IndexError(f"{self.url}: {self.path}: frames outside the committed 0..{self.shape[0]}")
         return self._reader().read_into(idx, out)
 
-    def __getitem__(self, idx: Any) -> np.ndarray:
-        """Frames ``idx`` (an int, a slice or an index array), decoded."""
-        one = np.ndim(idx) == 0 and not isinstance(idx, slice)
-        frames = np.arange(self.shape[0])[idx] if isinstance(idx, slice) else np.atleast_1d(np.asarray(idx, np.int64))
-        out = np.empty((len(frames),) + self.shape[1:], self.dtype)
-        self.read_into(frames, out)
-        return out[0] if one else out
 
 
 class GeometryRays:
