@@ -3,7 +3,7 @@
 A FIFO named as a recording would block ``open()`` forever, a symlink loop raises deep inside
 ``pathlib``, and a device or a multi-gigabyte "recipe" would be read without end. Every path a
 user names goes through :func:`check_input` before anything opens it; small text inputs (recipes,
-calibration files) are read with :func:`read_small`.
+calibration files, training configs) are read with :func:`read_small`, YAML ones with :func:`read_yaml`.
 """
 
 from __future__ import annotations
@@ -13,8 +13,15 @@ import os
 import re
 import stat
 from pathlib import Path
+from typing import Any
+
+import yaml
 
 from raydata.errors import InputError, RaydataError
+
+#: YAML nodes a small input may expand to with every alias followed ("billion laughs" stops here)
+MAX_YAML_NODES = 100_000
+MAX_YAML_DEPTH = 100
 
 _KINDS = {stat.S_IFIFO: "a FIFO (named pipe)", stat.S_IFSOCK: "a socket", stat.S_IFCHR: "a character device",
           stat.S_IFBLK: "a block device"}
@@ -53,6 +60,56 @@ def read_small(path: str | os.PathLike[str], limit: int, what: str) -> bytes:
     if len(data) > limit:
         raise InputError(f"{path}: {what} is larger than the {limit} bytes allowed")
     return data
+
+
+def _expanded_size(node: yaml.Node, limit: int) -> int:
+    """Nodes in the document with every alias expanded, counted up to ``limit`` (memoised per node,
+    so a chain of aliases doubling at each level costs one visit per distinct node)."""
+    sizes: dict[int, int] = {}
+
+    def size(n: yaml.Node, depth: int) -> int:
+        if id(n) in sizes:
+            return sizes[id(n)]
+        if depth > MAX_YAML_DEPTH:
+            raise RecursionError
+        total = 1
+        if isinstance(n, yaml.SequenceNode):
+            total += sum(size(c, depth + 1) for c in n.value)
+        elif isinstance(n, yaml.MappingNode):
+            total += sum(size(k, depth + 1) + size(v, depth + 1) for k, v in n.value)
+        sizes[id(n)] = total = min(total, limit + 1)
+        return total
+
+    return size(node, 0)
+
+
+def read_yaml(path: str | os.PathLike[str], limit: int, what: str, max_nodes: int = MAX_YAML_NODES) -> Any:
+    """One small YAML document: bounded read, UTF-8, ``yaml.SafeLoader`` only (no tags, no code), and
+    bounded alias expansion and nesting. An empty document is ``None``.
+
+    Raises :class:`InputError` with one line naming the file and what is wrong.
+    """
+    raw = read_small(path, limit, what)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: a {what} is UTF-8 YAML text; byte {exc.start} is not (a binary file?)") from None
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        if _expanded_size(node, max_nodes) > max_nodes:
+            raise InputError(f"{path}: {what} expands to more than {max_nodes} YAML nodes "
+                             "(anchors and aliases repeated too often)")
+        return loader.construct_document(node)
+    except yaml.YAMLError as exc:
+        first = str(exc).strip().splitlines()
+        raise InputError(f"{path}: cannot read {what} (YAML: {' '.join(line.strip() for line in first[:4])})") from None
+    except RecursionError:
+        raise InputError(f"{path}: {what} nests more than {MAX_YAML_DEPTH} levels deep") from None
+    finally:
+        loader.dispose()
 
 
 def resolved(path: str | os.PathLike[str]) -> Path:

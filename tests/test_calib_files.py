@@ -209,7 +209,7 @@ def test_opencv_stereo_file(tmp_path) -> None:
     ("cam0: {intrinsics: [1, 1, 3, 4], distortion_model: fov, resolution: [640, 480]}\n", "fov"),
     ("image_width: 640\nimage_height: 480\ncamera_matrix: {rows: 3, cols: 3, data: [-1, 0, 0, 0, 1, 0, 0, 0, 1]}\n",
      "focal lengths must be positive"),
-    ("a: [unclosed\n", "not valid YAML"),
+    ("a: [unclosed\n", "cannot read calibration file"),
 ])
 def test_bad_files_name_the_file(tmp_path, text: str, match: str) -> None:
     path = tmp_path / "bad.yaml"

@@ -38,13 +38,13 @@ def test_config_file(tmp_path: Path) -> None:
     apply_config_file(cfg, path)
     assert cfg.policy.num_blocks == 5 and cfg.optim.batch_size == 8
     for text, message in [("- 1\n", "mapping"), ("bogus:\n  a: 1\n", "not a config section"),
-                          ("policy: {num_blocks: !!python/object/apply:os.system [true]}\n", "not a YAML config"),
+                          ("policy: {num_blocks: !!python/object/apply:os.system [true]}\n", "cannot read config file"),
                           ("policy:\n  decoder: 3\n", "expected str")]:
         path.write_text(text)
         with pytest.raises(ConfigError, match=message):
             apply_config_file(preset("tiny"), path)
     path.write_bytes(b"\x00\xff" * 10)
-    with pytest.raises(ConfigError, match="not a YAML config"):
+    with pytest.raises(ConfigError, match="UTF-8"):
         apply_config_file(preset("tiny"), path)
 
 

@@ -18,12 +18,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from converters.ros import messages as M
 from raydata.errors import ConversionError, RaydataError
 from raydata.geometry import GeometryError, transform_from_xyz_quat
-from raydata.inputs import read_small
+from raydata.inputs import read_yaml
 from raydata.sync import MAX_FPS
 
 MAX_RECIPE_BYTES = 1 << 20  # recipes are a few hundred bytes; this is generous and still bounded
@@ -233,55 +232,13 @@ def _camera(path: Path, name: str, spec: Any) -> CameraRecipe:
                         text["calibration_camera"], text["ee_frame"], parent, pose)
 
 
-def _expanded_size(node: yaml.Node, limit: int) -> int:
-    """Nodes in the document with every alias expanded, counted up to ``limit`` (memoised per node,
-    so a chain of aliases doubling at each level costs one visit per distinct node)."""
-    sizes: dict[int, int] = {}
-
-    def size(n: yaml.Node, depth: int) -> int:
-        if id(n) in sizes:
-            return sizes[id(n)]
-        if depth > 100:
-            raise RecursionError
-        total = 1
-        if isinstance(n, yaml.SequenceNode):
-            total += sum(size(c, depth + 1) for c in n.value)
-        elif isinstance(n, yaml.MappingNode):
-            total += sum(size(k, depth + 1) + size(v, depth + 1) for k, v in n.value)
-        sizes[id(n)] = total = min(total, limit + 1)
-        return total
-
-    return size(node, 0)
-
-
 def _parse(path: Path) -> Any:
-    """The recipe document: bounded read, UTF-8, one YAML document, safe loader, bounded alias expansion."""
+    """The recipe document (:func:`raydata.inputs.read_yaml`: bounded, safe loader, bounded aliases)."""
     try:
-        raw = read_small(path, MAX_RECIPE_BYTES, "recipe")
+        data = read_yaml(path, MAX_RECIPE_BYTES, "recipe", MAX_RECIPE_NODES)
     except RaydataError as exc:
         raise ConversionError(str(exc)) from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ConversionError(
-            f"{path}: a recipe is UTF-8 YAML text; byte {exc.start} is not (a binary file?)") from None
-    loader = yaml.SafeLoader(text)
-    try:
-        node = loader.get_single_node()
-        if node is None:
-            return {}
-        if _expanded_size(node, MAX_RECIPE_NODES) > MAX_RECIPE_NODES:
-            raise ConversionError(f"{path}: recipe expands to more than {MAX_RECIPE_NODES} YAML nodes "
-                                  "(anchors and aliases repeated too often)")
-        return loader.construct_document(node)
-    except yaml.YAMLError as exc:
-        first = str(exc).strip().splitlines()
-        raise ConversionError(f"{path}: cannot read recipe (YAML: "
-                              f"{' '.join(line.strip() for line in first[:4])})") from None
-    except RecursionError:
-        raise ConversionError(f"{path}: recipe nests more than 100 levels deep") from None
-    finally:
-        loader.dispose()
+    return {} if data is None else data
 
 
 def load_recipe(path: Path) -> Recipe:

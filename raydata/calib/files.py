@@ -44,6 +44,7 @@ import numpy as np
 import yaml
 
 from raydata.calib.errors import CalibrationFileError
+from raydata.errors import RaydataError
 from raydata.geometry import (
     Distortion,
     GeometryError,
@@ -53,6 +54,7 @@ from raydata.geometry import (
     validate_transform,
     xyz_quat_from_transform,
 )
+from raydata.inputs import read_yaml
 from raydata.jsonutil import plain
 
 __all__ = [
@@ -150,15 +152,16 @@ def _flow(values: Any) -> str:
     return "[" + ", ".join(repr(float(v)) for v in np.asarray(values, dtype=np.float64).ravel()) + "]"
 
 
+#: calibration YAMLs are a few kB (a Kalibr camchain with many cameras stays far below this)
+MAX_CALIBRATION_BYTES = 1 << 20
+
+
 def _read_yaml(path: PathLike) -> Any:
+    """The one bounded YAML reader (:func:`raydata.inputs.read_yaml`), errors as calibration-file errors."""
     try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise _fail(path, f"cannot read: {exc.strerror}") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise _fail(path, f"not valid YAML: {exc}") from None
+        return read_yaml(path, MAX_CALIBRATION_BYTES, "calibration file")
+    except RaydataError as exc:
+        raise CalibrationFileError(str(exc)) from None
 
 
 # ---------------------------------------------------------------------------------------------------

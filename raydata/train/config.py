@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from raydata.errors import RaydataError
 from raydata.train.errors import ConfigError as ConfigError
 
 
@@ -285,21 +286,17 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str] | tuple[str, ...]) ->
 def apply_config_file(cfg: TrainConfig, path: str | Path) -> None:
     """Merge a YAML (or JSON) file of ``{section: {field: value}}`` onto ``cfg``, checking every field.
 
-    The file is read with ``yaml.safe_load`` (no tags, no code) and bounded in size, so a hostile file
+    The file is read with :func:`raydata.inputs.read_yaml` (safe loader, bounded size and alias
+    expansion), so a hostile file
     is one clear line.
     """
-    import yaml
+    from raydata.inputs import read_yaml
 
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
-    raw = path.read_bytes()[: MAX_CONFIG_BYTES + 1]
-    if len(raw) > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{path}: config file larger than {MAX_CONFIG_BYTES} bytes")
     try:
-        data = yaml.safe_load(raw.decode("utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not a YAML config: {str(exc).splitlines()[0]}") from None
+        data = read_yaml(path, MAX_CONFIG_BYTES, "config file")
+    except RaydataError as exc:
+        raise ConfigError(str(exc)) from None
     if data is None:
         return
     if not isinstance(data, dict):
