@@ -41,6 +41,14 @@ class EvalError(RaydataError):
     """An evaluation that cannot run: unknown task or condition, missing checkpoint, camera or frame mismatch."""
 
 
+class CalibrationError(RaydataError, ValueError):
+    """A calibration that cannot be computed or trusted from the inputs given."""
+
+
+class CalibrationFileError(CalibrationError):
+    """A calibration, tag layout or poses file that cannot be read or has the wrong content."""
+
+
 class MissingDependencyError(RaydataError):
     """An optional package a feature needs is not installed (the message says which extra brings it)."""
 

@@ -17,7 +17,7 @@ from raydata.calib import (
     load_calibration_file,
     save_calibration_file,
 )
-from raydata.calib.files import FORMATS
+from raydata.calibration_files import FORMATS
 from raydata.geometry import Distortion, make_transform
 
 KALIBR = "calib_yaml/ethz-asl_kalibr_PR-merge/working_directory"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from raydata.calib.errors import CalibrationFileError
-from raydata.calib.files import (
+from raydata.calibration_files import (
     detect_format,
     load_calibration_file,
     read_droid_calibration,

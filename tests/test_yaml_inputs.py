@@ -23,7 +23,7 @@ HOSTILE = {
 
 def _readers():
     from converters.ros.recipe import load_recipe
-    from raydata.calib.files import load_calibration_file
+    from raydata.calibration_files import load_calibration_file
 
     yield "recipe", load_recipe
     yield "calibration", load_calibration_file

@@ -310,7 +310,7 @@ def _calibrate(path: Path, cam: _SeenCamera) -> _Calibration:
     static_pose = cam_from_ee = None
     static_source = ""
     if r is not None and r.calibration_file is not None:
-        from raydata.calib.files import load_calibration_file
+        from raydata.calibration_files import load_calibration_file
 
         cal_file = r.calibration_file
         try:

@@ -5,7 +5,7 @@ describes each mode.
 """
 
 from raydata.calib.errors import CalibrationError, CalibrationFileError, DetectionError, HandEyeError
-from raydata.calib.files import CameraCalibration, detect_format, load_calibration_file, save_calibration_file
+from raydata.calibration_files import CameraCalibration, detect_format, load_calibration_file, save_calibration_file
 
 __all__ = [
     "CalibrationError",

@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-from raydata.errors import RaydataError
+# The two base classes live in raydata.errors: calibration-file I/O (raydata.calibration_files) sits below
+# both this package and the converters, and raises them.
+from raydata.errors import CalibrationError, CalibrationFileError
 
-
-class CalibrationError(RaydataError, ValueError):
-    """A calibration that cannot be computed or trusted from the inputs given."""
-
-
-class CalibrationFileError(CalibrationError):
-    """A calibration, tag layout or poses file that cannot be read or has the wrong content."""
+__all__ = ["CalibrationError", "CalibrationFileError", "DetectionError", "HandEyeError"]
 
 
 class DetectionError(CalibrationError):

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from raydata.calib.files import CameraCalibration
 from raydata.calib.pnp import rms_px
+from raydata.calibration_files import CameraCalibration
 from raydata.geometry import Distortion
 
 

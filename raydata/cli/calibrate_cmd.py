@@ -9,9 +9,9 @@ import click
 import numpy as np
 
 from raydata.calib.errors import CalibrationError
-from raydata.calib.files import FORMATS, load_calibration_file, save_calibration_file
 from raydata.calib.recording import RecordingCamera, load_recording_camera
 from raydata.calib.result import CalibrationResult
+from raydata.calibration_files import FORMATS, load_calibration_file, save_calibration_file
 from raydata.cli.common import LENGTH, POSITIVE, console_err, print_json
 from raydata.geometry import Distortion, invert_transform
 

@@ -43,8 +43,7 @@ import cv2
 import numpy as np
 import yaml
 
-from raydata.calib.errors import CalibrationFileError
-from raydata.errors import RaydataError
+from raydata.errors import CalibrationFileError, RaydataError
 from raydata.geometry import (
     Distortion,
     GeometryError,
