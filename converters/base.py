@@ -35,6 +35,11 @@ class ConvertOptions:
       arrays (:data:`raydata.store.codecs.IMAGE_CODECS`; ``camera_codecs`` maps a camera to another
       codec than ``image_codec``). Staging stores of parallel workers stay ``raw`` (lossless); only
       the output store encodes.
+    - ``calibration``: camera name -> calibration file (``--calibration CAM=FILE``; any format
+      :func:`raydata.calibration_files.load_calibration_file` reads). LeRobot input only: K,
+      distortion and ``cam_from_world`` (or ``cam_from_ee`` composed with the end-effector pose
+      state) for cameras without geometry columns, replacing those columns where they exist.
+      Each file is checked (readable, a calibration file) when the options are made.
     """
 
     size: tuple[int, int] | None = None
@@ -51,6 +56,7 @@ class ConvertOptions:
     image_codec: str = "jpeg"
     jpeg_quality: int = 90
     camera_codecs: dict[str, str] | None = None
+    calibration: dict[str, Path] | None = None
 
     def store_layout(self) -> StoreLayout:
         """The output store's layout: the image codecs chosen here."""
@@ -68,6 +74,7 @@ class ConvertOptions:
         if unknown:
             raise ConversionError(f"--camera-codec {unknown[0]}: not one of the cameras chosen with --cameras "
                                   f"({', '.join(self.cameras or [])})")
+        self._check_calibration()
         # Checked once here so a typo fails before any source is read, not in every worker.
         if self.render_quality not in RENDER_QUALITIES:
             raise ConversionError(f"unknown render quality {self.render_quality!r}; "
@@ -82,6 +89,30 @@ class ConvertOptions:
                    or size_problem(self.size, self.patch_size))
         if problem:
             raise ConversionError(problem)
+
+    def _check_calibration(self) -> None:
+        """Each ``calibration`` file readable as a calibration file: one line naming it, before any source is read."""
+        if not self.calibration:
+            return
+        if not isinstance(self.calibration, dict):
+            raise ConversionError(f"calibration must map camera names to files, got {type(self.calibration).__name__}")
+        self.calibration = {str(cam): Path(path) for cam, path in self.calibration.items()}
+        unknown = sorted(set(self.calibration) - set(self.cameras)) if self.cameras else []
+        if unknown:
+            raise ConversionError(f"--calibration {unknown[0]}: not one of the cameras chosen with --cameras "
+                                  f"({', '.join(self.cameras or [])})")
+        from raydata.calibration_files import load_calibration_file
+        from raydata.errors import RaydataError
+        from raydata.inputs import check_input
+
+        for cam, path in self.calibration.items():
+            try:
+                check_input(path, directory_ok=False)  # a FIFO would block the reader
+                load_calibration_file(path)
+            except RaydataError as exc:
+                raise ConversionError(f"--calibration {cam}: {exc}") from None
+            except UnicodeDecodeError:  # an .ini calibration that is not text
+                raise ConversionError(f"--calibration {cam}: {path}: not a text calibration file") from None
 
 
 @dataclass(frozen=True)
@@ -137,6 +168,81 @@ def close_frames(frames: Frames | Iterable[Frames]) -> None:
 
 @runtime_checkable
 class Converter(Protocol):
+    """What a format reader implements for ``raydata convert`` (:func:`raydata.convert.convert`) to use it.
+
+    A converter only reads: the runner writes the store. One instance per process serves every
+    input and run (:mod:`converters.registry` builds them once, also in each worker process), so
+    it keeps no per-run state; everything a run chooses arrives in :class:`ConvertOptions`.
+
+    Lifecycle, per input path:
+
+    1. **probe**: :meth:`claims` says, cheaply (a name, a header, a metadata file), whether
+       ``path`` is in this format. :func:`converters.converter_for` asks the converters in
+       registry order and takes the first that claims it, after
+       :func:`raydata.inputs.check_input` has refused paths that cannot be read safely.
+    2. **plan**: :meth:`sources` lists the episodes in ``path`` as :class:`Source` records, before
+       any frame is read: small, picklable (they travel to worker processes) and with ids stable
+       across runs (resume skips ids the store already has).
+    3. **stream**: :meth:`convert` reads one source into an :class:`Episode` whose frames are one
+       :class:`Frames` batch or an iterable of batches; a :class:`FrameStream` adds the frame count
+       (a progress total) and a close hook for the open file, and keeps memory bounded. The
+       runner appends the episode to a :class:`raydata.store.StoreWriter` (which checks it,
+       computes the rays and commits it atomically) and closes the frames however that ends.
+
+    :meth:`inspect` describes a path for ``raydata inspect``.
+
+    Attributes:
+        name: the converter's name, recorded in :attr:`Source.converter`
+            (:func:`converters.converter_named` finds it again in a worker).
+        description: one phrase, listed when no converter claims a path.
+        takes_calibration_files: optional; ``True`` when the converter reads
+            :attr:`ConvertOptions.calibration` (``--calibration CAM=FILE``). The runner refuses
+            that option for inputs of converters without it.
+
+    Errors: every method raises :class:`raydata.errors.RaydataError` subclasses with one line
+    naming the file (and topic, demo, episode or frame), never a traceback: ``ConversionError``
+    for a file that cannot be converted, ``InputError`` for a path that cannot be read safely
+    (:func:`raydata.inputs.check_input`, :func:`raydata.inputs.read_small`),
+    ``MissingDependencyError`` for an absent optional package
+    (:func:`raydata.optional.require_package` names the extra). The runner records the line as
+    that source's failure and converts the other sources; any other exception counts as a bug
+    in the reader and fails the source with its type and message.
+
+    Registering: built-in converters are listed in :data:`converters.registry.BUILTIN`. Another
+    package registers one with an entry point in the ``raydata.converters`` group naming a
+    zero-argument callable that returns the converter (tried after the built-ins)::
+
+        [project.entry-points."raydata.converters"]
+        myformat = "my_package.converter:MyConverter"
+
+    Example (a converter of made-up ``*.still`` files, written to an in-memory store as the
+    runner would):
+
+    >>> import numpy as np
+    >>> from raydata.store import CameraFrames, CameraInfo, StoreReader, StoreWriter
+    >>> class Still:
+    ...     name, description = "still", "example: ten grey frames per *.still file"
+    ...     def claims(self, path):
+    ...         return Path(path).suffix == ".still"
+    ...     def sources(self, path, options):
+    ...         return [Source(str(Path(path).resolve()), Path(path), self.name)]
+    ...     def convert(self, source, options):  # a real converter reads source.path here
+    ...         rgb = np.full((10, 32, 32, 3), 128, np.uint8)
+    ...         frames = Frames(timestamp=np.arange(10) * 50_000_000, action=np.zeros((10, 2)),
+    ...                         cameras={"front": CameraFrames(rgb)})
+    ...         return Episode(source.id, frames, {"front": CameraInfo(height=32, width=32)}, task="look")
+    ...     def inspect(self, path):
+    ...         return {"format": "still"}
+    >>> still, options = Still(), ConvertOptions()
+    >>> isinstance(still, Converter), still.claims(Path("take1.still"))
+    (True, True)
+    >>> [source] = still.sources(Path("take1.still"), options)
+    >>> with StoreWriter("memory://converter-docstring.zarr", fps=20) as writer:
+    ...     episode_index = writer.append_episode(still.convert(source, options))
+    >>> StoreReader("memory://converter-docstring.zarr").num_frames
+    10
+    """
+
     name: str
     description: str
 

@@ -5,7 +5,12 @@ column becomes a state array (``observation.state`` -> ``state``), or, for a dat
 exported, the store's own state keys again (``meta/raydata.json`` records the slices). Each video
 feature is a camera (``observation.images.front`` -> ``front``); its K and ``cam_from_world`` come
 from the ``camera_intrinsics.<cam>`` / ``camera_extrinsics.<cam>`` columns when present, else the
-camera is stored uncalibrated for ``raydata calibrate --store`` to fill in. The dataset's metadata is
+camera is stored uncalibrated for ``raydata calibrate --store`` to fill in. ``--calibration CAM=FILE``
+(``ConvertOptions.calibration``) gives a camera K, distortion and pose from a calibration file
+instead: ``cam_from_world`` for a static camera, or ``cam_from_ee`` composed with the end-effector
+pose state (:func:`raydata.viz.eef_pose_keys`) for a wrist camera. What the file holds replaces the
+columns (as a ROS recipe's ``calibration_file`` replaces ``camera_info``); the camera attrs and the
+report say where each came from. The dataset's metadata is
 checked before anything is converted: ``info.json`` totals against the episode table and the data
 files, and every video file an episode points at must exist; a mismatch fails naming the file and
 the numbers.
@@ -17,16 +22,20 @@ import itertools
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from converters.base import ConvertOptions, FrameStream, Source
 from raydata.errors import ConversionError, InputError, RaydataError
-from raydata.geometry import Distortion, transform_from_xyz_quat
+from raydata.geometry import Distortion, invert_transform, transform_from_xyz_quat
 from raydata.inputs import check_input, read_small
+from raydata.jsonutil import plain
 from raydata.store import CameraFrames, CameraInfo, Episode, Frames
 from raydata.sync import fps_problem
+
+if TYPE_CHECKING:
+    from raydata.calibration_files import CameraCalibration
 
 INFO = "meta/info.json"
 SUPPORTED = ("v3.0", "v2.1", "v2.0")
@@ -73,6 +82,29 @@ def _column(table: Any, name: str, n: int) -> np.ndarray:
     if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or pa.types.is_large_list(col.type):
         return col.flatten().to_numpy(zero_copy_only=False).reshape(n, -1)
     return col.to_numpy(zero_copy_only=False)
+
+
+#: calibration-file fields kept in a camera's attrs beside where K and the pose came from
+FILE_PROVENANCE = ("method", "reprojection_rms_px", "date", "world_frame", "format")
+
+
+@dataclass(frozen=True)
+class _FileCalibration:
+    """A camera's geometry from ``--calibration CAM=FILE``, checked against the dataset before any frame is read."""
+
+    path: Path
+    cal: CameraCalibration
+    ee_keys: tuple[str, ...] | None  # state keys of world_from_ee, for a wrist camera (cam_from_ee only)
+
+    @property
+    def label(self) -> str:
+        return f"file {self.path.name}"
+
+    def attrs(self, k_source: str, pose_source: str) -> dict[str, Any]:
+        """The camera's ``calibration`` attrs: the ROS converter's ``intrinsics``/``extrinsics`` keys, and the file."""
+        extra = {k: self.cal.extra[k] for k in FILE_PROVENANCE if self.cal.extra.get(k) is not None}
+        return {"intrinsics": k_source, "extrinsics": pose_source, "calibration_file": str(self.path),
+                "calibration_camera": self.cal.name, **({"file": plain(extra)} if extra else {})}
 
 
 @dataclass
@@ -233,6 +265,69 @@ class LeRobotDataset:
                 return key[len(prefix):].replace(".", "_")
         return key.replace(".", "_")
 
+    def state_dims(self) -> dict[str, int]:
+        """State key -> width, named as :meth:`episode` names the state arrays, from the metadata alone."""
+        slices = self.raydata.get("state_slices") or {}
+        dims: dict[str, int] = {}
+        for key, ft in self.features.items():
+            if not key.startswith("observation.") or ft.get("dtype") in ("video", "image", "string"):
+                continue
+            if key == "observation.state" and slices:
+                dims.update({name: int(b) - int(a) for name, (a, b) in slices.items()})
+            else:
+                dims[key[len("observation."):].replace(".", "_")] = int(np.prod(ft.get("shape") or [1]))
+        return dims
+
+    def _stored_size(self, key: str, cam: str) -> tuple[int, int]:
+        """(height, width) of a camera's frames as imported: an export's yuv420p padding cropped back."""
+        block = (self.features[key].get("info") or {}).get("raydata.camera") or {}
+        stored = self.raydata.get("cameras", {}).get(cam, {})
+        h, w = self._video_size(key)
+        return (int(stored.get("stored_height") or block.get("height") or h),
+                int(stored.get("stored_width") or block.get("width") or w))
+
+    def file_calibrations(self, options: ConvertOptions) -> dict[str, _FileCalibration]:
+        """``options.calibration`` read and checked: the camera exists, the file names it (or holds one
+        camera), its image size is the video's, and a wrist camera has an end-effector pose to ride on."""
+        from raydata.calibration_files import load_calibration_file
+        from raydata.viz import EEF_KEYS, EEF_POSE_KEYS, eef_pose_keys
+
+        keys = {self.camera_name(k): k for k in self.video_keys + self.image_keys}
+        out: dict[str, _FileCalibration] = {}
+        for cam, path in (options.calibration or {}).items():
+            path = Path(path)
+            if cam not in keys:
+                raise ConversionError(f"--calibration {cam}: {self.root} has no camera {cam!r} (cameras: "
+                                      f"{', '.join(keys) or 'none'})")
+            try:
+                check_input(path, directory_ok=False)  # a FIFO would block the reader
+                cals = load_calibration_file(path)
+            except RaydataError as exc:
+                raise ConversionError(f"--calibration {cam}: {exc}") from None
+            named = [c for c in cals if c.name == cam]
+            if not named and len(cals) != 1:
+                raise ConversionError(f"{path}: holds cameras {[c.name for c in cals]}, none named {cam!r} "
+                                      f"(--calibration {cam})")
+            cal = (named or cals)[0]
+            h, w = self._stored_size(keys[cam], cam)
+            if cal.K is not None and cal.height and cal.width and (cal.height, cal.width) != (h, w):
+                raise ConversionError(f"{path}: calibration of {cal.name} is for {cal.width}x{cal.height} images "
+                                      f"but {keys[cam]} frames are {w}x{h}")
+            if cal.K is None and cal.cam_from_world is None and cal.cam_from_ee is None:
+                raise ConversionError(f"{path}: camera {cal.name} has neither K nor a pose")
+            ee_keys = None
+            if cal.cam_from_world is None and cal.cam_from_ee is not None:
+                dims = self.state_dims()
+                ee_keys = eef_pose_keys(dims)
+                if ee_keys is None:
+                    raise ConversionError(
+                        f"{path}: camera {cal.name} is a wrist camera (cam_from_ee), whose pose needs the "
+                        f"end-effector pose per frame, but {self.root} has no end-effector pose state (a 7-wide "
+                        f"{'/'.join(EEF_POSE_KEYS)}, or {'/'.join(EEF_KEYS[:4])} with its _quat; state: "
+                        f"{', '.join(sorted(dims)) or 'none'})")
+            out[cam] = _FileCalibration(path, cal, ee_keys)
+        return out
+
     def episode(self, e: _EpisodeMeta, options: ConvertOptions) -> Episode:
         import pyarrow.compute as pc
 
@@ -273,39 +368,78 @@ class LeRobotDataset:
         infos: dict[str, CameraInfo] = {}
         # camera -> (video feature, file, from_s, to_s, stored (h, w), K (n, 3, 3) or None, pose (n, 4, 4) or None)
         plans: dict[str, tuple[str, Path, float, float, tuple[int, int], Any, Any]] = {}
-        stored = self.raydata.get("cameras", {})
         wanted = set(options.cameras) if options.cameras else None
+        files = self.file_calibrations(options)
+        sources: dict[str, str] = {}  # camera -> where its K and pose came from, for the report
         for key in self.video_keys + self.image_keys:
             cam = self.camera_name(key)
             if wanted is not None and cam not in wanted:
                 continue
             block = (self.features[key].get("info") or {}).get("raydata.camera") or {}
-            h, w = self._video_size(key)
             # an export padded odd sizes at the bottom/right for yuv420p: crop back to the stored size
-            h = int(stored.get(cam, {}).get("stored_height") or block.get("height") or h)
-            w = int(stored.get(cam, {}).get("stored_width") or block.get("width") or w)
+            h, w = self._stored_size(key, cam)
             K = pose = None
+            k_source = pose_source = "none"
             kcol, pcol = lr.INTRINSICS_PREFIX + cam, lr.EXTRINSICS_PREFIX + cam
-            if kcol in table.column_names:
+            fc = files.get(cam)
+            unused = " (the dataset's {} column not used)"
+            if fc is not None and fc.cal.K is not None:
+                K = np.repeat(fc.cal.K[None], n, axis=0)
+                k_source = fc.label + (unused.format(kcol) if kcol in table.column_names else "")
+            elif kcol in table.column_names:
                 f = _column(table, kcol, n).astype(np.float64).reshape(n, 4)
                 K = np.zeros((n, 3, 3))
                 K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = f[:, 0], f[:, 1], f[:, 2], f[:, 3], 1.0
-                K = np.stack([stored_intrinsics(k, (h, w), options.size) for k in K]) if options.size else K
-            if pcol in table.column_names:
+                k_source = f"column {kcol}"
+            if K is not None and options.size:
+                K = np.stack([stored_intrinsics(k, (h, w), options.size) for k in K])
+            if fc is not None and (fc.cal.cam_from_world is not None or fc.cal.cam_from_ee is not None):
+                replaced = unused.format(pcol) if pcol in table.column_names else ""
+                if fc.cal.cam_from_world is not None:
+                    pose = np.repeat(fc.cal.cam_from_world[None], n, axis=0)
+                    pose_source = f"{fc.label} cam_from_world (static){replaced}"
+                else:
+                    from raydata.viz import eef_poses
+
+                    assert fc.cal.cam_from_ee is not None and fc.ee_keys is not None  # file_calibrations checked
+                    absent = [k for k in fc.ee_keys if k not in state]
+                    if absent:
+                        raise ConversionError(f"{e.data_file}: episode {e.index} has no end-effector state {absent[0]} "
+                                              f"for camera {cam} (--calibration {cam})")
+                    try:
+                        world_from_ee = eef_poses(state, fc.ee_keys)
+                    except RaydataError as exc:
+                        raise ConversionError(f"{e.data_file}: episode {e.index} end-effector pose "
+                                              f"{'+'.join(fc.ee_keys)}: {exc}") from None
+                    pose = fc.cal.cam_from_ee @ invert_transform(world_from_ee)
+                    pose_source = (f"{fc.label} cam_from_ee @ state {'+'.join(fc.ee_keys)} (per frame)"
+                                   f"{replaced}")
+            elif pcol in table.column_names:
                 x = _column(table, pcol, n).astype(np.float64).reshape(n, 7)
                 try:
                     pose = transform_from_xyz_quat(x[:, :3], x[:, 3:])
                 except RaydataError as exc:
                     raise ConversionError(f"{e.data_file}: episode {e.index} {pcol}: {exc}") from None
-            try:
-                dist = Distortion.parse(block.get("distortion_model"), block.get("distortion_coeffs"))
-            except RaydataError as exc:
-                raise ConversionError(f"{self.root / INFO}: {key} distortion: {exc}") from None
+                pose_source = f"column {pcol}"
+            if fc is not None and fc.cal.K is not None:
+                dist = fc.cal.distortion  # the file's lens model goes with the file's K
+            else:
+                try:
+                    dist = Distortion.parse(block.get("distortion_model"), block.get("distortion_coeffs"))
+                except RaydataError as exc:
+                    raise ConversionError(f"{self.root / INFO}: {key} distortion: {exc}") from None
             hh, ww = options.size or (h, w)
             patch = int(block.get("patch_size") or options.patch_size)
+            if fc is not None:
+                calibration = fc.attrs(k_source, pose_source)
+                mount = ("static" if fc.cal.cam_from_world is not None
+                         else "eye_in_hand" if fc.cal.cam_from_ee is not None else block.get("mount"))
+            else:
+                calibration, mount = dict(block.get("calibration") or {}), block.get("mount")
             infos[cam] = CameraInfo(hh, ww, patch if hh % patch == 0 and ww % patch == 0 else options.patch_size,
-                                    dist, dict(block.get("calibration") or {}), block.get("frame_id"),
-                                    block.get("mount"))
+                                    dist, calibration, block.get("frame_id"), mount)
+            sources[cam] = (f"K: {k_source}; pose: {pose_source}" if K is not None or pose is not None
+                            else "none (uncalibrated)")
             path, t0, t1 = e.videos[key] if key in e.videos else (e.data_file, 0.0, n / self.fps)
             plans[cam] = (key, path, t0, t1, (h, w), K, pose)
 
@@ -348,8 +482,7 @@ class LeRobotDataset:
             source_id=f"{self.root}#episode_{e.index:06d}",
             frames=FrameStream(batches(), n),
             cameras=infos, task=options.task or task,
-            report={"calibration": {c: ("camera_intrinsics/extrinsics columns" if p[5] is not None
-                                        else "none (uncalibrated)") for c, p in plans.items()}},
+            report={"calibration": sources},
             world_frame=options.world_frame or attrs.get("world_frame"),
         )
 
@@ -384,8 +517,45 @@ class LeRobotDataset:
 
 
 class LeRobotConverter:
+    """LeRobot dataset directories (v3.0, v2.1, v2.0): the :class:`converters.base.Converter`
+    registered as ``lerobot``; the module docstring says how columns become arrays.
+
+    ``claims`` takes a directory whose ``meta/info.json`` reads as LeRobot's (a damaged one too,
+    so opening it says what is wrong); ``sources`` opens the dataset, checks its metadata and the
+    ``--calibration`` files once, and lists one source per episode (id
+    ``<dataset>#episode_NNNNNN``); ``convert`` returns the episode as a :class:`FrameStream` that
+    decodes every camera's video (or embedded images) in blocks of :data:`DECODE_BLOCK` frames;
+    ``inspect`` summarises ``info.json`` (version, fps, episodes, frames, features).
+
+    The :class:`ConvertOptions` it reads: ``cameras`` (a subset of the video and image
+    features), ``size`` (centre crop + resize, K updated), ``patch_size`` (unless a raydata
+    export recorded its own), ``task`` (default the episode's task), ``world_frame`` and
+    ``calibration`` (``takes_calibration_files``: K, distortion and pose from calibration files).
+
+    Raises:
+        ConversionError: one line naming the file (and episode, feature or camera): an
+            unsupported version, metadata that disagrees with the data files, a missing or
+            unreadable parquet or video file, a video with more or fewer frames than data rows,
+            a calibration file for another camera or image size.
+        MissingDependencyError: without pyarrow or PyAV (the ``raydata[lerobot]`` extra).
+
+    Example (needs a dataset and the ``lerobot`` extra; the command line is
+    ``raydata convert DATASET_DIR -o demos.zarr [--calibration wrist=wrist.yaml]``)::
+
+        from pathlib import Path
+        from converters import ConvertOptions, converter_named
+        from raydata.convert import convert
+
+        dataset = Path("my_dataset")
+        print(converter_named("lerobot").inspect(dataset)["episodes"])
+        options = ConvertOptions(size=(224, 224), calibration={"wrist": Path("wrist.yaml")})
+        summary = convert([dataset], "demos.zarr", options)  # sources -> convert -> StoreWriter, per episode
+        print([r.error for r in summary.failed])
+    """
+
     name = "lerobot"
     description = "LeRobot datasets v3.0 / v2.1 (parquet + mp4)"
+    takes_calibration_files = True  # --calibration CAM=FILE (ConvertOptions.calibration)
 
     def claims(self, path: Path) -> bool:
         path = Path(path)
@@ -409,6 +579,7 @@ class LeRobotConverter:
 
     def sources(self, path: Path, options: ConvertOptions) -> list[Source]:
         ds = self._open(path)
+        ds.file_calibrations(options)  # a wrong camera, file or size fails the dataset once, before any episode
         return [Source(f"{ds.root}#episode_{e.index:06d}", ds.root, self.name, str(e.index)) for e in ds.episodes]
 
     def convert(self, source: Source, options: ConvertOptions) -> Episode:

@@ -115,6 +115,46 @@ def _file_meta(path: Path, data: h5py.Group) -> dict[str, Any]:
 
 
 class RobosuiteConverter:
+    """robosuite / robomimic HDF5 demo files, re-rendered from their simulator states.
+
+    The :class:`converters.base.Converter` registered as ``robosuite``. ``claims`` opens the file
+    (``.hdf5`` / ``.h5`` with a ``data`` group); ``sources`` lists one source per ``data/demo_N``
+    (id ``<file>#demo_N``) after checking the file names its task; ``convert`` compiles the demo's
+    model, loads every state into MuJoCo and renders every camera at each frame, returning the
+    episode as one in-memory :class:`Frames` batch with exact K and ``cam_from_world``, the
+    proprio state and the recorded actions; ``inspect`` lists the task, robots, demos, frames,
+    observation keys and the model's cameras. The report says whether the replay matched the
+    recording (an inconsistent replay is converted with a warning, its cameras labelled so).
+
+    The :class:`ConvertOptions` it reads: ``cameras`` (default ``agentview`` and
+    ``robot0_eye_in_hand`` where the model has them), ``size`` (default 128x128, rendered at that
+    size), ``patch_size``, ``fps`` (default the file's control rate, else 20), ``task`` (default
+    the task's instruction), ``world_frame`` (default the robot base), ``render_quality`` and
+    ``perturbation`` (re-render a Variant: static cameras orbit their look-at points as
+    ``raydata sim collect --perturb`` does, demo ``N`` seeded by ``(seed, N)``).
+
+    Raises:
+        ConversionError: one line naming the file (and demo): not readable HDF5, no demos, no
+            task name, no states or actions, states of another model's size, NaN states, a model
+            XML that cannot be repaired, a camera the model lacks, ``--perturb`` without a static
+            camera.
+        MissingDependencyError: ``convert`` and ``inspect`` without MuJoCo or robosuite (the
+            ``raydata[sim]`` extra); the registry loads this converter without them.
+
+    Example (needs a demo file and the ``sim`` extra; ``raydata convert demo.hdf5 -o demos.zarr``
+    is the same with progress and resume)::
+
+        from pathlib import Path
+        from converters import ConvertOptions, converter_named
+        from raydata.store import StoreWriter
+
+        robosuite = converter_named("robosuite")
+        options = ConvertOptions(size=(128, 128), cameras=["agentview", "robot0_eye_in_hand"])
+        with StoreWriter("demos.zarr", fps=20) as writer:
+            for source in robosuite.sources(Path("demo.hdf5"), options):
+                writer.append_episode(robosuite.convert(source, options))
+    """
+
     name = "robosuite"
     description = "robosuite / robomimic HDF5 demos (states re-rendered)"
 

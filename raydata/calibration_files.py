@@ -53,7 +53,7 @@ from raydata.geometry import (
     validate_transform,
     xyz_quat_from_transform,
 )
-from raydata.inputs import read_yaml
+from raydata.inputs import read_small, read_yaml
 from raydata.jsonutil import plain
 
 __all__ = [
@@ -621,7 +621,10 @@ def read_droid_calibration(path: PathLike, hand_cameras: tuple[str, ...] | list[
     from scipy.spatial.transform import Rotation
 
     try:
-        data = json.loads(Path(path).read_text())
+        # bounded, and a FIFO refused: the file may come from a downloaded dataset
+        data = json.loads(read_small(path, MAX_CALIBRATION_BYTES, "DROID calibration file"))
+    except RaydataError as exc:
+        raise CalibrationFileError(str(exc)) from None
     except (OSError, ValueError) as exc:
         raise _fail(path, f"not readable JSON ({exc})") from None
     if not _is_droid(data):

@@ -177,12 +177,19 @@ def plan_sources(paths: Iterable[str | Path], options: ConvertOptions,
     paths = list(paths)
     for url in [str(p) for p in paths if _is_input_url(str(p))]:
         try:
+            if options.calibration:  # URL inputs are MCAP / ROS bags
+                raise ConversionError(f"{url}: --calibration applies to LeRobot datasets only")
             sources.extend(_first_of_each(_url_sources(url, storage_options), seen))
         except RaydataError as exc:
             failures.append(SourceResult(Source(url, Path(url.rsplit("/", 1)[-1]), "?"), "failed", error=str(exc)))
     for path in expand_inputs([p for p in paths if not _is_input_url(str(p))]):
         try:
-            found = converter_for(path).sources(path, options)
+            conv = converter_for(path)
+            if options.calibration and not getattr(conv, "takes_calibration_files", False):
+                # The other formats carry their own calibration (camera_info, TF, a recipe's calibration_file).
+                raise ConversionError(f"{display_path(path)}: --calibration applies to LeRobot datasets only, not "
+                                      f"{conv.name} input (ROS/MCAP: a recipe's calibration_file)")
+            found = conv.sources(path, options)
         except RaydataError as exc:
             failures.append(SourceResult(Source(display_path(path), path, "?"), "failed", error=str(exc)))
             continue

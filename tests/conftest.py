@@ -63,3 +63,26 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> str:
     from raydata.train.synthetic import make_store
 
     return str(make_store(tmp_path_factory.mktemp("train") / "synthetic.zarr", episodes=2, frames=24, size=32))
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Four small recordings in several formats (ROS 1 bag, ROS 2 and ROS 1 MCAP), ``r02.mcap`` random bytes:
+    the inputs of the parallel-conversion tests (a module that needs more overrides this fixture)."""
+    import dataset_fixtures as DF
+
+    return DF.write_recordings(tmp_path_factory.mktemp("recs"), n=4)
+
+
+@pytest.fixture(scope="module")
+def serial(recordings: list[Path], tmp_path_factory: pytest.TempPathFactory) -> str:
+    """``recordings`` converted by one serial run into one store: what every parallel run must equal."""
+    import dataset_fixtures as DF
+
+    from converters import ConvertOptions
+    from raydata.convert import convert
+
+    out = str(tmp_path_factory.mktemp("serial") / "s.zarr")
+    summary = convert(recordings, out, ConvertOptions(size=DF.SIZE))
+    assert [r.status for r in summary.results] == DF.expected_statuses(len(recordings))
+    return out

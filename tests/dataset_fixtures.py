@@ -12,9 +12,10 @@ from raydata.store import StoreReader
 from raydata.store import format as fmt
 
 SIZE = (32, 32)
+BROKEN = 2  # index of the random-bytes recording: a failure in the middle, so order and isolation are tested
 
 
-def write_recordings(directory: Path, n: int = 4, broken: int | None = 2) -> list[Path]:
+def write_recordings(directory: Path, n: int = 4, broken: int | None = BROKEN) -> list[Path]:
     """``n`` small recordings in several formats; the one at index ``broken`` is random bytes."""
     kinds = ["ros1_bag", "ros2_mcap", "ros1_mcap", "ros2_mcap"]
     recs = []
@@ -27,6 +28,11 @@ def write_recordings(directory: Path, n: int = 4, broken: int | None = 2) -> lis
             path = F.write_recording(kinds[i % len(kinds)], directory, name)
         recs.append(path)
     return recs
+
+
+def expected_statuses(n: int, broken: int | None = BROKEN) -> list[str]:
+    """The per-source statuses of converting ``write_recordings(..., n, broken)``."""
+    return ["failed" if i == broken else "converted" for i in range(n)]
 
 
 def frame_arrays(reader: StoreReader) -> list[str]:

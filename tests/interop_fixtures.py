@@ -1,6 +1,7 @@
 """A small sim-like store for the interop tests: smooth pictures (so video codecs behave as on real
 footage), two calibrated cameras (static, and a wrist camera on a moving end effector) and an
-end-effector position state whose projection is drawn into each frame as a dark disk."""
+end-effector pose state (robosuite's robot0_eef_pos / robot0_eef_quat) whose position is drawn into
+each frame as a dark disk."""
 
 from __future__ import annotations
 
@@ -69,7 +70,9 @@ def sim_like_episode(index: int, T: int = 12, h: int = 64, w: int = 96, patch: i
     frames = Frames(
         timestamp=(1_000_000_000 * index + 50_000_000 * np.arange(T) + 123).astype(np.int64),
         action=rng.normal(size=(T, 7)).astype(np.float32),
-        state={"robot0_eef_pos": eef.astype(np.float32), "qpos": rng.normal(size=(T, 9)).astype(np.float32)},
+        # the end effector keeps the world's orientation (world_from_ee = translation only): quaternion identity
+        state={"robot0_eef_pos": eef.astype(np.float32), "robot0_eef_quat": np.tile(np.float32([0, 0, 0, 1]), (T, 1)),
+               "qpos": rng.normal(size=(T, 9)).astype(np.float32)},
         cameras=cams,
     )
     return Episode(f"sim-{index}", frames, infos, task=["lift the cube", "stack"][index % 2], world_frame="robot0_base")
@@ -80,5 +83,6 @@ def write_sim_like_store(path: Path, episodes: int = 2, fps: float = 20, **kwarg
         for e in range(episodes):
             writer.append_episode(sim_like_episode(e, **kwargs))
         writer.info["state"]["robot0_eef_pos"]["names"] = ["x", "y", "z"]
+        writer.info["state"]["robot0_eef_quat"]["names"] = ["qx", "qy", "qz", "qw"]
         writer.write_attrs()
     return path

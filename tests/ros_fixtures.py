@@ -33,6 +33,20 @@ FPS = 10.0
 N_IMAGES = 12
 IMAGE_OFFSET_NS = 7_000_000  # images are not on TF sample times, so TF is interpolated
 JOINTS = ("j1", "j2", "j3")
+# The recipe of this scene: both cameras, leader joints + gripper as the action, two follower joints reordered.
+RECIPE = """
+world_frame: base
+time_source: header
+reference_camera: front
+cameras:
+  front: {topic: /front/image/compressed, camera_info: /front/camera_info}
+  wrist: {topic: /wrist/image_raw}
+action:
+  - {topic: /leader/joint_states, field: position}
+  - {topic: /leader/gripper, field: data}
+state:
+  follower: {topic: /follower/joint_states, field: position, joints: [j3, j1]}
+"""
 
 
 def base_from_ee(t_s: np.ndarray | float) -> np.ndarray:

@@ -201,6 +201,7 @@ CASES = {
     # paths
     "fifo": Case(_fifo, "FIFO"),
     "symlink_loop": Case(_loop, "symlink loop"),
+    "missing": Case(lambda d: [str(d / "absent.mcap")], "no such file or directory"),
     "folder_with_loop_and_fifo": Case(_loop_in_folder, "", errors=2),
     "db3_file": Case(_bag_part("db3"), "pass the bag directory"),
     "metadata_yaml": Case(_bag_part("metadata.yaml"), "pass the bag directory"),
@@ -322,7 +323,8 @@ def test_wide_image_crop_warns(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(TIMEOUT_S)
 @pytest.mark.parametrize("name,exit_code,want", [
-    ("fifo", 1, "FIFO"), ("symlink_loop", 2, "does not exist"), ("bad_record_length", 1, "truncated or corrupt"),
+    ("fifo", 1, "FIFO"), ("symlink_loop", 1, "symlink loop"), ("missing", 1, "no such file or directory"),
+    ("bad_record_length", 1, "truncated or corrupt"),
     ("db3_file", 1, "pass the bag directory"), ("truncated_bag", 1, "truncated or corrupt"),
 ])
 def test_inspect_of_hostile_input_is_one_line(tmp_path: Path, name: str, exit_code: int, want: str) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import dataset_fixtures as DF
-import pytest
 
 from converters import ConvertOptions
 from raydata.convert import convert
@@ -13,20 +12,8 @@ from raydata.dataset import open_store, validate_dataset
 from raydata.store import StoreReader
 
 SIZE = DF.SIZE
-
-
-@pytest.fixture(scope="module")
-def recordings(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    # Different formats and a failing one in the middle: order and failure isolation must hold too.
-    return DF.write_recordings(tmp_path_factory.mktemp("recs"), n=4, broken=2)
-
-
-@pytest.fixture(scope="module")
-def serial(recordings: list[Path], tmp_path_factory: pytest.TempPathFactory) -> str:
-    out = str(tmp_path_factory.mktemp("serial") / "s.zarr")
-    summary = convert(recordings, out, ConvertOptions(size=SIZE))
-    assert [r.status for r in summary.results] == ["converted", "converted", "failed", "converted"]
-    return out
+# `recordings` (several formats, a failing one in the middle: order and failure isolation must hold too)
+# and `serial`, the reference store, are conftest.py's module fixtures.
 
 
 def test_two_workers_equal_serial_and_leave_nothing_else(recordings: list[Path], serial: str, tmp_path: Path) -> None:

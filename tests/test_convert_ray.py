@@ -49,17 +49,7 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
             registry._instances.cache_clear()
             sys.modules.pop("crashonce_plugin", None)
 
-
-@pytest.fixture(scope="module")
-def recordings(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    return DF.write_recordings(tmp_path_factory.mktemp("recs"), n=4, broken=2)
-
-
-@pytest.fixture(scope="module")
-def serial(recordings: list[Path], tmp_path_factory: pytest.TempPathFactory) -> str:
-    out = str(tmp_path_factory.mktemp("serial") / "s.zarr")
-    assert len(convert(recordings, out, OPTIONS).failed) == 1
-    return out
+# `recordings` and the serial reference store `serial` are conftest.py's module fixtures.
 
 
 def test_ray_shards_equal_serial_and_validate(cluster: str, recordings: list[Path], serial: str,

@@ -21,19 +21,6 @@ from raydata.store import format as fmt
 from raydata.store.validate import validate_store
 
 SIZE = (32, 32)
-RECIPE = """
-world_frame: base
-time_source: header
-reference_camera: front
-cameras:
-  front: {topic: /front/image/compressed, camera_info: /front/camera_info}
-  wrist: {topic: /wrist/image_raw}
-action:
-  - {topic: /leader/joint_states, field: position}
-  - {topic: /leader/gripper, field: data}
-state:
-  follower: {topic: /follower/joint_states, field: position, joints: [j3, j1]}
-"""
 
 
 def expected_K(K: np.ndarray) -> np.ndarray:
@@ -68,7 +55,7 @@ def pooled_rays_by_hand(K: np.ndarray, cam_from_world: np.ndarray, distortion: t
 @pytest.fixture
 def recipe(tmp_path: Path) -> Path:
     path = tmp_path / "recipe.yaml"
-    path.write_text(RECIPE)
+    path.write_text(F.RECIPE)
     return path
 
 
@@ -77,7 +64,7 @@ def test_converted_geometry_equals_ground_truth(tmp_path: Path, fmt_name: str, r
     rec = F.write_recording(fmt_name, tmp_path)
     foxglove = fmt_name.startswith("foxglove")
     if foxglove:  # no joint topics in the Foxglove fixture
-        recipe.write_text(RECIPE.split("action:")[0])
+        recipe.write_text(F.RECIPE.split("action:")[0])
     out = str(tmp_path / "out.zarr")
     # Lossless images: the pixels are compared with the sent ones below.
     summary = convert([rec], out, ConvertOptions(size=SIZE, recipe=recipe, image_codec="raw"))

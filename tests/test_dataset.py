@@ -41,15 +41,8 @@ OPTIONS = ConvertOptions(size=DF.SIZE)
 
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    return DF.write_recordings(tmp_path_factory.mktemp("recs"), n=6, broken=2)
-
-
-@pytest.fixture(scope="module")
-def serial(recordings: list[Path], tmp_path_factory: pytest.TempPathFactory) -> str:
-    out = str(tmp_path_factory.mktemp("serial") / "s.zarr")
-    summary = convert(recordings, out, OPTIONS)
-    assert [r.status for r in summary.results] == ["converted"] * 2 + ["failed"] + ["converted"] * 3
-    return out
+    """Six recordings (three shards of two), ``r02.mcap`` broken; conftest.py's ``serial`` converts them."""
+    return DF.write_recordings(tmp_path_factory.mktemp("recs"), n=6)
 
 
 @pytest.fixture(scope="module")

@@ -84,3 +84,75 @@ def test_bad_droid_files_fail_in_one_line(tmp_path: Path, content: str) -> None:
     with pytest.raises(CalibrationFileError) as err:
         load_calibration_file(path)
     assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_calibrate_from_droid_cli_writes_raydata_yaml_that_round_trips(droid_file: Path, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from raydata.cli import main
+
+    out = tmp_path / "cams.yaml"
+    result = CliRunner().invoke(main, ["calibrate", "--from", "droid", str(droid_file), "--hand-camera", "19824535",
+                                       "-o", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    shown = json.loads(result.stdout)["cameras"]
+    direct = {c.name: c for c in read_droid_calibration(droid_file, hand_cameras=["19824535"])}
+    written = {c.name: c for c in load_calibration_file(out)}
+    assert detect_format(out) == "raydata" and set(shown) == set(written) == set(POSES)
+    for name, cal in direct.items():
+        for attr in ("cam_from_world", "cam_from_ee"):
+            if getattr(cal, attr) is None:
+                assert getattr(written[name], attr) is None and shown[name][attr] is None
+            else:
+                np.testing.assert_allclose(getattr(written[name], attr), getattr(cal, attr), atol=1e-9)
+                np.testing.assert_allclose(shown[name][attr], getattr(cal, attr), atol=1e-9)
+    assert written["26405488_left"].extra["world_frame"] == "base"
+    # and back to DROID's own layout: the same numbers
+    back = tmp_path / "calibration_info_again.json"
+    result = CliRunner().invoke(main, ["calibrate", "--from", "raydata", str(out), "-o", str(back),
+                                       "--format", "droid"])
+    assert result.exit_code == 0, result.output
+    for name, pose in POSES.items():
+        np.testing.assert_allclose(json.loads(back.read_text())[name]["pose"], pose, atol=1e-9)
+    # without --json: a table of the cameras
+    result = CliRunner().invoke(main, ["calibrate", "--from", "droid", str(droid_file)])
+    assert result.exit_code == 0 and "26405488" in result.output
+
+
+@pytest.mark.parametrize("case", ["not_json", "fifo", "wrong_format", "unknown_hand_camera", "missing"])
+def test_calibrate_from_bad_input_is_one_line(droid_file: Path, tmp_path: Path, case: str) -> None:
+    import os
+
+    from click.testing import CliRunner
+
+    from raydata.cli import main
+
+    args, path = ["--from", "droid"], tmp_path / "other_calibration.json"
+    if case == "not_json":
+        path.write_text("{not json")
+        expect = "not readable JSON"
+    elif case == "fifo":
+        os.mkfifo(path)  # reading it would block forever
+        expect = "FIFO"
+    elif case == "wrong_format":
+        args, path, expect = ["--from", "kalibr"], droid_file, "not kalibr"
+    elif case == "unknown_hand_camera":
+        args, path, expect = ["--from", "droid", "--hand-camera", "123"], droid_file, "--hand-camera 123 is none"
+    else:
+        expect = "no such file"
+    out = tmp_path / "out.yaml"
+    result = CliRunner().invoke(main, ["calibrate", *args, str(path), "-o", str(out)])
+    assert result.exit_code == 1, result.output
+    assert expect in result.output and str(path) in result.output and len(result.output.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_calibrate_from_takes_no_calibration_inputs(droid_file: Path) -> None:
+    from click.testing import CliRunner
+
+    from raydata.cli import main
+
+    for args in (["--from", "droid"], [str(droid_file)], ["--from", "droid", str(droid_file), "--board", "charuco"],
+                 ["--from", "raydata", str(droid_file), "--hand-camera", "x"]):
+        result = CliRunner().invoke(main, ["calibrate", *args])
+        assert result.exit_code == 2, (args, result.output)

@@ -25,19 +25,6 @@ from raydata.store import StoreReader, StoreWriter
 from raydata.store import format as fmt
 from raydata.viz import eef_state_key, new_figure, projection_panel
 
-TELEOP_RECIPE = """
-world_frame: base
-time_source: header
-reference_camera: front
-cameras:
-  front: {topic: /front/image/compressed, camera_info: /front/camera_info}
-  wrist: {topic: /wrist/image_raw}
-action:
-  - {topic: /leader/joint_states, field: position}
-state:
-  follower: {topic: /follower/joint_states, field: position}
-"""
-
 
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
@@ -45,7 +32,7 @@ def stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
     sim = str(write_sim_like_store(root / "sim.zarr", episodes=2))
     rec = F.write_recording("ros2_mcap", root)
     recipe = root / "recipe.yaml"
-    recipe.write_text(TELEOP_RECIPE)
+    recipe.write_text(F.RECIPE)
     teleop = str(root / "teleop.zarr")
     summary = convert([rec], teleop, ConvertOptions(size=(32, 32), recipe=recipe))
     assert not summary.failed, summary.failed[0].error
@@ -128,6 +115,14 @@ def test_view_writes_an_rrd_rerun_reads_back(stores: dict[str, str], kind: str, 
             assert rows[(f"/rays/{cam}", "Image:buffer")] == n
         else:
             assert (base, "Transform3D:translation") not in rows and (f"/rays/{cam}", "Image:buffer") not in rows
+    if kind == "sim":  # robot0_eef_pos + robot0_eef_quat: the end effector's whole pose, with its axes
+        assert rows[("/world/end_effector", "Transform3D:translation")] == n
+        assert rows[("/world/end_effector/axes", "Arrows3D:vectors")] == 1
+    elif kind == "mixed":  # a position only (state `eef`): points, no made-up orientation
+        assert rows[("/world/end_effector", "Points3D:positions")] == n
+        assert ("/world/end_effector", "Transform3D:translation") not in rows
+    else:  # the teleop store's state names no end effector
+        assert not any(e.startswith("/world/end_effector") for e, _ in rows)
     action_dim = r.lowdim(fmt.ACTION).shape[1]
     assert sum(1 for (e, comp) in rows if e.startswith("/action/") and comp == "Scalars:scalars") == action_dim
     assert all(v == n for (e, comp), v in rows.items() if comp == "Scalars:scalars")
@@ -155,6 +150,38 @@ def test_view_geometry_values_round_trip(stores: dict[str, str], tmp_path: Path)
     np.testing.assert_allclose(translation, poses[:, :3, 3], atol=1e-6)
     np.testing.assert_allclose(np.swapaxes(mats, 1, 2), poses[:, :3, :3], atol=1e-6)  # rerun stores column-major
     np.testing.assert_allclose(pinhole.T, K, atol=1e-6)
+
+
+def test_view_logs_the_known_frames_and_the_end_effector_pose(stores: dict[str, str], tmp_path: Path) -> None:
+    """No TF tree in a store: the world frame's name, each camera's frame id and the end-effector pose are logged."""
+    rrc = pytest.importorskip("rerun.chunk")
+    from scipy.spatial.transform import Rotation
+
+    from raydata.interop.rerun_view import write_rrd
+
+    out = tmp_path / "ep.rrd"
+    summary = write_rrd(stores["sim"], out, 1)
+    assert summary["end_effector"] == "pose from state robot0_eef_pos+robot0_eef_quat"
+    r = StoreReader(stores["sim"])
+    start, stop = r.episode_range(1)
+    values: dict[tuple[str, str], list] = {}
+    for chunk in rrc.RrdReader(str(out)).store().stream():
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            if name in ("world_frame", "frame_id", "mount") or name.startswith("Transform3D:"):
+                values.setdefault((chunk.entity_path, name), []).extend(batch.column(name).to_pylist())
+    assert values[("/world", "world_frame")] == [["robot0_base"]] == [[r.info["world_frame"]]]
+    assert values[("/world/cameras/wrist", "frame_id")] == [["robot0_eye_in_hand"]]
+    assert values[("/world/cameras/wrist", "mount")] == [["eye_in_hand"]]
+    translation = np.asarray(values[("/world/end_effector", "Transform3D:translation")], np.float64).reshape(-1, 3)
+    mats = np.asarray(values[("/world/end_effector", "Transform3D:mat3x3")], np.float64).reshape(-1, 3, 3)
+    np.testing.assert_allclose(translation, r.lowdim(fmt.state_array("robot0_eef_pos"))[start:stop], atol=1e-6)
+    quat = r.lowdim(fmt.state_array("robot0_eef_quat"))[start:stop]
+    np.testing.assert_allclose(np.swapaxes(mats, 1, 2), Rotation.from_quat(quat).as_matrix(), atol=1e-6)
+    # world_from_ee (parent from child), unlike the cameras' cam_from_world
+    relations = values[("/world/end_effector", "Transform3D:relation")]
+    assert len(relations) == stop - start and len(set(map(str, relations))) == 1
+    assert relations[0] != values[("/world/cameras/wrist", "Transform3D:relation")][0]
 
 
 def test_missing_extra_error_names_the_extra_with_its_brackets(stores: dict[str, str], tmp_path: Path,

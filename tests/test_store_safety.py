@@ -23,15 +23,7 @@ from store_fixtures import H, W, synthetic_episode
 
 from raydata.cli import main
 from raydata.errors import StoreError, StoreInputError
-from raydata.store import (
-    Episode,
-    Frames,
-    StoreReader,
-    StoreWriter,
-    recompute_rays,
-    set_camera_geometry,
-    validate_store,
-)
+from raydata.store import Episode, Frames, StoreReader, StoreWriter, recompute_rays, set_camera_geometry, validate_store
 from raydata.store import format as fmt
 from raydata.store import update as update_module
 from raydata.store.lock import LOCK_SUFFIX, StoreLock, lock_path

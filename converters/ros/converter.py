@@ -678,10 +678,46 @@ def _pass_one(recording: Recording, recipe: Recipe, options: ConvertOptions) -> 
 class RosConverter:
     """MCAP (ROS 1/2 schemas, Foxglove protobuf/JSON), ROS 1 bags and ROS 2 bag directories.
 
+    The :class:`converters.base.Converter` for teleoperation recordings (registered as ``ros``).
     ``claims`` looks at the name only (``.mcap``, ``.bag``, a directory with ``metadata.yaml``);
-    ``sources`` lists one source per recording, or per stretch of a split recording; ``convert``
-    runs pass 1 and planning and returns the episode with pass 2 still to stream. Every problem
-    with a recording or recipe is a :class:`ConversionError` naming the file (and topic).
+    ``sources`` lists one source per recording, or per stretch of a split recording (the recipe's
+    ``episodes.split_gap_s``: pass 1 is read then and kept for ``convert``); ``convert`` runs pass 1
+    and planning and returns the episode with pass 2 still to stream, as a :class:`FrameStream`
+    that owns the open recording (closing it closes the file). ``inspect`` lists topics, cameras
+    and the TF tree and suggests a recipe.
+
+    The :class:`ConvertOptions` it reads: ``recipe`` (a YAML file naming the camera topics, the
+    action and state signals, the time source, world frame, reference camera and calibration
+    files; docs/convert.md), else every image topic is a camera and the joint-state topics give
+    the action and state; ``cameras`` (a subset), ``size`` (centre crop + resize, K updated),
+    ``patch_size``, ``fps`` (the frame clock; the recipe's or the reference camera's rate
+    otherwise), ``task``, ``world_frame`` and ``decode_threads``. ``calibration`` is for LeRobot
+    input; here a recipe's ``calibration_file`` gives a camera's K and pose.
+
+    Raises:
+        ConversionError: every problem with a recording or recipe, one line naming the file
+            (and topic): unreadable or truncated files, a recipe that is not valid (or cannot be
+            read safely), recipe topics or fields that are not in the recording, a TF lookup that
+            fails (naming the camera, topic and frame), no frame that every stream can serve.
+        InputError: a recording path that cannot be read safely (a symlink loop, a FIFO).
+        CalibrationFileError: a recipe's ``calibration_file`` whose content is wrong.
+
+    Example (needs a recording; ``raydata convert rec.mcap --recipe recipe.yaml -o demos.zarr``
+    does the same with progress, resume and parallel workers)::
+
+        from pathlib import Path
+        from converters import ConvertOptions, converter_named
+        from raydata.store import StoreWriter
+
+        ros = converter_named("ros")
+        options = ConvertOptions(size=(224, 224), recipe=Path("recipe.yaml"))
+        with StoreWriter("demos.zarr") as writer:
+            for source in ros.sources(Path("rec.mcap"), options):
+                episode = ros.convert(source, options)
+                try:
+                    writer.append_episode(episode)
+                finally:
+                    episode.frames.close()  # the FrameStream closes the recording
     """
 
     name = "ros"

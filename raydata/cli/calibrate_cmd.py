@@ -1,4 +1,6 @@
-"""``raydata calibrate``: AprilTag (static, eye-to-hand, eye-in-hand) and board calibration."""
+"""``raydata calibrate``: AprilTag (static, eye-to-hand, eye-in-hand) and board calibration, and
+``--from FORMAT FILE``: a calibration file read (DROID ``calibration_info.json``, ROS, Kalibr, ...),
+shown and written in another format."""
 
 from __future__ import annotations
 
@@ -11,8 +13,15 @@ import numpy as np
 from raydata.calib.errors import CalibrationError
 from raydata.calib.recording import RecordingCamera, load_recording_camera
 from raydata.calib.result import CalibrationResult
-from raydata.calibration_files import FORMATS, load_calibration_file, save_calibration_file
-from raydata.cli.common import LENGTH, POSITIVE, console_err, print_json
+from raydata.calibration_files import (
+    FORMATS,
+    CameraCalibration,
+    detect_format,
+    load_calibration_file,
+    read_droid_calibration,
+    save_calibration_file,
+)
+from raydata.cli.common import LENGTH, POSITIVE, console, console_err, print_json
 from raydata.geometry import Distortion, invert_transform
 
 
@@ -40,6 +49,16 @@ def _intrinsics(path: str | None, camera: str | None,
 
 
 @click.command("calibrate")
+@click.argument("file", required=False, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--from", "from_format", type=click.Choice(FORMATS),
+              help="Read the calibration FILE of this format instead of calibrating: print its cameras (--json) and "
+                   "write them with -o in --format. droid: calibration_info.json, poses [x y z rx ry rz] = "
+                   "parent_from_cam in metres with R = scipy Rotation.from_euler('xyz', [rx, ry, rz]) (extrinsic "
+                   "x, then y, then z: R = Rz Ry Rx), radians; the parent is the robot base, or the gripper "
+                   "flange for --hand-camera ids.")
+@click.option("--hand-camera", "hand_cameras", multiple=True, metavar="ID",
+              help="With --from droid: a wrist camera's id or serial prefix (its pose becomes cam_from_ee); "
+                   "repeatable.")
 @click.option("--apriltag", "use_apriltag", is_flag=True, help="Calibrate from AprilTags (needs --tags).")
 @click.option("--board", type=click.Choice(["charuco", "checkerboard", "circles", "acircles"]),
               help="Intrinsics + distortion from a board (cv2.calibrateCamera).")
@@ -82,10 +101,11 @@ def _intrinsics(path: str | None, camera: str | None,
 @click.option("--format", "out_format", type=click.Choice(FORMATS), default="raydata", show_default=True)
 @click.option("--report", type=click.Path(file_okay=False), help="Write a PNG report per camera into this folder.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
-def calibrate(use_apriltag, board, images, store, camera, recording, topic, stride, tags, intrinsics, poses,
-              ee_pose_key, base_frame, ee_frame, mount, cols, rows, spacing, marker, dictionary, model,
-              refine_intrinsics, max_rms, output, out_format, report, as_json) -> None:
-    """Calibrate a camera: intrinsics from a board, or its pose from AprilTags (static, eye-to-hand, eye-in-hand).
+def calibrate(file, from_format, hand_cameras, use_apriltag, board, images, store, camera, recording, topic, stride,
+              tags, intrinsics, poses, ee_pose_key, base_frame, ee_frame, mount, cols, rows, spacing, marker,
+              dictionary, model, refine_intrinsics, max_rms, output, out_format, report, as_json) -> None:
+    """Calibrate a camera: intrinsics from a board, or its pose from AprilTags (static, eye-to-hand, eye-in-hand);
+    or, with --from FORMAT FILE, read a calibration file and convert it to another format (docs/calibrate.md).
 
     \b
     raydata calibrate --apriltag --images DIR --tags LAYOUT.yaml --intrinsics camera_info.yaml --json
@@ -93,7 +113,22 @@ def calibrate(use_apriltag, board, images, store, camera, recording, topic, stri
     raydata calibrate --board circles ... --poses poses/ --intrinsics cam.yaml --mount eye-in-hand --json
     raydata calibrate --apriltag --recording run.mcap --topic /wrist/image_raw --tags board.yaml \\
         --base-frame base_link --ee-frame tool0 --json
+    raydata calibrate --from droid calibration_info.json --hand-camera 19824535 -o cams.yaml
     """
+    if from_format is not None or file is not None:
+        if from_format is None or file is None:
+            raise click.UsageError("FILE and --from FORMAT go together: raydata calibrate --from droid FILE")
+        given = [name for name, v in (("--apriltag", use_apriltag), ("--board", board), ("--images", images),
+                                      ("--store", store), ("--recording", recording), ("--tags", tags),
+                                      ("--poses", poses), ("--report", report)) if v]
+        if given:
+            raise click.UsageError(f"--from reads a calibration file; it takes no {given[0]}")
+        if hand_cameras and from_format != "droid":
+            raise click.UsageError("--hand-camera applies to --from droid")
+        _convert_file(file, from_format, hand_cameras, output, out_format, as_json)
+        return
+    if hand_cameras:
+        raise click.UsageError("--hand-camera applies to --from droid")
     from raydata.calib.apriltag import load_tag_layout, target_observations
     from raydata.calib.boards import BoardSpec, board_observations, calibrate_intrinsics
     from raydata.calib.handeye import calibrate_eye_in_hand, calibrate_eye_to_hand, load_robot_poses
@@ -179,6 +214,58 @@ def calibrate(use_apriltag, board, images, store, camera, recording, topic, stri
     if rec is not None and k_source:
         result.extra["intrinsics_source"] = k_source
     _finish(result, frames, store, camera, world_from_ee, output, out_format, report, as_json, inputs)
+
+
+def _convert_file(path: Path, from_format: str, hand_cameras: tuple[str, ...], output: str | None, out_format: str,
+                  as_json: bool) -> None:
+    """``--from``: read ``path`` as ``from_format``, print its cameras, write them to ``output`` as ``out_format``."""
+    from raydata.errors import CalibrationFileError, RaydataError
+    from raydata.inputs import check_input
+
+    try:
+        check_input(path, directory_ok=False)  # a FIFO would block the reader
+    except RaydataError as exc:
+        raise CalibrationFileError(str(exc)) from None
+    if from_format == "droid":  # a .json of any name: detection knows DROID files by their suffix only
+        cams = read_droid_calibration(path, hand_cameras)
+        unknown = [h for h in hand_cameras if not any(c.name.startswith(h) for c in cams)]
+        if unknown:
+            raise CalibrationFileError(f"{path}: --hand-camera {unknown[0]} is none of its cameras "
+                                       f"({', '.join(c.name for c in cams)})")
+    else:
+        detected = detect_format(path)
+        if detected != from_format:
+            raise CalibrationFileError(f"{path}: is a {detected} calibration file, not {from_format} "
+                                       f"(--from {from_format})")
+        cams = load_calibration_file(path)
+    if output:
+        if Path(output).resolve() == path.resolve():
+            raise CalibrationFileError(f"{output}: is the input file; write the converted calibration elsewhere")
+        save_calibration_file(output, cams, format=out_format)
+        console_err.print(f"wrote {output} ({out_format}, {len(cams)} camera{'s' * (len(cams) != 1)})")
+    if as_json:
+        print_json({"file": str(path), "format": from_format, "cameras": {c.name: _camera_json(c) for c in cams}})
+        return
+    from rich.table import Table
+
+    table = Table("camera", "size", "K (fx fy cx cy)", "distortion", "pose", "world frame",
+                  title=f"{path} ({from_format})")
+    for c in cams:
+        k = "none" if c.K is None else " ".join(f"{v:.2f}" for v in (c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]))
+        pose = ("cam_from_world (static)" if c.cam_from_world is not None
+                else "cam_from_ee (wrist)" if c.cam_from_ee is not None else "none")
+        table.add_row(c.name, f"{c.width}x{c.height}" if c.width and c.height else "-", k, c.distortion_model, pose,
+                      str(c.extra.get("world_frame") or "-"))
+    console.print(table)
+
+
+def _camera_json(c: CameraCalibration) -> dict:
+    from raydata.jsonutil import plain
+
+    return {"height": c.height, "width": c.width, "K": None if c.K is None else c.K.tolist(),
+            "distortion": c.distortion.to_dict() if c.distortion else None,
+            "cam_from_world": None if c.cam_from_world is None else c.cam_from_world.tolist(),
+            "cam_from_ee": None if c.cam_from_ee is None else c.cam_from_ee.tolist(), "extra": plain(c.extra)}
 
 
 def _store_ee_poses(store: str, key: str) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import click
@@ -59,16 +60,34 @@ def image_codec_options(default: str = "jpeg", with_camera_codecs: bool = True) 
     return add
 
 
+def camera_pairs(values: tuple[str, ...], metavar: str, check: Any = None) -> dict[str, str] | None:
+    """Repeated ``CAM=VALUE`` options -> ``{cam: value}`` (``None`` if none); each camera once.
+
+    ``check(value)`` returns why a value is wrong, or ``None``; every problem is a usage error naming the option value.
+    """
+    out: dict[str, str] = {}
+    for raw in values:
+        cam, sep, value = (part.strip() for part in raw.partition("="))
+        problem = check(value) if check is not None and sep and cam and value else None
+        if not sep or not cam or not value or problem:
+            raise click.BadParameter(f"{raw!r}: expected {metavar}" + (f" ({problem})" if problem else ""))
+        if cam in out:
+            raise click.BadParameter(f"{raw!r}: camera {cam} given twice")
+        out[cam] = value
+    return out or None
+
+
 def _camera_codecs(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict[str, str] | None:
     from raydata.store.codecs import IMAGE_CODECS
 
-    out: dict[str, str] = {}
-    for value in values:
-        cam, sep, codec = value.partition("=")
-        if not sep or not cam.strip() or codec.strip() not in IMAGE_CODECS:
-            raise click.BadParameter(f"{value!r}: expected CAM=CODEC with CODEC one of {', '.join(IMAGE_CODECS)}")
-        out[cam.strip()] = codec.strip()
-    return out or None
+    return camera_pairs(values, f"CAM=CODEC with CODEC one of {', '.join(IMAGE_CODECS)}",
+                        lambda codec: None if codec in IMAGE_CODECS else f"unknown codec {codec!r}")
+
+
+def camera_files(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict[str, Path] | None:
+    """Click callback of a repeatable ``CAM=FILE`` option (``--calibration``): ``{cam: Path}``, or ``None``."""
+    pairs = camera_pairs(values, "CAM=FILE")
+    return {cam: Path(path) for cam, path in pairs.items()} if pairs else None
 
 
 def perturb_ranges(azimuth: float, elevation: float, distance: float) -> PerturbRanges:

@@ -15,6 +15,7 @@ from raydata.cli.common import (
     NAMES,
     POSITIVE,
     SEED,
+    camera_files,
     console,
     console_err,
     image_codec_options,
@@ -45,6 +46,10 @@ from raydata.store.group import check_reachable
 @click.option("--world-frame", help="World frame for extrinsics (default: the TF root / robot base).")
 @click.option("--task", help="Language instruction stored with every episode.")
 @click.option("--cameras", type=NAMES, help="Comma-separated camera names to store (default: all detected).")
+@click.option("--calibration", "calibration", multiple=True, metavar="CAM=FILE", callback=camera_files,
+              help="LeRobot input: K, distortion and pose of camera CAM (the name after observation.images.) from a "
+                   "calibration file (ROS, Kalibr, OpenCV, easy_handeye, DROID or raydata YAML), repeatable; it "
+                   "replaces the dataset's camera_intrinsics/extrinsics columns. See docs/convert.md.")
 @click.option("--workers", type=POSITIVE, default=1, show_default=True,
               help="Parallel shard writers (more than 1: the output is a dataset of shards).")
 @click.option("--executor", type=click.Choice(["process", "ray"]), default=None,
@@ -64,12 +69,13 @@ from raydata.store.group import check_reachable
 @storage_options_option
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | None, size: str | None,
-            patch_size: int, world_frame: str | None, task: str | None, cameras: list[str] | None, workers: int,
+            patch_size: int, world_frame: str | None, task: str | None, cameras: list[str] | None,
+            calibration: dict[str, Path] | None, workers: int,
             executor: str | None, ray_address: str | None, shard_episodes: int | None, retries: int, perturb: bool,
             azimuth: float, elevation: float,
             distance: float, seed: int, image_codec: str, jpeg_quality: int, camera_codecs: dict[str, str] | None,
             storage_options: dict, as_json: bool) -> None:
-    """Convert recordings (MCAP, ROS 1/2 bags, robosuite/robomimic HDF5) in PATHS into a store.
+    """Convert recordings (MCAP, ROS 1/2 bags, robosuite/robomimic HDF5, LeRobot datasets) in PATHS into a store.
 
     With --workers N or --executor process|ray, parallel shard writers make a dataset of shards
     (docs/convert.md). PATHS may also be s3:// (fsspec) URLs of .mcap/.bag files. Sources
@@ -78,7 +84,7 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
     """
     options = ConvertOptions(
         size=parse_size(size), patch_size=patch_size, fps=fps, task=task, world_frame=world_frame,
-        cameras=cameras, recipe=recipe,
+        cameras=cameras, recipe=recipe, calibration=calibration,
         ray_address=ray_address, image_codec=image_codec, jpeg_quality=jpeg_quality, camera_codecs=camera_codecs,
         perturbation=PerturbRequest(perturb_ranges(azimuth, elevation, distance), seed) if perturb else None,
     )
@@ -134,7 +140,9 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
 
 
 @click.command()
-@click.argument("path", type=click.Path(exists=True, path_type=Path))
+# No `exists=True`: click calls a symlink loop "does not exist"; converter_for checks the path and says
+# what is wrong with it in one line (missing, symlink loop, FIFO, device).
+@click.argument("path", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
 def inspect(path: Path, as_json: bool) -> None:
     """Topics, cameras, TF tree and a suggested recipe for a recording or demo file."""

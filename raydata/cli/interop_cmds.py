@@ -100,7 +100,12 @@ def sheet(store: str, episode: int, frames: int, out: Path, as_json: bool) -> No
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help=".rrd file to write.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def view(store: str, episode: int, out: Path, as_json: bool) -> None:
-    """Write one episode of STORE as a rerun recording (open it with `rerun FILE.rrd`)."""
+    """Write one episode of STORE as a rerun recording (open it with `rerun FILE.rrd`).
+
+    Logs the world frame, each camera's pose, pinhole, images and ray maps, the end effector where
+    the state names it (robot0_eef_pos + robot0_eef_quat: its pose), and actions and states as
+    scalars. A store keeps no TF tree, so no other frames are logged (docs/interop.md).
+    """
     from raydata.inputs import check_new_output
     from raydata.interop.rerun_view import write_rrd
 
@@ -111,8 +116,9 @@ def view(store: str, episode: int, out: Path, as_json: bool) -> None:
     if as_json:
         print_json(summary)
     else:
+        ee = f", end effector: {summary['end_effector']}" if summary.get("end_effector") else ""
         console.print(f"wrote {out}: episode {episode}, {summary['frames']} frames, cameras "
-                      f"{', '.join(summary['cameras'])}; open with `rerun {out}`", highlight=False)
+                      f"{', '.join(summary['cameras'])}{ee}; open with `rerun {out}`", highlight=False)
 
 
 COMMANDS = [export, sheet, view]

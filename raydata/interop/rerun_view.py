@@ -2,9 +2,16 @@
 
 Entities (world = the store's world frame, e.g. the robot base; z up as robosuite and ROS have it):
 
-    world                          ViewCoordinates RIGHT_HAND_Z_UP, static
+    world                          ViewCoordinates RIGHT_HAND_Z_UP, and the world frame's name
+                                   (AnyValues world_frame), static
     world/axes                     the world frame's x y z arrows, static
-    world/cameras/<cam>            Transform3D from cam_from_world, every frame (child-from-parent)
+    world/end_effector             Transform3D world_from_ee every frame when the state names a whole
+                                   pose (robot0_eef_pos + robot0_eef_quat, or a 7-wide ee_pose:
+                                   raydata.viz.eef_pose_keys), with its axes below it (static); when
+                                   only a position is known (robot0_eef_pos), Points3D of it
+    world/cameras/<cam>            Transform3D from cam_from_world, every frame (child-from-parent),
+                                   and the camera's frame id, mount and calibration provenance
+                                   (AnyValues, static)
     world/cameras/<cam>/image      Pinhole (K of the stored image, resolution, camera_xyz RDF = OpenCV
                                    axes) and the rgb frames
     rays/<cam>                     the patch-pooled ray directions coloured as (d + 1) / 2
@@ -12,7 +19,8 @@ Entities (world = the store's world frame, e.g. the robot base; z up as robosuit
 
 Timelines: ``frame`` (index within the episode) and ``time`` (seconds since the episode's first
 frame). Uncalibrated cameras get images only. rerun's Pinhole has no lens distortion: for a camera
-with distortion the overlay of 3D content on the image is approximate.
+with distortion the overlay of 3D content on the image is approximate. A store keeps no TF tree (the
+converters resolve TF into each camera's cam_from_world), so no other frames are logged.
 """
 
 from __future__ import annotations
@@ -25,13 +33,17 @@ from typing import Any
 import numpy as np
 
 from raydata.dataset import open_store
+from raydata.errors import RaydataError
 from raydata.interop import InteropError
 from raydata.optional import require_package
 from raydata.store import StoreReader
 from raydata.store import format as fmt
-from raydata.viz import ray_map_rgb
+from raydata.viz import eef_pose_keys, eef_poses, eef_position_key, ray_map_rgb
 
 BLOCK = 64  # frames read from the store at a time
+AXIS_M = 0.1  # world axes arrows, metres
+EE_AXIS_M = 0.05  # end-effector axes arrows, metres
+AXIS_COLORS = [[230, 40, 40], [40, 200, 40], [40, 90, 230]]
 
 
 def _names(reader: StoreReader, section: dict[str, Any], dim: int) -> list[str]:
@@ -61,9 +73,10 @@ def write_rrd(url: str | os.PathLike[str], out: str | os.PathLike[str], episode:
     tmp = out.with_name(f".{out.name}.partial")
     rec.save(str(tmp))
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    rec.log("world/axes", rr.Arrows3D(origins=np.zeros((3, 3)), vectors=np.eye(3) * 0.1,
-                                      colors=[[230, 40, 40], [40, 200, 40], [40, 90, 230]], labels=["x", "y", "z"]),
-            static=True)
+    world_frame = str(reader.info.get("world_frame") or "world")
+    rec.log("world", rr.AnyValues(world_frame=world_frame), static=True)
+    rec.log("world/axes", rr.Arrows3D(origins=np.zeros((3, 3)), vectors=np.eye(3) * AXIS_M, colors=AXIS_COLORS,
+                                      labels=[f"{world_frame} {a}" for a in "xyz"]), static=True)
     ts = np.asarray(reader.lowdim(fmt.TIMESTAMP)[start:stop], dtype=np.int64)
     seconds = (ts - ts[0]) / 1e9
     frame_col = rr.TimeColumn("frame", sequence=np.arange(n))
@@ -78,10 +91,17 @@ def write_rrd(url: str | os.PathLike[str], out: str | os.PathLike[str], episode:
     for path, values in series.items():
         rec.send_columns(path, indexes=[frame_col, time_col],
                          columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
+    end_effector = _log_end_effector(rec, rr, reader, start, stop, [frame_col, time_col])
     cams = {}
     for cam, c in reader.cameras.items():
         base = f"world/cameras/{_entity(cam)}"
         cams[cam] = base
+        calibration = c.get("calibration") or {}
+        facts = {"frame_id": c.get("frame_id"), "mount": c.get("mount"),
+                 "intrinsics_source": calibration.get("intrinsics"), "extrinsics_source": calibration.get("extrinsics")}
+        known: dict[str, Any] = {k: str(v) for k, v in facts.items() if v}
+        if known:
+            rec.log(base, rr.AnyValues(drop_untyped_nones=True, **known), static=True)
         if c.get("has_extrinsics"):
             poses = reader.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop]
             rec.send_columns(base, indexes=[frame_col, time_col], columns=rr.Transform3D.columns(
@@ -119,4 +139,30 @@ def write_rrd(url: str | os.PathLike[str], out: str | os.PathLike[str], episode:
     rec.disconnect()
     os.replace(tmp, out)
     return {"out": str(out), "episode": episode, "frames": n, "cameras": {c: p for c, p in cams.items()},
-            "series": sorted(series)}
+            "series": sorted(series), "world_frame": world_frame, "end_effector": end_effector}
+
+
+def _log_end_effector(rec: Any, rr: Any, reader: StoreReader, start: int, stop: int, indexes: list[Any]) -> str | None:
+    """The end effector, as far as the state names say: its pose (a Transform3D with axes), else its
+    position (points); returns what was logged, or ``None`` when the store names neither."""
+    dims = {k: int(v.get("dim", 0)) for k, v in reader.info.get("state", {}).items()}
+    keys = eef_pose_keys(dims)
+    if keys is not None:
+        state = {k: reader.lowdim(fmt.state_array(k))[start:stop] for k in keys}
+        try:
+            poses = eef_poses(state, keys)
+        except RaydataError as exc:
+            raise InteropError(f"{reader.url}: end-effector pose {'+'.join(keys)}: {exc}") from None
+        rec.send_columns("world/end_effector", indexes=indexes, columns=rr.Transform3D.columns(
+            translation=poses[:, :3, 3], mat3x3=poses[:, :3, :3],
+            relation=[rr.TransformRelation.ParentFromChild] * len(poses)))
+        rec.log("world/end_effector/axes", rr.Arrows3D(origins=np.zeros((3, 3)), vectors=np.eye(3) * EE_AXIS_M,
+                                                       colors=AXIS_COLORS), static=True)
+        return f"pose from state {'+'.join(keys)}"
+    key = eef_position_key(dims)
+    if key is None:
+        return None
+    positions = np.asarray(reader.lowdim(fmt.state_array(key))[start:stop], np.float64)[:, :3]
+    rec.send_columns("world/end_effector", indexes=indexes,
+                     columns=rr.Points3D.columns(positions=positions).partition([1] * len(positions)))
+    return f"position from state {key}"

@@ -92,6 +92,11 @@ class _ImageCodec(ArrayBytesCodec):
     is_fixed_size = False
     codec_name = ""
 
+    @classmethod
+    def from_dict(cls, data: dict[str, JSON]) -> Self:
+        _, config = parse_named_configuration(data, cls.codec_name, require_configuration=False)
+        return cls(**(config or {}))
+
     def validate(self, *, shape: tuple[int, ...], dtype: Any, chunk_grid: Any) -> None:
         if np.dtype(dtype.to_native_dtype()) != np.uint8:
             raise ValueError(f"{self.codec_name} encodes uint8 frames, not {dtype}")
@@ -134,11 +139,6 @@ class JpegCodec(_ImageCodec):
         object.__setattr__(self, "quality", int(quality))
         object.__setattr__(self, "subsampling", subsampling)
 
-    @classmethod
-    def from_dict(cls, data: dict[str, JSON]) -> Self:
-        _, config = parse_named_configuration(data, JPEG_CODEC, require_configuration=False)
-        return cls(**(config or {}))  # type: ignore[arg-type]
-
     def to_dict(self) -> dict[str, JSON]:
         return {"name": JPEG_CODEC, "configuration": {"quality": self.quality, "subsampling": self.subsampling}}
 
@@ -171,11 +171,6 @@ class PngCodec(_ImageCodec):
         if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level <= 9:
             raise ValueError(f"{PNG_CODEC}: level must be an integer in 0..9, got {level!r}")
         object.__setattr__(self, "level", level)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, JSON]) -> Self:
-        _, config = parse_named_configuration(data, PNG_CODEC, require_configuration=False)
-        return cls(**(config or {}))  # type: ignore[arg-type]
 
     def to_dict(self) -> dict[str, JSON]:
         return {"name": PNG_CODEC, "configuration": {"level": self.level}}

@@ -90,8 +90,8 @@ class ObjectLock:
     """Exclusive write lease on the store at ``url``; :meth:`close` releases it.
 
     >>> lock = ObjectLock("s3://bucket/demo.zarr", {"endpoint_url": "http://127.0.0.1:9000"})  # doctest: +SKIP
-    >>> lock.check()   # raises StoreError if the lease was lost (e.g. this process was paused past the TTL)
-    >>> lock.release()
+    >>> lock.check()  # StoreError if the lease was lost (paused past the TTL)  # doctest: +SKIP
+    >>> lock.release()  # doctest: +SKIP
     """
 
     def __init__(self, url: str, storage_options: dict[str, Any] | None = None, ttl: float | None = None,

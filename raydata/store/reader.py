@@ -24,6 +24,52 @@ from raydata.store.stats import RunningStats
 
 
 class StoreReader:
+    """Read access to one raydata store (format v1): its episodes, frames, cameras and statistics.
+
+    Opening checks that ``url`` holds a raydata store of the supported format version and reads
+    ``meta/episode_ends``, the commit point: the reader sees the episodes committed at that moment
+    and never an uncommitted tail (a writer killed mid-episode, or one still appending). It takes
+    no lock and holds nothing open to close, so it is cheap to make; processes that need one
+    (DataLoader workers) open their own from :attr:`url` and :attr:`storage_options`.
+    Low-dimensional arrays are read whole on first use and cached read-only; images and rays are
+    read per frame range. :func:`raydata.dataset.open_store` opens a store or a dataset of shards
+    (a :class:`raydata.dataset.DatasetReader`, a subclass with the same methods).
+
+    Args:
+        url: a local path or an fsspec URL (``s3://bucket/demos.zarr``, ``memory://...``).
+        storage_options: fsspec options of a remote store (``endpoint_url``, credentials).
+
+    What it offers: :attr:`num_episodes` / :attr:`num_frames`, :meth:`episode_range` (the global
+    frame range ``[start, stop)`` of an episode) and :meth:`load_episode`; :meth:`frames` (a
+    :class:`Frames` batch of any committed range, in the form :class:`StoreWriter` takes);
+    :attr:`cameras` (per-camera attrs: size, patch size, calibration record, codec) and
+    :meth:`camera_info`; :meth:`rays`, :meth:`read` and :meth:`lowdim` for single arrays;
+    :meth:`stats` and :meth:`window_indices` for training; :attr:`info`, the store's
+    ``attrs["raydata"]`` document (docs/format.md).
+
+    Raises:
+        StoreError: one line naming the store and the array: not a raydata store, an unsupported
+            format version, malformed attrs, a missing or damaged array, a chunk that does not
+            decode (each suggests ``raydata validate``), an unknown camera, or rays of an
+            uncalibrated camera.
+        IndexError: an episode or frame range outside the committed ones.
+
+    Example (an in-memory store, so nothing touches the disk):
+
+    >>> from raydata.train.synthetic import make_store
+    >>> reader = StoreReader(make_store("memory://reader-docstring.zarr", episodes=2, frames=5, size=32))
+    >>> reader.num_episodes, reader.num_frames, sorted(reader.cameras)
+    (2, 10, ['agentview', 'robot0_eye_in_hand', 'sideview'])
+    >>> start, stop = reader.episode_range(1)
+    >>> batch = reader.frames(start, stop)
+    >>> len(batch), batch.cameras["agentview"].rgb.shape, batch.action.shape
+    (5, (5, 32, 32, 3), (5, 4))
+    >>> reader.rays("agentview", start, stop).shape  # (frames, H/16, W/16, 6) patch-pooled Plücker rays
+    (5, 2, 2, 6)
+    >>> reader.episode_task(1) in reader.tasks
+    True
+    """
+
     def __init__(self, url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> None:
         self.url = str(url)
         self.storage_options = storage_options  # for workers that reopen the store (DataLoader processes)

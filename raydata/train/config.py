@@ -21,6 +21,20 @@ from raydata.train.errors import ConfigError as ConfigError
 
 @dataclass
 class EncoderConfig:
+    """``encoder``: the per-view image encoder (timm backbone + ray modules) and the cross-view loss.
+
+    Flags: ``--encoder`` (``name``, checked against :mod:`raydata.train.registry`), ``--backbone``,
+    ``--weights``, ``--allow-random-init``, ``--anchor-camera``, ``--cos-weight``, ``--cos-layer``;
+    every field also ``--set encoder.FIELD=VALUE`` (e.g. ``--set encoder.ray_blocks=1``) or the
+    ``encoder:`` section of ``--config``. ``--backbone`` with the ``tiny`` preset drops its
+    ``backbone_kwargs`` (sizes that belong to the default backbone).
+
+    The paper's values (the defaults): ``rayvit`` on ViT-S/16 DINOv3 pretrained weights, one
+    backbone shared by all views, a ray class token through 2 gated cross-attention blocks with
+    4 heads and MLP ratio 4, and the cosine loss ``L = L_IL + 0.01 L_cos`` on the class tokens
+    after block 10, anchored on the eye-in-hand camera.
+    """
+
     name: str = "rayvit"                            # a registered encoder: rayvit | rayvit-cls | rgb | campose | ...
     backbone: str = "vit_small_patch16_dinov3"      # any timm Eva or VisionTransformer name
     backbone_kwargs: dict[str, Any] = field(default_factory=dict)  # e.g. depth/embed_dim for tiny
@@ -44,6 +58,18 @@ class EncoderConfig:
 
 @dataclass
 class PolicyConfig:
+    """``policy``: the diffusion policy: xLSTM denoiser sizes, action chunk, EDM noise schedule, language.
+
+    Flags: ``--decoder``, ``--allow-placeholder-language``; every field also
+    ``--set policy.FIELD=VALUE`` (e.g. ``--set policy.num_blocks=4``) or ``--config``.
+
+    The paper's values (the defaults): xLSTM-large decoder, 8 blocks, 8 heads, width 768; chunks of
+    10 actions; EDM preconditioning with ``sigma_data`` 0.5, training sigmas truncated
+    log-logistic (loc log 0.5, scale 0.5) on [0.001, 80], 4 DDIM sampling steps; 512-d CLIP task
+    embeddings (``raydata embed-tasks`` writes them from CLIP weights; hash-seeded placeholders
+    only with ``--allow-placeholder-language``).
+    """
+
     decoder: str = "xlstm-large"                    # xlstm-large (the paper's X-IL block) | mlstm (original block)
     embed_dim: int = 768
     num_blocks: int = 8
@@ -61,6 +87,19 @@ class PolicyConfig:
 
 @dataclass
 class DataConfig:
+    """``data``: which store and cameras are read, and how frames reach the model (cache, workers).
+
+    Flags: ``--store`` (``store``: a store or a dataset of shards), ``--storage-option KEY=VALUE``
+    (``storage_options``), ``--cameras a,b``, ``--cache auto|off|DIR``, ``--cache-budget GB``
+    (``cache_budget_gb``), ``--cache-dir``, ``--workers`` (``num_workers``), ``--augment/--no-augment``,
+    ``--split train|val``; every field also ``--set data.FIELD=VALUE`` (e.g.
+    ``--set data.cameras=[agentview,robot0_eye_in_hand]``) or ``--config``.
+
+    The paper preset reads every camera of the store with 2 DataLoader workers and no augmentation;
+    ``cache=auto`` decodes frames into a memmap cache when they fit the 32 GB budget and the
+    free disk, and streams them from the store otherwise (docs/train.md, "Data loading").
+    """
+
     store: str = ""
     cameras: list[str] | None = None                # None: every camera of the store, sorted
     cache: str = "auto"                             # auto | off (stream from the store) | a folder (always cache)
@@ -74,6 +113,18 @@ class DataConfig:
 
 @dataclass
 class OptimConfig:
+    """``optim``: AdamW, the batch, the training length, EMA, gradient clipping and the seed.
+
+    Flags: ``--lr``, ``--batch-size`` (the global batch of one optimiser step, split over ranks and
+    ``--grad-accum`` micro-steps), ``--grad-accum``, ``--steps`` / ``--epochs`` (each clears the
+    other), ``--seed``; every field also ``--set optim.FIELD=VALUE`` (e.g.
+    ``--set optim.weight_decay=0``) or ``--config``.
+
+    The paper's values (the defaults): AdamW lr 1e-4, betas (0.9, 0.95), weight decay 0.05 (on
+    weight matrices and conv kernels, not biases, norms or tokens), batch 256, 50 epochs, EMA
+    0.999, gradient-norm clip 1.0.
+    """
+
     lr: float = 1e-4
     betas: tuple[float, float] = (0.9, 0.95)
     weight_decay: float = 0.05
@@ -88,6 +139,16 @@ class OptimConfig:
 
 @dataclass
 class RunConfig:
+    """``run``: where the run goes, how often it logs and checkpoints, and how it executes.
+
+    Flags: ``--out``, ``--log-every``, ``--ckpt-every``, ``--keep-epochs 30,40,50``,
+    ``--compile/--no-compile``, ``--bf16/--no-bf16``, ``--device``; every field also
+    ``--set run.FIELD=VALUE`` (e.g. ``--set run.tensorboard=false``) or ``--config``.
+
+    The paper preset keeps the checkpoints of epochs 30, 40 and 50 (``raydata eval`` can pick the
+    best of them, docs/eval.md), uses bfloat16 autocast on CUDA only, and writes TensorBoard logs.
+    """
+
     out: str = "runs/rayvit"
     log_every: int = 10
     ckpt_every: int = 1000
@@ -100,6 +161,33 @@ class RunConfig:
 
 @dataclass
 class TrainConfig:
+    """The whole training configuration of ``raydata train rayvit``: five sections and the preset.
+
+    Built by :func:`preset` (``--preset paper|tiny``), then changed in this order: the YAML file
+    of ``--config`` (:func:`apply_config_file`), the named options (``--lr``, ``--encoder``...),
+    and ``--set SECTION.FIELD=VALUE`` (:func:`apply_overrides`, applied last); each value of a
+    file or ``--set`` is type-checked against its field, and an unknown section or field is one
+    line naming the valid ones. :meth:`validate` checks the whole before training. The resolved config is saved as
+    ``config.json`` in the run folder and in each checkpoint (``storage_options`` redacted).
+
+    Raises:
+        ConfigError: from :meth:`from_dict`, :meth:`validate` and the helpers above, one line
+            naming the field.
+
+    >>> cfg = preset("paper")
+    >>> cfg.encoder.backbone, cfg.optim.lr, cfg.optim.batch_size, cfg.policy.num_blocks
+    ('vit_small_patch16_dinov3', 0.0001, 256, 8)
+    >>> apply_overrides(cfg, ["policy.num_blocks=4", "data.cameras=[agentview,robot0_eye_in_hand]"])
+    >>> cfg.policy.num_blocks, cfg.data.cameras
+    (4, ['agentview', 'robot0_eye_in_hand'])
+    >>> apply_overrides(cfg, ["optim.learning_rate=1e-3"])  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    raydata.train.errors.ConfigError: 'optim.learning_rate': optim has no field 'learning_rate'; fields: lr, betas, ...
+    >>> TrainConfig.from_dict(cfg.to_dict()) == cfg
+    True
+    """
+
     preset: str = "paper"
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
