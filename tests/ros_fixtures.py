@@ -249,14 +249,15 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def write_ros2_mcap(path: Path, events: list[Event]) -> Path:
+def write_ros2_mcap(path: Path, events: list[Event], compression: str = "zstd") -> Path:
+    from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     schemas: dict[str, Any] = {}
     with open(path, "wb") as f:
-        w = Writer(f)
+        w = Writer(f, compression=CompressionType[compression.upper()])
         for e in events:
             msgtype, msg = ros_message(ts, e, ros1=False)
             if msgtype not in schemas:
@@ -319,11 +320,15 @@ def write_ros1_bag(path: Path, events: list[Event], compression: str | None = "l
     return path
 
 
-def write_ros2_bag(path: Path, events: list[Event], storage: str = "sqlite3") -> Path:
+def write_ros2_bag(path: Path, events: list[Event], storage: str = "sqlite3", zstd_chunks: bool = False) -> Path:
     from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
     from rosbags.typesys import Stores, get_typestore
 
-    with Writer(path, version=9, storage_plugin=StoragePlugin[storage.upper()]) as w:
+    w = Writer(path, version=9, storage_plugin=StoragePlugin[storage.upper()])
+    if zstd_chunks:  # MCAP storage only: its chunks zstd-compressed
+        w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with w:
         _write_with_rosbags(w, get_typestore(Stores.ROS2_HUMBLE), events, ros1=False)
     return path
 

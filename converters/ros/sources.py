@@ -15,6 +15,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import IO, Any, NamedTuple
 
+from converters.ros.chunks import bound_ros1_chunks, check_mcap_chunks, check_rosbag2_mcap_chunks
 from raydata.errors import ConversionError, one_line
 from raydata.inputs import check_input
 
@@ -122,6 +123,10 @@ class McapRecording(Recording):
         try:
             self._reader = make_reader(self._file)
             summary = self._reader.get_summary()
+            # Before anything inflates a chunk: mcap reads through the chunk indexes when there are
+            # any, else linearly through every record.
+            check_mcap_chunks(self._file, path, [c.chunk_start_offset for c in summary.chunk_indexes]
+                              if summary is not None and summary.chunk_indexes else None)
             if summary is not None and summary.channels:
                 counts = summary.statistics.channel_message_counts if summary.statistics else {}
                 channels = [(c, summary.schemas.get(c.schema_id),
@@ -251,6 +256,8 @@ class RosbagsRecording(Recording):
             for conn, t, raw in self._reader.messages(connections=conns):
                 topic = conn.topic
                 yield Message(topic, conn.msgtype, int(t), self._deserialize(raw, conn.msgtype))
+        except ConversionError:
+            raise
         except Exception as exc:
             raise _bag_error(self.path, exc, topic) from None
 
@@ -269,6 +276,12 @@ class Rosbag1Recording(RosbagsRecording):
             self._reader.open()
         except Exception as exc:  # rosbags raises its own error types per backend
             raise _bag_error(path, exc) from None
+        try:
+            for reader in self._reader.readers:
+                bound_ros1_chunks(reader, path)
+        except ConversionError:
+            self.close()
+            raise
         self._topics()
 
     def _deserialize(self, raw: bytes, msgtype: str) -> Any:
@@ -310,6 +323,7 @@ class Rosbag2Recording(RosbagsRecording):
 
     def __init__(self, path: Path) -> None:
         from rosbags.rosbag2 import Reader
+        from rosbags.rosbag2.storage_mcap import McapReader as McapStorage
 
         self.path = path
         self._open = False
@@ -317,7 +331,14 @@ class Rosbag2Recording(RosbagsRecording):
             self._reader = Reader(path)
             self._reader.open()
             self._open = True
+            for storage in self._reader.storage.storages:  # a DirectoryReader: path is a directory
+                if isinstance(storage, McapStorage):
+                    file = Path(str(storage.path))  # a temporary copy when the bag is compressed whole
+                    check_rosbag2_mcap_chunks(storage, file if file.parent == path else path)
             self._typestore = _ros2_typestore(self._reader.connections)
+        except ConversionError:
+            self.close()
+            raise
         except Exception as exc:  # rosbags raises its own error types per storage plugin
             self.close()
             raise _bag_error(path, exc) from None

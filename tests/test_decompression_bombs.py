@@ -1,0 +1,224 @@
+"""Chunks that inflate beyond ``RAYDATA_MAX_CHUNK_BYTES`` (decompression bombs, lying chunk headers)
+through the real ``raydata convert`` / ``raydata inspect``: exit 1, one line naming the file and the
+chunk's byte offset, no store left behind, and memory that stays small however far the chunk inflates.
+
+The limit is set low (64 KiB) so real recordings of the test scene (one chunk of about 300 KiB) stand
+in for bombs; the bombs built by hand inflate to GiB from a few KiB and are refused at the default limit
+or at 1 MiB. ROS 1 chunk headers carry no size rosbags reads, so only MCAP has lying headers to test.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import ros_fixtures as F
+from test_convert_hostile import _run, _snapshot
+
+LIMIT = 64 * 1024
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _scene(fmt: str, d: Path) -> tuple[Path, int]:
+    """The test scene in format ``fmt``, and the size its (first) chunk inflates to."""
+    events = F.scene_events()
+    if fmt == "ros2_mcap_lz4":
+        path = F.write_ros2_mcap(d / "rec.mcap", events, compression="lz4")
+    elif fmt.startswith("ros1_bag_"):
+        return F.write_ros1_bag(d / "rec.bag", events, compression=fmt.rsplit("_", 1)[1]), 0
+    elif fmt == "ros2_bag_mcap_zstd":
+        bag = F.write_ros2_bag(d / "bag", events, "mcap", zstd_chunks=True)
+        return bag, _chunk_indexes(next(bag.glob("*.mcap")))[0].uncompressed_size
+    else:
+        path = F.write_recording(fmt.removesuffix("_no_summary"), d)
+    index = _chunk_indexes(path)[0]
+    if fmt.endswith("_no_summary"):
+        # End the file right after the first chunk, without a summary, so mcap reads it linearly.
+        path.write_bytes(path.read_bytes()[: index.chunk_start_offset + index.chunk_length] + _no_summary_end())
+    return path, index.uncompressed_size
+
+
+def _no_summary_end() -> bytes:
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import DataEnd, Footer
+
+    b = RecordBuilder()
+    DataEnd(data_section_crc=0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    return b.end() + MCAP_MAGIC
+
+
+def _chunk_indexes(path: Path) -> list[Any]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return list(summary.chunk_indexes)
+
+
+def _refused(tmp_path: Path, rec: Path, inflated: str, limit: int) -> None:
+    """``convert`` and ``inspect`` of ``rec`` each fail with the one line naming the chunk."""
+    want = f"decompresses to {inflated} bytes (> limit {limit:,})"
+    out = tmp_path / "out" / "o.zarr"
+    before = _snapshot(rec.parent, out)
+    res = _run(["convert", str(rec), "-o", str(out), "--size", "32x32"], tmp_path)
+    text = res.stdout + res.stderr
+    assert res.returncode == 1, text
+    assert "Traceback" not in text, text
+    failed = [line for line in res.stderr.splitlines() if line.startswith(("failed ", "error: "))]
+    assert len(failed) == 1 and str(rec) in failed[0] and "chunk at byte " in failed[0] and want in failed[0], text
+    assert not out.exists() and not (tmp_path / "out").exists()
+    assert _snapshot(rec.parent, out) == before
+
+    res = _run(["inspect", str(rec)], tmp_path)
+    errors = [line for line in res.stderr.splitlines() if line.lower().startswith("error")]
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert len(errors) == 1 and want in errors[0] and "Traceback" not in res.stdout + res.stderr, res.stderr
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("fmt", ["ros2_mcap", "ros2_mcap_lz4", "ros1_mcap", "ros2_mcap_no_summary",
+                                 "ros1_bag_lz4", "ros1_bag_bz2", "ros2_bag_mcap_zstd"])
+def test_chunk_over_the_limit_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fmt: str) -> None:
+    (tmp_path / "in").mkdir()
+    rec, size = _scene(fmt, tmp_path / "in")
+    assert _run(["inspect", str(rec)], tmp_path).returncode == 0  # the default limit reads it
+    monkeypatch.setenv("RAYDATA_MAX_CHUNK_BYTES", str(LIMIT))
+    # MCAP headers (zstd frames, chunk records) say the size before inflating; ROS 1 bags stop at the limit.
+    inflated = f"more than {LIMIT:,}" if fmt.startswith("ros1_bag") else f"{size:,}"
+    _refused(tmp_path, rec, inflated, LIMIT)
+
+
+def _claim(rec: Path, claimed: int) -> int:
+    """Make the first chunk's record and its index claim ``claimed`` bytes; returns the true size."""
+    index = _chunk_indexes(rec)[0]
+    data = bytearray(rec.read_bytes())
+    struct.pack_into("<Q", data, index.chunk_start_offset + 9 + 16, claimed)  # Chunk: start, end, uncompressed_size
+    # ChunkIndex: start, end, chunk_start_offset, chunk_length, message index offsets (u32 length + map),
+    # message_index_length, compression, compressed_size, uncompressed_size.
+    at = data.index(struct.pack("<QQQ", index.message_start_time, index.message_end_time, index.chunk_start_offset))
+    (map_len,) = struct.unpack_from("<I", data, at + 32)
+    at += 32 + 4 + map_len + 8 + 4 + len(index.compression) + 8
+    assert struct.unpack_from("<Q", data, at)[0] == index.uncompressed_size
+    struct.pack_into("<Q", data, at, claimed)
+    rec.write_bytes(bytes(data))
+    assert _chunk_indexes(rec)[0].uncompressed_size == claimed
+    return int(index.uncompressed_size)
+
+
+def test_zstd_chunk_header_claiming_less_than_it_inflates(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """mcap gives zstd the frame's own content size and ignores the chunk's ``uncompressed_size``,
+    so a chunk (and its index) claiming 1,000 bytes still inflates to the frame's 300 KB."""
+    (tmp_path / "in").mkdir()
+    rec = F.write_recording("ros2_mcap", tmp_path / "in")
+    size = _claim(rec, 1000)
+    assert size > LIMIT
+    assert _run(["inspect", str(rec)], tmp_path).returncode == 0  # the lie alone is harmless: the frame bounds it
+    monkeypatch.setenv("RAYDATA_MAX_CHUNK_BYTES", str(LIMIT))
+    _refused(tmp_path, rec, f"{size:,}", LIMIT)
+
+
+def test_ros2_bag_chunk_index_claiming_less_than_it_inflates(tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """rosbags inflates what a chunk's index points at, all of it, and compares sizes only after:
+    the chunk is refused from inflating it in pieces, not from its claim of 1,000 bytes."""
+    (tmp_path / "in").mkdir()
+    bag = F.write_ros2_bag(tmp_path / "in" / "bag", F.scene_events(), "mcap", zstd_chunks=True)
+    assert _claim(next(bag.glob("*.mcap")), 1000) > LIMIT
+    monkeypatch.setenv("RAYDATA_MAX_CHUNK_BYTES", str(LIMIT))
+    _refused(tmp_path, bag, f"more than {LIMIT:,}", LIMIT)
+
+
+# -- bombs built by hand ---------------------------------------------------------------------------
+
+
+def _mcap_with_chunk(path: Path, compression: str, data: bytes, claimed: int) -> Path:
+    """An MCAP of one chunk and no summary (so it is read linearly, as unfinished recordings are)."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, Header
+
+    b = RecordBuilder()
+    Header(profile="", library="bomb").write(b)
+    Chunk(compression=compression, data=data, message_start_time=0, message_end_time=0,
+          uncompressed_crc=0, uncompressed_size=claimed).write(b)
+    path.write_bytes(MCAP_MAGIC + b.end() + _no_summary_end())
+    return path
+
+
+def _zeros(compress: object, flush: object, n: int) -> bytes:
+    out, block = io.BytesIO(), bytes(1 << 24)
+    for _ in range(n >> 24):
+        out.write(compress(block))  # type: ignore[operator]
+    out.write(flush())  # type: ignore[operator]
+    return out.getvalue()
+
+
+def _zstd_bomb(path: Path, n: int, *, content_size: bool, claimed: int) -> Path:
+    import zstandard
+
+    c = zstandard.ZstdCompressor(write_content_size=content_size).compressobj(size=n if content_size else -1)
+    return _mcap_with_chunk(path, "zstd", _zeros(c.compress, c.flush, n), claimed)
+
+
+def _lz4_bomb(path: Path, n: int, claimed: int) -> Path:
+    import lz4.frame
+
+    c = lz4.frame.LZ4FrameCompressor()
+    return _mcap_with_chunk(path, "lz4", c.begin() + _zeros(c.compress, c.flush, n), claimed)
+
+
+def test_zstd_frame_without_a_size_and_a_huge_claim(tmp_path: Path) -> None:
+    """Without a declared frame size mcap allocates what the chunk header claims: 1 TiB is refused
+    from the header at the default limit (the library would fail to allocate, or take the machine)."""
+    (tmp_path / "in").mkdir()
+    rec = _zstd_bomb(tmp_path / "in" / "claim.mcap", 1 << 24, content_size=False, claimed=1 << 40)
+    _refused(tmp_path, rec, f"{1 << 40:,}", 1 << 30)
+
+
+_PEAK_RSS = """
+import resource, sys
+from raydata.cli import main
+try:
+    main(sys.argv[1:])
+finally:
+    print("peak_rss_kib", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)
+"""
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("kind", ["zstd_declared_2GiB", "zstd_claimed_1GiB", "lz4_512MiB"])
+def test_a_refused_bomb_costs_little_memory(tmp_path: Path, kind: str) -> None:
+    """A few hundred KiB that inflate to GiB, refused by the real CLI in a child process whose peak
+    RSS stays near that of any small inspect (well under what the chunk would inflate to)."""
+    if kind == "zstd_declared_2GiB":  # the frame says 2 GiB (the chunk header claims 16 bytes)
+        rec, env = _zstd_bomb(tmp_path / "z.mcap", 2 << 30, content_size=True, claimed=16), {}
+    elif kind == "zstd_claimed_1GiB":  # no frame size; the header tells the truth, over a 1 MiB limit
+        rec = _zstd_bomb(tmp_path / "z.mcap", 1 << 30, content_size=False, claimed=1 << 30)
+        env = {"RAYDATA_MAX_CHUNK_BYTES": str(1 << 20)}
+    else:  # lz4 ignores the header (16 bytes): only inflating in bounded pieces finds it
+        rec, env = _lz4_bomb(tmp_path / "l.mcap", 512 << 20, claimed=16), {"RAYDATA_MAX_CHUNK_BYTES": str(1 << 20)}
+    assert rec.stat().st_size < 4 << 20
+    for command in (["inspect", str(rec)], ["convert", str(rec), "-o", str(tmp_path / "o.zarr")]):
+        res = subprocess.run([sys.executable, "-c", _PEAK_RSS, *command], capture_output=True, text=True,
+                             timeout=90, env={**os.environ, "OMP_NUM_THREADS": "1", **env})
+        assert res.returncode == 1, res.stderr
+        assert "decompresses to" in res.stderr and "Traceback" not in res.stderr, res.stderr
+        peak_mib = int(res.stderr.rsplit("peak_rss_kib", 1)[1]) / 1024
+        assert peak_mib < 400, (command[0], peak_mib)
+        assert not (tmp_path / "o.zarr").exists()
+        print(kind, command[0], f"peak RSS {peak_mib:.0f} MiB")
+
+
+def test_a_bad_limit_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    rec = F.write_recording("ros2_mcap", tmp_path)
+    monkeypatch.setenv("RAYDATA_MAX_CHUNK_BYTES", "1GiB")
+    res = _run(["inspect", str(rec)], tmp_path)
+    assert res.returncode == 1 and "RAYDATA_MAX_CHUNK_BYTES='1GiB': must be a positive whole number of bytes" \
+        in res.stderr, res.stderr
