@@ -220,3 +220,23 @@ def test_nan_in_the_data_stops_training_with_one_line(tmp_path: Path) -> None:
                                     "--out", str(tmp_path / "run"), "--device", "cpu", "--json"])
     assert res.exit_code == 1, res.output
     assert "loss is nan" in res.output and "raydata validate" in res.output and "Traceback" not in res.output
+
+
+def test_resuming_twice_keeps_the_metrics_log_as_written(store: str, tmp_path: Path) -> None:
+    """The second resume used to crash: the first rewrote step ``3`` as ``3.0`` and ``int("3.0")`` fails.
+    Also covers logs written that way by older versions."""
+    cfg = tiny_cfg(store, tmp_path / "r", 4)
+    cfg.run.ckpt_every = 2
+    train(cfg, progress=False)
+    log = tmp_path / "r" / "metrics.csv"
+    for steps in (6, 8):
+        cfg.optim.steps = steps
+        train(cfg, resume=True, progress=False)
+    lines = log.read_text().splitlines()
+    assert [line.split(",")[0] for line in lines] == ["step"] + [str(s) for s in range(1, 9)]
+    log.write_text("\n".join([lines[0]] + [line.replace(line.split(",")[0], line.split(",")[0] + ".0", 1)
+                                           for line in lines[1:]]) + "\n")   # an older version's rewrite
+    cfg.optim.steps = 10
+    train(cfg, resume=True, progress=False)
+    assert [r["step"] for r in read_metrics(log)] == list(range(1, 11))
+    assert not log.with_name("metrics.csv.tmp").exists()

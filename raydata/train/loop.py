@@ -371,11 +371,19 @@ def _append_metrics(path: Path, row: dict[str, float]) -> None:
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop rows logged after the checkpoint we resume from (or all rows for a fresh run)."""
+    """Drop rows logged after the checkpoint we resume from (or all rows for a fresh run).
+
+    Kept rows are copied as text (a float round trip once turned ``50`` into ``50.0``, which the
+    next resume could not parse), into a temporary file renamed over the old one: a run killed
+    here keeps its log.
+    """
     if not path.exists():
         return
     with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-    path.unlink()
-    for r in rows:
-        _append_metrics(path, {k: float(r[k]) for k in METRICS})
+        rows = [r for r in csv.DictReader(f) if float(r["step"]) <= step]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=METRICS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
