@@ -10,8 +10,9 @@ plus the ray ablation (Variant images, rays of the training cameras), with ``ray
 - ``b``: demos collected with perturbed static cameras (``collect --perturb``: camera diversity).
 
 Sizes: ``smoke`` proves the pipeline in minutes (its numbers are not a result); ``cpu`` is sized
-for <= 60 minutes on 2 quiet cores; ``gpu`` is the paper preset (random init and placeholder
-language: no DINOv3 / CLIP weights can be fetched offline) sized for ~10 minutes per run on one H100.
+for about an hour on 2 quiet cores (72 minutes measured at load average 3-5); ``gpu`` is the paper
+preset (random init and placeholder language: no DINOv3 / CLIP weights can be fetched offline) sized
+for ~10 minutes per run on one H100.
 
     python benchmarks/viewpoint_table.py --size smoke --out /tmp/vt [--workers 2] [--docs docs/results.md]
 
@@ -59,7 +60,9 @@ SIZES = {
     "smoke": Size(demos=4, image=32, steps=60, batch=16, episodes=2, width=64, depth=2, blocks=2, lr=1e-3,
                   max_steps=60),
     # Measured 1.65 s/step at width 96 / depth 3 on the loaded 2-core VM: the tiny widths keep 8 runs in budget.
-    "cpu": Size(demos=40, image=64, steps=1500, batch=32, episodes=50, width=64, depth=2, blocks=2, lr=1e-3),
+    # Data, not width or patch size, limited Lift success (docs/results.md): 40 demos / 1500 steps reached 42 %,
+    # 160 demos / 6000 steps 80 % (rgb, same seed, 50 episodes).
+    "cpu": Size(demos=160, image=64, steps=6000, batch=32, episodes=50, width=64, depth=2, blocks=2, lr=1e-3),
     "gpu": Size(demos=200, image=224, steps=6000, batch=256, episodes=50, width=768, depth=12, blocks=8, lr=1e-4,
                 preset="paper"),
 }
