@@ -182,13 +182,17 @@ def test_zstd_frame_without_a_size_and_a_huge_claim(tmp_path: Path) -> None:
     _refused(tmp_path, rec, f"{1 << 40:,}", 1 << 30)
 
 
+# VmHWM, not getrusage's ru_maxrss: exec keeps the larger of the parent's and the child's peak in
+# ru_maxrss, so under a long pytest run every child would report pytest's own RSS.
 _PEAK_RSS = """
-import resource, sys
+import sys
 from raydata.cli import main
 try:
     main(sys.argv[1:])
 finally:
-    print("peak_rss_kib", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)
+    with open("/proc/self/status") as f:
+        hwm = next(line.split()[1] for line in f if line.startswith("VmHWM:"))
+    print("peak_rss_kib", hwm, file=sys.stderr)
 """
 
 
