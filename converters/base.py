@@ -103,16 +103,13 @@ class ConvertOptions:
                                   f"({', '.join(self.cameras or [])})")
         from raydata.calibration_files import load_calibration_file
         from raydata.errors import RaydataError
-        from raydata.inputs import check_input
 
+        # Parsed here only to fail before any source is read (a few kB each); the converter reads them again.
         for cam, path in self.calibration.items():
             try:
-                check_input(path, directory_ok=False)  # a FIFO would block the reader
                 load_calibration_file(path)
             except RaydataError as exc:
                 raise ConversionError(f"--calibration {cam}: {exc}") from None
-            except UnicodeDecodeError:  # an .ini calibration that is not text
-                raise ConversionError(f"--calibration {cam}: {path}: not a text calibration file") from None
 
 
 @dataclass(frozen=True)

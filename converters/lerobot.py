@@ -8,7 +8,7 @@ from the ``camera_intrinsics.<cam>`` / ``camera_extrinsics.<cam>`` columns when 
 camera is stored uncalibrated for ``raydata calibrate --store`` to fill in. ``--calibration CAM=FILE``
 (``ConvertOptions.calibration``) gives a camera K, distortion and pose from a calibration file
 instead: ``cam_from_world`` for a static camera, or ``cam_from_ee`` composed with the end-effector
-pose state (:func:`raydata.viz.eef_pose_keys`) for a wrist camera. What the file holds replaces the
+pose state (:func:`raydata.eef.eef_pose_keys`) for a wrist camera. What the file holds replaces the
 columns (as a ROS recipe's ``calibration_file`` replaces ``camera_info``); the camera attrs and the
 report say where each came from. The dataset's metadata is
 checked before anything is converted: ``info.json`` totals against the episode table and the data
@@ -290,7 +290,7 @@ class LeRobotDataset:
         """``options.calibration`` read and checked: the camera exists, the file names it (or holds one
         camera), its image size is the video's, and a wrist camera has an end-effector pose to ride on."""
         from raydata.calibration_files import load_calibration_file
-        from raydata.viz import EEF_KEYS, EEF_POSE_KEYS, eef_pose_keys
+        from raydata.eef import EEF_KEYS, EEF_POSE_KEYS, eef_pose_keys
 
         keys = {self.camera_name(k): k for k in self.video_keys + self.image_keys}
         out: dict[str, _FileCalibration] = {}
@@ -300,7 +300,6 @@ class LeRobotDataset:
                 raise ConversionError(f"--calibration {cam}: {self.root} has no camera {cam!r} (cameras: "
                                       f"{', '.join(keys) or 'none'})")
             try:
-                check_input(path, directory_ok=False)  # a FIFO would block the reader
                 cals = load_calibration_file(path)
             except RaydataError as exc:
                 raise ConversionError(f"--calibration {cam}: {exc}") from None
@@ -399,7 +398,7 @@ class LeRobotDataset:
                     pose = np.repeat(fc.cal.cam_from_world[None], n, axis=0)
                     pose_source = f"{fc.label} cam_from_world (static){replaced}"
                 else:
-                    from raydata.viz import eef_poses
+                    from raydata.eef import eef_poses
 
                     assert fc.cal.cam_from_ee is not None and fc.ee_keys is not None  # file_calibrations checked
                     absent = [k for k in fc.ee_keys if k not in state]

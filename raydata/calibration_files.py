@@ -53,7 +53,7 @@ from raydata.geometry import (
     validate_transform,
     xyz_quat_from_transform,
 )
-from raydata.inputs import read_small, read_yaml
+from raydata.inputs import check_input, read_small, read_yaml
 from raydata.jsonutil import plain
 
 __all__ = [
@@ -221,7 +221,13 @@ def _read_ros_ini(path: PathLike) -> list[CameraCalibration]:
     """camera_calibration_parsers' INI: ``[image] width/height`` then ``[name]`` with matrices."""
     sections: dict[str, dict[str, list[float]]] = {}
     section, key = None, None
-    for raw in Path(path).read_text().splitlines():
+    try:
+        text = read_small(path, MAX_CALIBRATION_BYTES, "calibration file").decode()
+    except RaydataError as exc:
+        raise CalibrationFileError(str(exc)) from None
+    except UnicodeDecodeError:
+        raise _fail(path, "INI: not a text calibration file") from None
+    for raw in text.splitlines():
         line = raw.strip()
         if not line or line[0] in "#;":
             continue
@@ -704,8 +710,10 @@ def _looks_like_opencv(path: PathLike) -> bool:
 
 def detect_format(path: PathLike) -> str:
     """The format of a calibration file, one of :data:`FORMATS`, from its content."""
-    if not Path(path).is_file():
-        raise _fail(path, "no such calibration file")
+    try:
+        check_input(path, directory_ok=False)  # a FIFO would block the readers below
+    except RaydataError as exc:
+        raise CalibrationFileError(str(exc)) from None
     if Path(path).suffix.lower() == ".ini":
         return "ros_ini"
     if Path(path).suffix.lower() == ".json":

@@ -9,12 +9,12 @@ Agg backend (no display needed).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from raydata.eef import eef_position_key
 from raydata.geometry import camera_center, invert_transform, pixel_directions
 from raydata.store import StoreReader
 from raydata.store import format as fmt
@@ -143,58 +143,12 @@ def save_figure(fig: Any, out: str | Path, dpi: int = 110) -> Path:
     return out
 
 
-#: State keys taken as an end-effector position (the first 3 values), in this order of preference.
-EEF_KEYS = ("robot0_eef_pos", "eef_pos", "ee_pos", "tcp_pos", "eef")
 AXIS_SAMPLES = 24  # points per projected world axis, so lens distortion bends the drawn line
-
-
-#: State keys taken as a whole end-effector pose ``x y z qx qy qz qw`` (a ROS PoseStamped state).
-EEF_POSE_KEYS = ("robot0_eef_pose", "eef_pose", "ee_pose", "tcp_pose")
-
-
-def eef_position_key(dims: Mapping[str, int]) -> str | None:
-    """Of state keys with their widths, the one holding end-effector positions in the world frame, if any."""
-    for key in EEF_KEYS:
-        if dims.get(key, 0) >= 3:
-            return key
-    return next((k for k in sorted(dims) if "eef_pos" in k and dims[k] >= 3), None)
 
 
 def eef_state_key(reader: StoreReader) -> str | None:
     """The state array holding end-effector positions in the world frame, if the store has one."""
     return eef_position_key({k: int(v.get("dim", 0)) for k, v in reader.info.get("state", {}).items()})
-
-
-def eef_pose_keys(dims: Mapping[str, int]) -> tuple[str, ...] | None:
-    """The state keys of the end-effector's whole pose in the world frame, when their names say so.
-
-    ``(key,)`` for a 7-wide :data:`EEF_POSE_KEYS` array, or ``(position, quaternion)``: an
-    :data:`EEF_KEYS` position beside the same name with ``quat`` for ``pos`` holding 4 values
-    (robosuite's ``robot0_eef_pos`` / ``robot0_eef_quat``, x y z w). ``None`` when only a position,
-    or nothing, is known.
-    """
-    whole = next((k for k in EEF_POSE_KEYS if dims.get(k) == 7), None)
-    if whole is not None:
-        return (whole,)
-    pos = eef_position_key(dims)
-    if pos is None or "pos" not in pos:
-        return None
-    quat = pos.replace("pos", "quat")
-    return (pos, quat) if dims.get(quat) == 4 else None
-
-
-def eef_poses(state: Mapping[str, np.ndarray], keys: tuple[str, ...]) -> np.ndarray:
-    """``world_from_ee (N, 4, 4)`` from the state arrays :func:`eef_pose_keys` named.
-
-    Raises :class:`raydata.geometry.GeometryError` for a zero or non-finite quaternion.
-    """
-    from raydata.geometry import transform_from_xyz_quat
-
-    if len(keys) == 1:
-        pose = np.asarray(state[keys[0]], dtype=np.float64)
-        return transform_from_xyz_quat(pose[:, :3], pose[:, 3:7])
-    pos, quat = (np.asarray(state[k], dtype=np.float64) for k in keys)
-    return transform_from_xyz_quat(pos[:, :3], quat)
 
 
 def projection_panel(ax: Any, image: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,

@@ -220,7 +220,7 @@ def test_bad_files_name_the_file(tmp_path, text: str, match: str) -> None:
 
 
 def test_missing_file_and_unknown_format(tmp_path) -> None:
-    with pytest.raises(CalibrationFileError, match="no such calibration file"):
+    with pytest.raises(CalibrationFileError, match="no such file"):
         load_calibration_file(tmp_path / "nope.yaml")
     with pytest.raises(CalibrationFileError, match="unknown calibration format"):
         save_calibration_file(tmp_path / "x.yaml", _camera(), format="matlab")

@@ -25,23 +25,24 @@ LIMIT = 64 * 1024
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-def _scene(fmt: str, d: Path) -> tuple[Path, int]:
-    """The test scene in format ``fmt``, and the size its (first) chunk inflates to."""
+def _scene(fmt: str, d: Path) -> tuple[Path, int, int | None]:
+    """The test scene in format ``fmt``, the size its (first) chunk inflates to, and that chunk's
+    byte offset where the error names it in the file given (``None`` for bags)."""
     events = F.scene_events()
     if fmt == "ros2_mcap_lz4":
         path = F.write_ros2_mcap(d / "rec.mcap", events, compression="lz4")
     elif fmt.startswith("ros1_bag_"):
-        return F.write_ros1_bag(d / "rec.bag", events, compression=fmt.rsplit("_", 1)[1]), 0
+        return F.write_ros1_bag(d / "rec.bag", events, compression=fmt.rsplit("_", 1)[1]), 0, None
     elif fmt == "ros2_bag_mcap_zstd":
         bag = F.write_ros2_bag(d / "bag", events, "mcap", zstd_chunks=True)
-        return bag, _chunk_indexes(next(bag.glob("*.mcap")))[0].uncompressed_size
+        return bag, _chunk_indexes(next(bag.glob("*.mcap")))[0].uncompressed_size, None
     else:
         path = F.write_recording(fmt.removesuffix("_no_summary"), d)
     index = _chunk_indexes(path)[0]
     if fmt.endswith("_no_summary"):
         # End the file right after the first chunk, without a summary, so mcap reads it linearly.
         path.write_bytes(path.read_bytes()[: index.chunk_start_offset + index.chunk_length] + _no_summary_end())
-    return path, index.uncompressed_size
+    return path, index.uncompressed_size, index.chunk_start_offset
 
 
 def _no_summary_end() -> bytes:
@@ -63,9 +64,11 @@ def _chunk_indexes(path: Path) -> list[Any]:
     return list(summary.chunk_indexes)
 
 
-def _refused(tmp_path: Path, rec: Path, inflated: str, limit: int) -> None:
-    """``convert`` and ``inspect`` of ``rec`` each fail with the one line naming the chunk."""
+def _refused(tmp_path: Path, rec: Path, inflated: str, limit: int, at: int | None = None) -> None:
+    """``convert`` and ``inspect`` of ``rec`` each fail with the one line naming the chunk (at byte ``at``)."""
     want = f"decompresses to {inflated} bytes (> limit {limit:,})"
+    if at is not None:
+        want = f"chunk at byte {at:,} {want}"
     out = tmp_path / "out" / "o.zarr"
     before = _snapshot(rec.parent, out)
     res = _run(["convert", str(rec), "-o", str(out), "--size", "32x32"], tmp_path)
@@ -88,12 +91,12 @@ def _refused(tmp_path: Path, rec: Path, inflated: str, limit: int) -> None:
                                  "ros1_bag_lz4", "ros1_bag_bz2", "ros2_bag_mcap_zstd"])
 def test_chunk_over_the_limit_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fmt: str) -> None:
     (tmp_path / "in").mkdir()
-    rec, size = _scene(fmt, tmp_path / "in")
+    rec, size, at = _scene(fmt, tmp_path / "in")
     assert _run(["inspect", str(rec)], tmp_path).returncode == 0  # the default limit reads it
     monkeypatch.setenv("RAYDATA_MAX_CHUNK_BYTES", str(LIMIT))
     # MCAP headers (zstd frames, chunk records) say the size before inflating; ROS 1 bags stop at the limit.
     inflated = f"more than {LIMIT:,}" if fmt.startswith("ros1_bag") else f"{size:,}"
-    _refused(tmp_path, rec, inflated, LIMIT)
+    _refused(tmp_path, rec, inflated, LIMIT, at)
 
 
 def _claim(rec: Path, claimed: int) -> int:
@@ -218,6 +221,19 @@ def test_a_refused_bomb_costs_little_memory(tmp_path: Path, kind: str) -> None:
         assert peak_mib < 400, (command[0], peak_mib)
         assert not (tmp_path / "o.zarr").exists()
         print(kind, command[0], f"peak RSS {peak_mib:.0f} MiB")
+
+
+@pytest.mark.parametrize("block_size", ["BLOCKSIZE_MAX64KB", "BLOCKSIZE_MAX4MB"])
+def test_lz4_inflates_no_further_than_the_ratio_the_check_skips_by(block_size: str) -> None:
+    """Chunks whose compressed size times ``_LZ4_MAX_RATIO`` is within the limit are not inflated at
+    open; zeros are lz4's best case, so if they inflated further a bomb could slip under the limit."""
+    import lz4.frame
+
+    from converters.ros.chunks import _LZ4_MAX_RATIO
+
+    n = 64 << 20
+    packed = lz4.frame.compress(bytes(n), block_size=getattr(lz4.frame, block_size), compression_level=16)
+    assert n <= len(packed) * _LZ4_MAX_RATIO, n / len(packed)
 
 
 def test_a_bad_limit_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

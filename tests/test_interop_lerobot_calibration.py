@@ -194,6 +194,24 @@ def test_options_check_calibration_names_and_syntax(data: dict[str, Path]) -> No
     assert result.exit_code == 2 and "camera wrist given twice" in result.output
 
 
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
+def test_unreadable_calibration_files_are_refused_by_the_reader(tmp_path: Path) -> None:
+    """The checks live in load_calibration_file, so every caller (options, converters, calibrate --from) gets them."""
+    from raydata.calibration_files import load_calibration_file
+    from raydata.errors import CalibrationFileError
+
+    binary = tmp_path / "cam.ini"
+    binary.write_bytes(b"[image]\n\xff\xfe\x00")
+    fifo = tmp_path / "cam.yaml"
+    os.mkfifo(fifo)
+    with pytest.raises(CalibrationFileError, match="not a text calibration file"):  # was a UnicodeDecodeError
+        load_calibration_file(binary)
+    with pytest.raises(CalibrationFileError, match="FIFO"):  # was "no such calibration file"
+        load_calibration_file(fifo)
+    with pytest.raises(ConversionError, match="--calibration wrist: .*not a text calibration file"):
+        ConvertOptions(calibration={"wrist": binary})
+
+
 def test_what_the_file_lacks_comes_from_the_columns(data: dict[str, Path], tmp_path: Path) -> None:
     """A DROID file has poses and no K: the pose from the file, K from the dataset's column."""
     a = StoreReader(data["store"])

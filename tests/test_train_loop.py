@@ -235,7 +235,8 @@ def test_resuming_twice_keeps_the_metrics_log_as_written(store: str, tmp_path: P
     lines = log.read_text().splitlines()
     assert [line.split(",")[0] for line in lines] == ["step"] + [str(s) for s in range(1, 9)]
     log.write_text("\n".join([lines[0]] + [line.replace(line.split(",")[0], line.split(",")[0] + ".0", 1)
-                                           for line in lines[1:]]) + "\n")   # an older version's rewrite
+                                           for line in lines[1:]]) + "\n3")   # an older version's rewrite,
+    # ending in a line torn by a kill mid-append
     cfg.optim.steps = 10
     train(cfg, resume=True, progress=False)
     assert [r["step"] for r in read_metrics(log)] == list(range(1, 11))

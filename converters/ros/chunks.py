@@ -7,7 +7,7 @@ claims) and inflates lz4 without any bound; rosbags inflates bz2, lz4 and zstd w
 chunk of zeros can therefore inflate to many GiB (a decompression bomb) and exhaust memory. Each chunk
 is checked against :func:`max_chunk_bytes` before the library inflates it: from the headers where the
 library's own allocation is bounded by them (zstd in mcap), by inflating it in bounded pieces where
-it is not (lz4, bz2, zstd in rosbags).
+it is not (lz4 chunks large enough to reach the limit, bz2, zstd in rosbags).
 """
 
 from __future__ import annotations
@@ -29,6 +29,10 @@ MAX_CHUNK_BYTES_ENV = "RAYDATA_MAX_CHUNK_BYTES"
 _PIECE = 1 << 22  # inflate in pieces this large, so a refused chunk costs at most this much beyond the limit
 _ZSTD_FRAME_HEADER_MAX = 18
 _MCAP_CHUNK_FIXED = 40  # bytes of a Chunk record's fields besides its compression name and data
+# An lz4 block inflates at most 255 bytes per input byte (each length byte adds at most 255), so a
+# chunk whose compressed size times this is within the limit cannot exceed it: at the default limit
+# real chunks (under 4 MiB) are neither read nor inflated twice when the recording is opened.
+_LZ4_MAX_RATIO = 256
 
 
 def max_chunk_bytes() -> int:
@@ -138,7 +142,8 @@ def _check_indexed_chunk(f: IO[bytes], path: Path, offset: int, size: int, limit
     if data_len > size - f.tell():
         return  # runs past the end of the file: mcap reports it truncated
     compression = name.decode("utf-8", "replace")
-    data = f.read(_ZSTD_FRAME_HEADER_MAX if compression == "zstd" else data_len if compression == "lz4" else 0)
+    lz4_needed = compression == "lz4" and data_len * _LZ4_MAX_RATIO > limit
+    data = f.read(_ZSTD_FRAME_HEADER_MAX if compression == "zstd" else data_len if lz4_needed else 0)
     _check_chunk(path, offset, compression, uncompressed_size, data, limit)
 
 
@@ -159,6 +164,8 @@ def _check_chunk(path: Path, offset: int, compression: str, uncompressed_size: i
     elif compression == "lz4":
         if uncompressed_size > limit:
             raise _too_large(path, offset, uncompressed_size, limit)
+        if len(data) * _LZ4_MAX_RATIO <= limit:
+            return
         try:
             beyond = _inflated_beyond(_lz4_pieces(data), limit)
         except (RuntimeError, ValueError, OSError):
@@ -193,6 +200,8 @@ def check_rosbag2_mcap_chunks(storage: Any, path: Path) -> None:
             continue  # uncompressed, or a compression rosbags refuses by itself
         if chunk.uncompressed_size > limit:
             raise _too_large(path, chunk.chunk_start_offset, chunk.uncompressed_size, limit)
+        if chunk.compression == "lz4" and chunk.compressed_size * _LZ4_MAX_RATIO <= limit:
+            continue
         storage.bio.seek(chunk.chunk_start_offset + 9 + _MCAP_CHUNK_FIXED + len(chunk.compression))
         data = storage.bio.read(chunk.compressed_size)
         try:

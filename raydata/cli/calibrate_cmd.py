@@ -219,13 +219,9 @@ def calibrate(file, from_format, hand_cameras, use_apriltag, board, images, stor
 def _convert_file(path: Path, from_format: str, hand_cameras: tuple[str, ...], output: str | None, out_format: str,
                   as_json: bool) -> None:
     """``--from``: read ``path`` as ``from_format``, print its cameras, write them to ``output`` as ``out_format``."""
-    from raydata.errors import CalibrationFileError, RaydataError
-    from raydata.inputs import check_input
+    from raydata.errors import CalibrationFileError
 
-    try:
-        check_input(path, directory_ok=False)  # a FIFO would block the reader
-    except RaydataError as exc:
-        raise CalibrationFileError(str(exc)) from None
+    # both readers refuse a FIFO or an oversized file themselves (check_input / read_small)
     if from_format == "droid":  # a .json of any name: detection knows DROID files by their suffix only
         cams = read_droid_calibration(path, hand_cameras)
         unknown = [h for h in hand_cameras if not any(c.name.startswith(h) for c in cams)]

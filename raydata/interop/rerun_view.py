@@ -7,7 +7,7 @@ Entities (world = the store's world frame, e.g. the robot base; z up as robosuit
     world/axes                     the world frame's x y z arrows, static
     world/end_effector             Transform3D world_from_ee every frame when the state names a whole
                                    pose (robot0_eef_pos + robot0_eef_quat, or a 7-wide ee_pose:
-                                   raydata.viz.eef_pose_keys), with its axes below it (static); when
+                                   raydata.eef.eef_pose_keys), with its axes below it (static); when
                                    only a position is known (robot0_eef_pos), Points3D of it
     world/cameras/<cam>            Transform3D from cam_from_world, every frame (child-from-parent),
                                    and the camera's frame id, mount and calibration provenance
@@ -33,12 +33,13 @@ from typing import Any
 import numpy as np
 
 from raydata.dataset import open_store
+from raydata.eef import eef_pose_keys, eef_poses, eef_position_key
 from raydata.errors import RaydataError
 from raydata.interop import InteropError
 from raydata.optional import require_package
 from raydata.store import StoreReader
 from raydata.store import format as fmt
-from raydata.viz import eef_pose_keys, eef_poses, eef_position_key, ray_map_rgb
+from raydata.viz import ray_map_rgb
 
 BLOCK = 64  # frames read from the store at a time
 AXIS_M = 0.1  # world axes arrows, metres

@@ -370,6 +370,16 @@ def _append_metrics(path: Path, row: dict[str, float]) -> None:
         writer.writerow(row)
 
 
+def _logged_step(row: dict[str, str | None]) -> float:
+    """A row's step; a torn last line (a kill mid-append: fields missing or cut) counts as after any
+    checkpoint, so it is dropped."""
+    try:
+        values = [float(row[k] or "") for k in METRICS]
+    except (KeyError, ValueError):
+        return math.inf
+    return values[0]
+
+
 def _truncate_metrics(path: Path, step: int) -> None:
     """Drop rows logged after the checkpoint we resume from (or all rows for a fresh run).
 
@@ -380,7 +390,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
     if not path.exists():
         return
     with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if float(r["step"]) <= step]
+        rows = [r for r in csv.DictReader(f) if _logged_step(r) <= step]
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=METRICS, extrasaction="ignore")
