@@ -7,7 +7,11 @@ plus the ray ablation (Variant images, rays of the training cameras), with ``ray
 
 - ``a``: the paper's: demos from the default cameras only (the moving wrist camera is then the
   only source of varied rays during training);
-- ``b``: demos collected with perturbed static cameras (``collect --perturb``: camera diversity).
+- ``b``: demos collected with perturbed static cameras (``collect --perturb``: camera diversity);
+  with ``--ring`` its Variant is a held-out ring (train ``|azimuth| <= 20°``, test 20-30°);
+- ``c``: RoboCasa-like: default camera offsets, but the robot base (with the static cameras attached)
+  jittered per episode by ``BASE_JITTER`` and the cube placed within ``PLACEMENT_RANGE``; poses in the
+  scene-fixed ``table`` frame, so the static rays vary over training episodes. Variant on top.
 
 Sizes: ``smoke`` proves the pipeline in minutes (its numbers are not a result); ``cpu`` is sized
 for about an hour on 2 quiet cores (72 minutes measured at load average 3-5); ``gpu`` is the paper
@@ -37,7 +41,12 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-ENCODERS = ("rgb", "rayvit-cls", "rayvit", "campose")
+# "X+cos": encoder X with the cosine loss (PAPER_COS at the intermediate block), as in the paper's Fig. 2.
+ENCODERS = ("rgb", "rgb+cos", "rayvit-cls", "rayvit", "campose")
+PAPER_COS = 0.01
+# Ray-use probes beside the Variant ablation: wrist rays of another training frame; static rays of another
+# training pose (reported as unable to detect ray use where static rays were constant in training).
+RAY_PROBES = ("observed", "training", "wrist-shuffle", "training-pose")
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 
 
@@ -72,24 +81,52 @@ def jsonl(**row: Any) -> None:
     print(json.dumps(row), flush=True)
 
 
+PROTOCOLS = ("a", "b", "c")
+BASE_JITTER = (0.15, 0.05)   # RoboCasa's robot_spawn_deviation_pos_x / _y (metres)
+PLACEMENT_RANGE = 0.15       # cube x/y half-width (metres); Lift's own is 0.03
+RING = {"azimuth_min_deg": 20.0, "azimuth_deg": 30.0}  # protocol (b)'s held-out Variant with --ring
+
+
+def eval_ranges(protocol: str, ring: bool) -> Any:
+    """The Variant cameras of ``protocol``'s evaluation: the default ranges, or (b)'s held-out ring."""
+    from raydata.sim.perturb import PerturbRanges
+
+    return PerturbRanges(**RING) if ring and protocol == "b" else PerturbRanges()
+
+
 def collect_store(out: Path, size: Size, protocol: str, seed: int) -> Path:
+    """Collect (or resume collecting) ``protocol``'s training demos."""
     from raydata.sim.collect import collect
+    from raydata.sim.options import SceneVariation
     from raydata.sim.perturb import PerturbRanges
 
     store = out / f"lift_{protocol}.zarr"
     t0 = time.perf_counter()
+    scene = SceneVariation(base_jitter_m=BASE_JITTER, placement_range_m=PLACEMENT_RANGE) if protocol == "c" else None
     summary = collect("Lift", size.demos, store, cameras=list(CAMERAS), size=(size.image, size.image), seed=seed,
-                      perturb=PerturbRanges() if protocol == "b" else None, patch_size=16)
+                      perturb=PerturbRanges() if protocol == "b" else None, patch_size=16, scene=scene)
     jsonl(phase="collect", protocol=protocol, demos=size.demos, frames=summary.frames,
           seconds=round(time.perf_counter() - t0, 1))
     return store
 
 
-def train_config(store: Path, run: Path, encoder: str, size: Size, seed: int, device: str) -> Any:
+def cos_layer(depth: int) -> int:
+    """The cosine loss's block: the paper's 10 of 12, scaled to ``depth`` and kept below the last block
+    (at the last block the loss shapes the observation token itself)."""
+    return max(1, min(depth - 1, round(depth * 10 / 12)))
+
+
+def train_config(store: Path, run: Path, encoder: str, size: Size, seed: int, device: str,
+                 cos: float = 0.0) -> Any:
+    """The run of one table arm. Every arm gets the same cosine setting (``cos`` at :func:`cos_layer`),
+    except an ``X+cos`` arm, which gets :data:`PAPER_COS` there."""
     from raydata.train.config import preset
 
     cfg = preset(size.preset)
-    cfg.encoder.name = encoder
+    name, plus, _ = encoder.partition("+")
+    cfg.encoder.name = name
+    cfg.encoder.cos_weight = PAPER_COS if plus else cos
+    cfg.encoder.cos_layer = cos_layer(size.depth)
     cfg.data.store, cfg.run.out, cfg.run.device = str(store), str(run), device
     if size.preset == "tiny":
         cfg.data.num_workers = 0  # the decoded cache is memory-mapped: workers only add processes on 2 cores
@@ -102,21 +139,21 @@ def train_config(store: Path, run: Path, encoder: str, size: Size, seed: int, de
     if size.preset == "tiny":
         heads = max(1, size.width // 32)
         cfg.encoder.backbone_kwargs = {"embed_dim": size.width, "depth": size.depth, "num_heads": heads}
-        cfg.encoder.cos_layer = size.depth
         cfg.encoder.ray_heads = heads
         cfg.policy.embed_dim, cfg.policy.num_blocks, cfg.policy.num_heads = size.width, size.blocks, heads
     return cfg
 
 
-def train_one(args: tuple[Path, Path, str, Size, int, str, int]) -> dict[str, Any]:
+def train_one(args: tuple[Path, Path, str, Size, int, str, int, float]) -> dict[str, Any]:
     import torch
 
     from raydata.train.loop import train
 
-    store, run, encoder, size, seed, device, threads = args
+    store, run, encoder, size, seed, device, threads, cos = args
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    result = train(train_config(store, run, encoder, size, seed, device))
+    # resume=True: an interrupted table continues from each run's last checkpoint (a finished run is skipped).
+    result = train(train_config(store, run, encoder, size, seed, device, cos), resume=True)
     tail = result.losses[-50:]
     return {"phase": "train", "encoder": encoder, "run": str(run), "steps": result.step,
             "seconds": round(time.perf_counter() - t0, 1), "final_loss": sum(tail) / max(1, len(tail))}
@@ -142,20 +179,27 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", choices=sorted(SIZES), default="smoke")
     ap.add_argument("--out", type=Path, required=True, help="work folder: stores, runs, tables")
-    ap.add_argument("--protocols", default="a,b", help="a (default cameras), b (perturbed demos), or a,b")
+    ap.add_argument("--protocols", default="a,b", help="comma-separated: a (default cameras), b (perturbed demos), "
+                                                       "c (RoboCasa-like base jitter and wide placement)")
+    ap.add_argument("--ring", action="store_true",
+                    help="protocol b: evaluate Variant on the held-out ring |azimuth| 20-30 deg (trained within 20)")
     ap.add_argument("--encoders", default=",".join(ENCODERS))
     ap.add_argument("--workers", type=int, default=2, help="parallel trainings and rollout processes")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads per training process")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cos", type=float, default=0.0,
+                    help="cosine-loss weight for EVERY encoder, at the intermediate block [default: 0, none]; "
+                         "the rgb+cos arm always has 0.01")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--docs", type=Path, help="replace this size's section of this Markdown file (docs/results.md)")
     a = ap.parse_args()
     size = SIZES[a.size]
     protocols = a.protocols.split(",")
+    if unknown := [p for p in protocols if p not in PROTOCOLS]:
+        ap.error(f"--protocols: unknown {', '.join(unknown)}; choose from {', '.join(PROTOCOLS)}")
     encoders = a.encoders.split(",")
     a.out.mkdir(parents=True, exist_ok=True)
     from raydata.eval_compare import compare
-    from raydata.sim.perturb import PerturbRanges
 
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -165,7 +209,7 @@ def main() -> None:
         store = collect_store(a.out, size, protocol, a.seed)
         timings[f"collect {protocol}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        jobs = [(store, a.out / protocol / e, e, size, a.seed, a.device, a.threads) for e in encoders]
+        jobs = [(store, a.out / protocol / e, e, size, a.seed, a.device, a.threads, a.cos) for e in encoders]
         if a.workers > 1:
             with ProcessPoolExecutor(max_workers=a.workers, mp_context=get_context("spawn")) as pool:
                 for row in pool.map(train_one, jobs):
@@ -184,8 +228,9 @@ def main() -> None:
             print(f"eval {protocol}: {len(done)} jobs done ({job.run} {job.cell}: {result['successes']}/"
                   f"{result['episodes']})", file=sys.stderr, flush=True)
 
-        report = compare(runs, ["Lift"], [a.seed], size.episodes, a.out / f"table_{protocol}", asdict(PerturbRanges()),
-                         a.workers, "last", ["observed", "training"], size.max_steps, a.device, on_done=on_done)
+        report = compare(runs, ["Lift"], [a.seed], size.episodes, a.out / f"table_{protocol}",
+                         asdict(eval_ranges(protocol, a.ring)),
+                         a.workers, "last", list(RAY_PROBES), size.max_steps, a.device, on_done=on_done)
         timings[f"eval {protocol}"] = time.perf_counter() - t0
         jsonl(phase="eval", protocol=protocol, episodes=size.episodes, seconds=round(timings[f"eval {protocol}"], 1),
               table={r: {k: v["mean"] for k, v in report["table"][r]["Lift"].items() if isinstance(v, dict)}
@@ -194,16 +239,21 @@ def main() -> None:
     total = time.perf_counter() - t_start
     jsonl(phase="total", size=a.size, seconds=round(total, 1))
     command = "python benchmarks/viewpoint_table.py " + " ".join(sys.argv[1:])
-    text = section(a.size, size, command, machine(), tables, timings, total)
+    text = section(a.size, size, command, machine(), tables, timings, total, a.ring)
     (a.out / "results.md").write_text(text)
     if a.docs:
         replace_section(a.docs, a.size, text)
 
 
 def section(name: str, size: Size, command: str, host: str, tables: dict[str, str], timings: dict[str, float],
-            total: float) -> str:
+            total: float, ring: bool = False) -> str:
+    ring_text = (f"; Variant on the held-out ring |azimuth| {RING['azimuth_min_deg']:g}-{RING['azimuth_deg']:g}°"
+                 if ring else "")
     title = {"a": "Protocol (a): demos from the default cameras only",
-             "b": "Protocol (b): demos from perturbed static cameras"}
+             "b": "Protocol (b): demos from perturbed static cameras" + ring_text,
+             "c": f"Protocol (c): RoboCasa-like: robot base with its static cameras jittered ±{BASE_JITTER[0]:g} m x "
+                  f"±{BASE_JITTER[1]:g} m per episode, cube within ±{PLACEMENT_RANGE:g} m, default camera offsets; "
+                  "poses in the scene-fixed table frame"}
     lines = [f"<!-- viewpoint_table:{name} -->", f"### `--size {name}`", "",
              f"Command: `{command}`", "", f"Machine: {host}", "",
              f"Settings: {size.demos} Lift demos at {size.image}x{size.image}, cameras {', '.join(CAMERAS)}; "

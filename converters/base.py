@@ -11,7 +11,7 @@ from raydata.errors import ConversionError, StoreInputError
 from raydata.imageops import size_problem
 from raydata.sim.options import RENDER_QUALITIES, PerturbRequest
 from raydata.store import Episode, Frames, StoreLayout
-from raydata.store.codecs import check_image_codec
+from raydata.store.codecs import check_avif_quality, check_image_codec
 from raydata.sync import fps_problem
 
 
@@ -31,7 +31,7 @@ class ConvertOptions:
     - ``render_quality``: simulator rendering, one of :data:`raydata.sim.options.RENDER_QUALITIES`.
     - ``decode_threads``: image decoding threads per ROS/MCAP conversion.
     - ``ray_address``: the Ray cluster of ``--executor ray`` (default: start a local one).
-    - ``image_codec`` / ``jpeg_quality`` / ``camera_codecs``: the store codec of camera ``rgb``
+    - ``image_codec`` / ``jpeg_quality`` / ``avif_quality`` / ``camera_codecs``: the store codec of camera ``rgb``
       arrays (:data:`raydata.store.codecs.IMAGE_CODECS`; ``camera_codecs`` maps a camera to another
       codec than ``image_codec``). Staging stores of parallel workers stay ``raw`` (lossless); only
       the output store encodes.
@@ -55,18 +55,21 @@ class ConvertOptions:
     ray_address: str | None = None
     image_codec: str = "jpeg"
     jpeg_quality: int = 90
+    avif_quality: int = 60
     camera_codecs: dict[str, str] | None = None
     calibration: dict[str, Path] | None = None
 
     def store_layout(self) -> StoreLayout:
         """The output store's layout: the image codecs chosen here."""
-        return StoreLayout(rgb_codec=self.image_codec, jpeg_quality=self.jpeg_quality,
+        return StoreLayout(rgb_codec=self.image_codec, jpeg_quality=self.jpeg_quality, avif_quality=self.avif_quality,
                            camera_codecs=tuple(sorted((self.camera_codecs or {}).items())))
 
     def __post_init__(self) -> None:
         for cam, codec in [("", self.image_codec), *(self.camera_codecs or {}).items()]:
             try:
                 check_image_codec(codec, self.jpeg_quality, f"camera {cam}" if cam else "")
+                if codec == "avif":
+                    check_avif_quality(self.avif_quality, f"camera {cam}" if cam else "")
             except StoreInputError as exc:
                 raise ConversionError(str(exc)) from None
         # A codec for a camera --cameras leaves out would be ignored: a typo that silently keeps the default.

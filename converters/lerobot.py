@@ -32,6 +32,7 @@ from raydata.geometry import Distortion, invert_transform, transform_from_xyz_qu
 from raydata.inputs import check_input, read_small
 from raydata.jsonutil import plain
 from raydata.store import CameraFrames, CameraInfo, Episode, Frames
+from raydata.store.format import uncalibrated_reason
 from raydata.sync import fps_problem
 
 if TYPE_CHECKING:
@@ -72,6 +73,15 @@ def _read_info(path: Path) -> dict[str, Any]:
     if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
         raise ConversionError(f"{path / INFO}: no 'features' table; not a LeRobot dataset")
     return info
+
+
+def _on_clock(timestamp_ns: np.ndarray, fps: float) -> bool:
+    """Whether an episode's timestamps tick at ``fps`` (a raydata export keeps the store's own
+    timestamps, which may be irregular although info.json must give a rate)."""
+    if len(timestamp_ns) < 2:
+        return True
+    period = 1e9 / fps
+    return bool(np.abs(np.diff(timestamp_ns.astype(np.float64)) - period).max() <= 1e-3 * period)
 
 
 def _column(table: Any, name: str, n: int) -> np.ndarray:
@@ -437,8 +447,8 @@ class LeRobotDataset:
                 calibration, mount = dict(block.get("calibration") or {}), block.get("mount")
             infos[cam] = CameraInfo(hh, ww, patch if hh % patch == 0 and ww % patch == 0 else options.patch_size,
                                     dist, calibration, block.get("frame_id"), mount)
-            sources[cam] = (f"K: {k_source}; pose: {pose_source}" if K is not None or pose is not None
-                            else "none (uncalibrated)")
+            status = uncalibrated_reason(K is not None, pose is not None)  # the store's rule, as `raydata info`
+            sources[cam] = (f"{status}; " if status else "") + f"K: {k_source}; pose: {pose_source}"
             path, t0, t1 = e.videos[key] if key in e.videos else (e.data_file, 0.0, n / self.fps)
             plans[cam] = (key, path, t0, t1, (h, w), K, pose)
 
@@ -483,6 +493,7 @@ class LeRobotDataset:
             cameras=infos, task=options.task or task,
             report={"calibration": sources},
             world_frame=options.world_frame or attrs.get("world_frame"),
+            fps=self.fps if _on_clock(timestamp, self.fps) else None,
         )
 
     def _parquet_images(self, table: Any, key: str, e: _EpisodeMeta) -> Any:

@@ -32,6 +32,7 @@ import numpy as np
 
 from converters.base import ConvertOptions, Source
 from raydata.errors import ConversionError
+from raydata.limits import MAX_CHUNK_BYTES_ENV, max_chunk_bytes
 from raydata.optional import require_package
 from raydata.sim.errors import SimError
 from raydata.sim.options import PerturbRequest
@@ -42,7 +43,11 @@ if TYPE_CHECKING:  # MuJoCo is the [sim] extra: imported by convert(), so the re
 
 DEFAULT_SIZE = (128, 128)
 DEFAULT_CAMERAS = ("agentview", "robot0_eye_in_hand")
+#: robosuite's default control_freq: the rate of demo files that do not record theirs (robosuite v1.0).
 DEFAULT_FPS = 20.0
+#: Bytes one read of an HDF5 dataset inflates at most (beyond the demo's own arrays): gzip chunks
+#: declare no size, so datasets are bounded by their declared shape and read in slices.
+_READ_BYTES = 16 << 20
 
 
 def _world_body(world_frame: str | None) -> str | None:
@@ -112,6 +117,49 @@ def _file_meta(path: Path, data: h5py.Group) -> dict[str, Any]:
     if fps is not None and not (isinstance(fps, (int, float)) and not isinstance(fps, bool) and 0 < fps < 1e6):
         raise ConversionError(f"{path}: control_freq is {fps!r}, expected a positive rate in Hz")
     return meta
+
+
+def _dataset(where: str, demo: h5py.Group, name: str) -> h5py.Dataset:
+    """``demo[name]`` as a numeric dataset of at least one axis, or one line naming what it is."""
+    ds = demo[name]
+    if not isinstance(ds, h5py.Dataset):
+        raise ConversionError(f"{where}: {name!r} is a {type(ds).__name__}, not a dataset")
+    if ds.dtype.kind not in "biuf" or ds.ndim == 0:
+        raise ConversionError(f"{where}: {name!r} is {ds.dtype} of shape {ds.shape}, expected an array of numbers")
+    return ds
+
+
+def read_bounded(where: str, datasets: dict[str, h5py.Dataset], rows: int) -> dict[str, np.ndarray]:
+    """The first ``rows`` rows of each dataset as float64, after checking from the declared shapes
+    (nothing inflated yet) that together, and per stored chunk, they stay within
+    :func:`raydata.limits.max_chunk_bytes`; read in slices of :data:`_READ_BYTES`.
+
+    A small file can declare terabytes (gzip chunks of zeros, or chunks never written), and h5py
+    allocates the whole selection before inflating anything.
+    """
+    limit = max_chunk_bytes()
+
+    def refuse(what: str, size: int) -> ConversionError:
+        return ConversionError(f"{where}: {what} declares {size:,} bytes (> limit {limit:,}); a decompression bomb "
+                               f"or a corrupt file ({MAX_CHUNK_BYTES_ENV} raises the limit)")
+
+    total = 0
+    for name, ds in datasets.items():
+        row = int(np.prod(ds.shape[1:], dtype=np.int64))
+        total += rows * row * 8
+        if total > limit:
+            raise refuse(f"{name!r} of shape {ds.shape}" if len(datasets) == 1 else
+                         f"{', '.join(map(repr, datasets))} ({rows:,} rows)", total)
+        if ds.chunks is not None and (chunk := int(np.prod(ds.chunks, dtype=np.int64)) * ds.dtype.itemsize) > limit:
+            raise refuse(f"{name!r}'s chunk {ds.chunks}", chunk)
+    out = {}
+    for name, ds in datasets.items():
+        values = np.empty((rows,) + tuple(ds.shape[1:]), np.float64)
+        step = max(1, _READ_BYTES // max(1, values[:1].nbytes))
+        for a in range(0, rows, step):
+            values[a:a + step] = ds[a:min(rows, a + step)]
+        out[name] = values
+    return out
 
 
 class RobosuiteConverter:
@@ -224,21 +272,26 @@ class RobosuiteConverter:
             if "states" not in demo:
                 raise ConversionError(f"{where}: no 'states' dataset (has {sorted(demo.keys())}); "
                                       "simulator states are needed to re-render the cameras")
-            states = np.asarray(demo["states"][:], dtype=np.float64)
-            actions = np.asarray(demo["actions"][:], dtype=np.float64) if "actions" in demo else None
+            if "actions" not in demo:
+                raise ConversionError(f"{where}: no 'actions' dataset")
+            states_ds, actions_ds = _dataset(where, demo, "states"), _dataset(where, demo, "actions")
             xml, model_source = self._model_xml(path, demo, meta)
-        if actions is None:
-            raise ConversionError(f"{where}: no 'actions' dataset")
-        try:
-            model = compile_model(xml)
-        except SimError as exc:
-            raise ConversionError(f"{where}: model XML cannot be repaired: {exc}") from None
-        if states.ndim != 2 or states.shape[1] != state_size(model):
-            raise ConversionError(
-                f"{where}: states have shape {states.shape} but the model ({model_source}) needs "
-                f"(T, 1 + nq + nv) = (T, {state_size(model)}); the recorded model cannot be reproduced"
-            )
-        T = min(len(states), len(actions))
+            try:
+                model = compile_model(xml)
+            except SimError as exc:
+                raise ConversionError(f"{where}: model XML cannot be repaired: {exc}") from None
+            # From the declared shapes, before anything is read: only what the model can replay.
+            if states_ds.ndim != 2 or states_ds.shape[1] != state_size(model):
+                raise ConversionError(
+                    f"{where}: states have shape {states_ds.shape} but the model ({model_source}) needs "
+                    f"(T, 1 + nq + nv) = (T, {state_size(model)}); the recorded model cannot be reproduced"
+                )
+            n_states, n_actions = states_ds.shape[0], actions_ds.shape[0]
+            T = min(n_states, n_actions)
+            if T == 0:
+                raise ConversionError(f"{where}: no frames ({n_states} states, {n_actions} actions)")
+            read = read_bounded(where, {"states": states_ds, "actions": actions_ds}, T)
+            states, actions = read["states"], read["actions"]
         bad = np.flatnonzero(~np.isfinite(states[:T]).all(axis=1))
         if len(bad):
             raise ConversionError(f"{where}: states hold NaN or inf at frame {int(bad[0])} ({len(bad)} frames)")
@@ -279,13 +332,13 @@ class RobosuiteConverter:
             report["perturbation"] = {n: p["perturbation"] for n, p in provenance.items()}
         replay_note = {"exact": not problems, "replay": replay.to_dict()}
         provenance = {n: {**provenance.get(n, {}), **replay_note} for n in rig.names}
-        if len(states) != len(actions):
-            report["dropped_frames"] = abs(len(states) - len(actions))
+        if n_states != n_actions:
+            report["dropped_frames"] = abs(n_states - n_actions)
         return Episode(
             source_id=source.id, frames=frames,
             cameras=rec.camera_infos(options.patch_size, provenance),
             task=options.task or instruction_for(meta["env_name"]), report=report,
-            world_frame=frame_name(frame),
+            world_frame=frame_name(frame), fps=fps,  # the frames are one per control step
         )
 
     @staticmethod

@@ -42,6 +42,7 @@ from raydata import dataset as ds
 from raydata.errors import ConversionError, RaydataError, StoreError
 from raydata.inputs import display_path
 from raydata.store import Episode, Frames, StoreReader, StoreWriter
+from raydata.urls import filesystem, is_url, local_path
 
 EXECUTORS = ("process", "ray")
 #: Folder of the shard stores inside a dataset.
@@ -142,10 +143,8 @@ def _first_of_each(sources: Iterable[Source], seen: set[str]) -> list[Source]:
 
 def _url_sources(url: str, storage_options: dict[str, Any] | None) -> list[Source]:
     """Sources of an fsspec URL (a file or a pattern of files), listed without downloading them."""
-    import fsspec
-
+    fs, path = filesystem(url, storage_options, error=ConversionError)
     try:
-        fs, path = fsspec.core.url_to_fs(url, **(storage_options or {}))
         found = sorted(fs.glob(path)) if any(ch in path for ch in "*?[") else [path]
         if not found:
             raise ConversionError(f"{url}: the pattern matches nothing")
@@ -175,14 +174,14 @@ def plan_sources(paths: Iterable[str | Path], options: ConvertOptions,
     failures: list[SourceResult] = []
     seen: set[str] = set()
     paths = list(paths)
-    for url in [str(p) for p in paths if _is_input_url(str(p))]:
+    for url in [str(p) for p in paths if is_url(str(p))]:
         try:
             if options.calibration:  # URL inputs are MCAP / ROS bags
                 raise ConversionError(f"{url}: --calibration applies to LeRobot datasets only")
             sources.extend(_first_of_each(_url_sources(url, storage_options), seen))
         except RaydataError as exc:
             failures.append(SourceResult(Source(url, Path(url.rsplit("/", 1)[-1]), "?"), "failed", error=str(exc)))
-    for path in expand_inputs([p for p in paths if not _is_input_url(str(p))]):
+    for path in expand_inputs([p for p in paths if not is_url(str(p))]):
         try:
             conv = converter_for(path)
             if options.calibration and not getattr(conv, "takes_calibration_files", False):
@@ -202,22 +201,16 @@ def plan_sources(paths: Iterable[str | Path], options: ConvertOptions,
     return Plan(sources, failures)
 
 
-def _is_input_url(raw: str) -> bool:
-    return "://" in raw and not raw.startswith("file://")
-
-
 def _convert_one(source: Source, options: ConvertOptions) -> Episode:
     return converter_named(source.converter).convert(source, options)
 
 
 def _download(source: Source, options: ConvertOptions, storage_options: dict[str, Any] | None) -> tuple[Source, str]:
     """A URL source fetched into a fresh temporary folder: the local source and the folder to remove."""
-    import fsspec
-
+    fs, path = filesystem(source.id, storage_options, error=ConversionError)
     tmp = tempfile.mkdtemp(prefix="raydata-input-")
     local = Path(tmp) / source.path.name
     try:
-        fs, path = fsspec.core.url_to_fs(source.id, **(storage_options or {}))
         fs.get_file(path, str(local))
     except Exception as exc:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -260,7 +253,7 @@ def _append_source(writer: StoreWriter, source: Source, options: ConvertOptions,
     downloaded = None
     try:
         local = source
-        if _is_input_url(source.id) and source.key is None:
+        if is_url(source.id) and source.key is None:
             local, downloaded = _download(source, options, storage_options)
         episode = _convert_one(local, options)
         appended = _reporting(episode, lambda done, total: on_frames(source, done, total)) if on_frames else episode
@@ -325,12 +318,13 @@ def _open_writer(url: str, options: ConvertOptions, storage_options: dict[str, A
 
 
 def _remove_empty_store(url: str, storage_options: dict[str, Any] | None) -> None:
-    if ds._is_url(url):
-        fs, path = ds._fs(url, storage_options)
+    if is_url(url):
+        # the writer reached this store a moment ago: no reachability check needed again
+        fs, path = filesystem(url, storage_options)
         if fs.exists(path):  # a writer removes a store it created and committed nothing to itself
             fs.rm(path, recursive=True)
     else:
-        shutil.rmtree(ds._local(url), ignore_errors=True)
+        shutil.rmtree(local_path(url), ignore_errors=True)
 
 
 def convert_shard(task: ShardTask) -> ShardResult:
@@ -502,16 +496,20 @@ def _convert_dataset(plan: Plan, out: str, options: ConvertOptions, *, workers: 
     if not ds.is_dataset(out, storage_options) and _is_store(out):
         raise ConversionError(f"{out}: is a single store; a parallel conversion writes a dataset of shards: "
                               "name a new folder (`raydata merge` can join the two later)")
-    entries: list[dict[str, Any]] = (ds.read_manifest(out, storage_options)["shards"]
+    entries: list[dict[str, Any]] = (ds.read_manifest(out, storage_options, allow_empty=True)["shards"]
                                      if ds.is_dataset(out, storage_options) else [])
+    escaped = ds.outside_dataset(out, SHARDS_DIR)
+    if escaped is not None:  # a symlink planted as shards/ would take every new shard elsewhere
+        raise ConversionError(f"{out}: {SHARDS_DIR}/ resolves outside the dataset (to {escaped}); refusing to write")
     position = {s.id: i for i, s in enumerate(plan.sources)}
     by_id = {s.id: s for s in plan.sources}
     assigned = {sid: e for e in entries for sid in e.get("sources", [])}
     tasks: list[ShardTask] = []
     for entry in entries:  # recorded shards with sources still missing (failed, or added by hand)
         missing = [by_id[sid] for sid in entry.get("missing", []) if sid in by_id]
-        # Only shards this dataset made are written to: never a store a manifest merely points at.
-        own = entry["path"].startswith(SHARDS_DIR + "/") and ".." not in entry["path"].split("/")
+        # Only shards this dataset made are written to: never a store a manifest merely points at
+        # (outside the dataset, through a symlink, or a merge/filter reference).
+        own = entry["path"].startswith(SHARDS_DIR + "/") and ds.write_refusal(out, entry) is None
         if missing and own:
             tasks.append(ShardTask(out, entry["path"], missing, options, storage_options, assigned=entry["sources"]))
     retry_ids = {s.id for t in tasks for s in t.sources}
@@ -601,9 +599,9 @@ def _convert_dataset(plan: Plan, out: str, options: ConvertOptions, *, workers: 
 
 
 def _is_store(url: str) -> bool:
-    if ds._is_url(url):
+    if is_url(url):
         return False
-    p = Path(ds._local(url))
+    p = Path(local_path(url))
     return (p / "zarr.json").is_file()
 
 

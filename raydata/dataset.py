@@ -35,6 +35,9 @@ from raydata.store import format as fmt
 from raydata.store.codecs import IndexedFrames
 from raydata.store.reader import StoreReader
 from raydata.store.stats import RunningStats
+from raydata.urls import filesystem
+from raydata.urls import is_url as _is_url
+from raydata.urls import local_path as _local
 
 MANIFEST = "dataset.json"
 DATASET_FORMAT = "raydata-dataset"
@@ -43,14 +46,6 @@ SPLITS = ("train", "val")
 
 
 # -- URLs --------------------------------------------------------------------------------------------
-
-
-def _is_url(path: str) -> bool:
-    return "://" in path and not path.startswith("file://")
-
-
-def _local(path: str) -> str:
-    return path.removeprefix("file://")
 
 
 def shard_url(root: str, path: str) -> str:
@@ -72,12 +67,10 @@ def relative_path(root: str, url: str) -> str:
 
 
 def _fs(url: str, storage_options: dict[str, Any] | None) -> tuple[Any, str]:
-    import fsspec
-
     from raydata.store.group import check_reachable
 
     check_reachable(url, storage_options)  # a wrong endpoint, credentials or bucket: one line, not botocore's retries
-    return fsspec.core.url_to_fs(url, **(storage_options or {}))
+    return filesystem(url, storage_options, error=DatasetError)
 
 
 def manifest_url(root: str) -> str:
@@ -96,7 +89,159 @@ def is_dataset(url: str | os.PathLike[str], storage_options: dict[str, Any] | No
         return False
 
 
-def read_manifest(root: str, storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+#: Set to 1 (or pass ``allow_external=True``, or ``raydata --allow-external-shards``) to read shards a
+#: manifest lists outside its dataset, such as the inputs a ``merge`` or ``filter`` references.
+ALLOW_EXTERNAL_ENV = "RAYDATA_ALLOW_EXTERNAL_SHARDS"
+
+
+def external_allowed(allow_external: bool | None = None) -> bool:
+    """``allow_external`` if given, else whether :data:`ALLOW_EXTERNAL_ENV` is set to a true value."""
+    if allow_external is not None:
+        return bool(allow_external)
+    return os.environ.get(ALLOW_EXTERNAL_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _url_parts(url: str) -> tuple[str, str]:
+    scheme, rest = url.split("://", 1)
+    return scheme, posixpath.normpath("/" + rest.lstrip("/"))
+
+
+def _resolved(root: str, path: str) -> str:
+    """Where manifest entry ``path`` really is: symlinks of the shard and its parents resolved locally,
+    the key normalised on an object store (the identity of a shard, for duplicates and containment)."""
+    target = shard_url(root, path)
+    if _is_url(target):
+        scheme, rest = _url_parts(target)
+        return f"{scheme}://{rest.lstrip('/')}"
+    return os.path.realpath(_local(target))
+
+
+def outside_dataset(root: str, path: str) -> str | None:
+    """Where manifest entry ``path`` of the dataset at ``root`` resolves, if that is not strictly inside
+    the dataset folder or prefix (``../``, an absolute path or URL elsewhere, a symlink pointing out, the
+    dataset folder itself); ``None`` for a shard inside it."""
+    target = _resolved(root, path)
+    if _is_url(root) != _is_url(target):
+        return target
+    if _is_url(root):
+        (scheme, base), (tscheme, rest) = _url_parts(root), _url_parts(target)
+        inside = scheme == tscheme and rest.startswith(base.rstrip("/") + "/")
+    else:
+        base = os.path.realpath(_local(root))
+        inside = target != base and os.path.commonpath([base, target]) == base
+    return None if inside else target
+
+
+def _outside_reason(target: str) -> str:
+    return (f"resolves outside the dataset (to {target}); reading it needs `raydata --allow-external-shards` or "
+            f"{ALLOW_EXTERNAL_ENV}=1")
+
+
+def check_readable(root: str, path: str, allow_external: bool | None = None) -> None:
+    """Refuse, in one line, to read shard ``path`` of the dataset at ``root`` if it lies outside the
+    dataset and reading outside was not asked for (:func:`external_allowed`)."""
+    target = outside_dataset(root, path)
+    if target is not None and not external_allowed(allow_external):
+        raise DatasetError(f"{manifest_url(root)}: shard {path!r} {_outside_reason(target)}")
+
+
+def write_refusal(root: str, entry: dict[str, Any]) -> str | None:
+    """Why no command may write to the shard of manifest ``entry`` of the dataset at ``root`` (it lies
+    outside the dataset, or is a ``merge`` / ``filter`` reference), or ``None`` for the dataset's own shard."""
+    target = outside_dataset(root, entry["path"])
+    if target is not None:
+        return f"it resolves outside the dataset (to {target})"
+    return "it is a read-only reference to another store (merge, filter)" if entry.get("reference") else None
+
+
+def writable_shards(url: str, storage_options: dict[str, Any] | None = None) -> list[str]:
+    """The shard URLs of the dataset at ``url`` for a command that rewrites them in place, after
+    refusing (before anything is written) any shard outside the dataset: a merged or filtered dataset's
+    references to its inputs are read-only, whatever the opt-in to read them."""
+    manifest = read_manifest(url, storage_options)
+    for entry in manifest["shards"]:
+        why = write_refusal(url, entry)
+        if why is not None:
+            raise DatasetError(f"{manifest_url(url)}: refusing to write shard {entry['path']!r}: {why}; edit that "
+                               "store itself")
+    return [shard_url(url, e["path"]) for e in manifest["shards"]]
+
+
+def _is_count(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and bool(value >= 0)
+
+
+def check_manifest(manifest: Any, root: str, allow_empty: bool = False) -> dict[str, Any]:
+    """``manifest`` (parsed ``dataset.json`` of the dataset at ``root``) if its schema holds, else a
+    :class:`DatasetError` of one line naming ``dataset.json`` and the field: known format and version,
+    a non-empty ``shards`` list (``allow_empty``: a conversion's manifest before its first shard) of
+    entries with a path (each store listed once), a non-negative episode count and, optionally,
+    ``select`` / ``val`` lists of distinct episode numbers ``0 .. episodes-1``."""
+    where = manifest_url(root)
+
+    def bad(field: str, problem: str) -> DatasetError:
+        return DatasetError(f"{where}: {field}: {problem}")
+
+    if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
+        raise DatasetError(f"{where}: not a raydata dataset manifest (format is not {DATASET_FORMAT!r})")
+    if manifest.get("version") != DATASET_VERSION:
+        raise DatasetError(f"{where}: dataset manifest version {manifest.get('version')!r} is not supported "
+                           f"(expected {DATASET_VERSION})")
+    shards = manifest.get("shards")
+    if not isinstance(shards, list):
+        raise bad("shards", "must be a list of {path, episodes, ...} entries")
+    if not shards and not allow_empty:
+        raise bad("shards", "is empty: a dataset lists at least one shard")
+    if "split" in manifest and not isinstance(manifest["split"], dict):
+        raise bad("split", "must be an object")
+    seen: dict[str, int] = {}
+    for i, entry in enumerate(shards):
+        field = f"shards[{i}]"
+        if not isinstance(entry, dict):
+            raise bad(field, "must be an object {path, episodes, ...}")
+        path: Any = entry.get("path")
+        n: Any = entry.get("episodes")
+        if not isinstance(path, str) or not path.strip():
+            raise bad(f"{field}.path", "must be a non-empty string (the shard store)")
+        if not _is_count(n):
+            raise bad(f"{field}.episodes", f"must be a non-negative integer, got {n!r}")
+        if entry.get("frames") is not None and not _is_count(entry["frames"]):
+            raise bad(f"{field}.frames", f"must be a non-negative integer, got {entry['frames']!r}")
+        for key in ("select", "val"):
+            chosen = entry.get(key)
+            if chosen is None:  # absent (or null): every episode / no validation episode
+                continue
+            if not isinstance(chosen, list):
+                raise bad(f"{field}.{key}", f"must be a list of episode numbers, got {chosen!r}")
+            listed: set[int] = set()
+            for j, e in enumerate(chosen):
+                if not _is_count(e) or e >= int(n):
+                    raise bad(f"{field}.{key}[{j}]", f"{e!r} is not an episode number 0..{int(n) - 1} of the shard")
+                if e in listed:
+                    raise bad(f"{field}.{key}[{j}]", f"episode {e} is listed twice")
+                listed.add(e)
+        if not isinstance(entry.get("reference", False), bool):
+            raise bad(f"{field}.reference", "must be true or false")
+        for key in ("geometry", "stats"):
+            if entry.get(key) is not None and not isinstance(entry[key], dict):
+                raise bad(f"{field}.{key}", "must be an object")
+        if isinstance(entry.get("geometry"), dict) and not isinstance(entry["geometry"].get("cameras", {}), dict):
+            raise bad(f"{field}.geometry.cameras", "must be an object")
+        for key in ("sources", "missing", "tasks"):
+            if entry.get(key) is not None and not (isinstance(entry[key], list)
+                                                   and all(isinstance(x, str) for x in entry[key])):
+                raise bad(f"{field}.{key}", "must be a list of strings")
+        identity = _resolved(root, path)
+        if identity in seen:
+            raise bad(f"{field}.path", f"{path!r} is the same store as shards[{seen[identity]}] "
+                                       f"({shards[seen[identity]]['path']!r}); a shard is listed once")
+        seen[identity] = i
+    return manifest
+
+
+def read_manifest(root: str, storage_options: dict[str, Any] | None = None,
+                  allow_empty: bool = False) -> dict[str, Any]:
+    """The dataset manifest at ``root``, its schema checked once (:func:`check_manifest`)."""
     url = manifest_url(root)
     try:
         if _is_url(url):
@@ -109,16 +254,7 @@ def read_manifest(root: str, storage_options: dict[str, Any] | None = None) -> d
         raise DatasetError(f"{root}: no {MANIFEST} here (not a dataset)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DatasetError(f"{url}: cannot read the dataset manifest: {exc}") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
-        raise DatasetError(f"{url}: not a raydata dataset manifest (format is not {DATASET_FORMAT!r})")
-    if manifest.get("version") != DATASET_VERSION:
-        raise DatasetError(f"{url}: dataset manifest version {manifest.get('version')} is not supported "
-                           f"(expected {DATASET_VERSION})")
-    shards = manifest.get("shards")
-    if not isinstance(shards, list) or not all(isinstance(s, dict) and isinstance(s.get("path"), str)
-                                               and isinstance(s.get("episodes"), int) for s in shards):
-        raise DatasetError(f"{url}: 'shards' must be a list of {{path, episodes, ...}} entries")
-    return manifest
+    return check_manifest(manifest, root, allow_empty)
 
 
 def write_manifest(root: str, manifest: dict[str, Any], storage_options: dict[str, Any] | None = None) -> None:
@@ -130,13 +266,24 @@ def write_manifest(root: str, manifest: dict[str, Any], storage_options: dict[st
         fs.pipe_file(path, data)
         return
     target = Path(url)
+    made = [d for d in [target.parent, *target.parent.parents] if not d.exists()]
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f".{MANIFEST}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, target)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        # A failed write (full disk, interrupt) leaves the old manifest, or no output at all.
+        tmp.unlink(missing_ok=True)
+        for d in made:  # innermost first: only the folders made here, and only while empty
+            try:
+                d.rmdir()
+            except OSError:
+                break
+        raise
 
 
 # -- shard summaries (small: metadata only, never frames) ---------------------------------------------
@@ -272,13 +419,19 @@ class _ConcatArray:
 
 class DatasetReader(StoreReader):
     """A dataset read as one store: episodes of the shards (their selected episodes, in manifest
-    order) concatenated. ``split="train"|"val"`` keeps only that side of the recorded split."""
+    order) concatenated. ``split="train"|"val"`` keeps only that side of the recorded split.
+
+    A shard outside the dataset (``../``, an absolute path, a symlink out: a ``merge`` or ``filter``
+    references its inputs so) is refused unless ``allow_external`` (default: :data:`ALLOW_EXTERNAL_ENV`).
+    ``manifest`` reads that manifest as if it were at ``url`` (a dataset about to be written)."""
 
     def __init__(self, url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None,
-                 split: str | None = None) -> None:
+                 split: str | None = None, allow_external: bool | None = None,
+                 manifest: dict[str, Any] | None = None) -> None:
         self.url = str(url)
         self.storage_options = storage_options
-        self.manifest = read_manifest(self.url, storage_options)
+        self.manifest = (read_manifest(self.url, storage_options) if manifest is None
+                         else check_manifest(manifest, self.url))
         if split is not None and split not in SPLITS:
             raise DatasetError(f"{self.url}: unknown split {split!r}; expected one of {', '.join(SPLITS)}")
         if split is not None and "split" not in self.manifest:
@@ -287,6 +440,8 @@ class DatasetReader(StoreReader):
         self.shards: list[tuple[dict[str, Any], StoreReader]] = []
         reference: tuple[dict[str, Any], str] | None = None
         entries = self.manifest["shards"]
+        for entry in entries:
+            check_readable(self.url, entry["path"], allow_external)
 
         def opened(entry: dict[str, Any]) -> StoreReader | StoreError:
             try:
@@ -317,7 +472,7 @@ class DatasetReader(StoreReader):
         self.root = None  # type: ignore[assignment]  # no single zarr group: use array() / read()
 
     def _episodes_of(self, entry: dict[str, Any]) -> list[int]:
-        chosen = [e for e in _selected(entry) if 0 <= e < entry["episodes"]]
+        chosen = _selected(entry)  # in range and distinct: check_manifest
         if self.split is None:
             return chosen
         val = set(int(e) for e in entry.get("val", []))
@@ -332,7 +487,8 @@ class DatasetReader(StoreReader):
                 a, b = reader.episode_range(e)
                 rows.append((s, e, a, b))
         if not rows:
-            raise DatasetError(f"{self.url}: the {self.split} split has no episodes")
+            raise DatasetError(f"{self.url}: the {self.split} split has no episodes" if self.split
+                               else f"{self.url}: the dataset has no episodes (every selection is empty)")
         self._episode_rows = rows
         lengths = np.asarray([b - a for _, _, a, b in rows], dtype=np.int64)
         self.episode_ends = np.cumsum(lengths)
@@ -466,34 +622,29 @@ class DatasetReader(StoreReader):
 
 
 def open_store(url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None,
-               split: str | None = None) -> StoreReader:
+               split: str | None = None, allow_external: bool | None = None) -> StoreReader:
     """A reader for a single store or a dataset of shards at ``url`` (same interface).
 
     ``split`` (``"train"`` or ``"val"``) reads one side of a dataset's recorded split.
+    ``allow_external`` lets a dataset read shards outside its folder or prefix (default: only with
+    :data:`ALLOW_EXTERNAL_ENV` set; see :class:`DatasetReader`).
     """
     if is_dataset(url, storage_options):
-        return DatasetReader(url, storage_options, split=split)
+        return DatasetReader(url, storage_options, split=split, allow_external=allow_external)
     if split is not None:
         raise DatasetError(f"{url}: a single store has no recorded split; make a dataset first "
                            f"(`raydata merge {url} -o DATASET`, then `raydata split DATASET`)")
     return StoreReader(url, storage_options)
 
 
-def store_urls(url: str, storage_options: dict[str, Any] | None = None) -> list[str]:
-    """The stores behind ``url``: its shards for a dataset, else ``[url]`` (for per-store tools such
-    as ``raydata rays``)."""
-    if not is_dataset(url, storage_options):
-        return [url]
-    return [shard_url(url, e["path"]) for e in read_manifest(url, storage_options)["shards"]]
-
-
 # -- validation ---------------------------------------------------------------------------------------
 
 
 def validate_dataset(url: str, storage_options: dict[str, Any] | None = None, check_rays: bool = True,
-                     **checks: Any) -> list[Any]:
+                     allow_external: bool | None = None, **checks: Any) -> list[Any]:
     """Problems of a dataset: its manifest, each listed shard (missing: one line; else every check of
-    :func:`~raydata.store.validate_store`, prefixed by the shard), content markers and compatibility."""
+    :func:`~raydata.store.validate_store`, prefixed by the shard), content markers and compatibility.
+    A shard outside the dataset is one error unless ``allow_external`` (see :class:`DatasetReader`)."""
     from raydata.store.validate import Problem, validate_store
 
     try:
@@ -507,6 +658,10 @@ def validate_dataset(url: str, storage_options: dict[str, Any] | None = None, ch
     for entry in manifest["shards"]:
         where = f"{MANIFEST}: shard {entry['path']}"
         target = shard_url(url, entry["path"])
+        elsewhere = outside_dataset(url, entry["path"])
+        if elsewhere is not None and not external_allowed(allow_external):
+            problems.append(Problem("error", where, _outside_reason(elsewhere)))
+            continue
         try:
             reader = StoreReader(target, storage_options)
         except StoreError as exc:
@@ -524,9 +679,6 @@ def validate_dataset(url: str, storage_options: dict[str, Any] | None = None, ch
         if entry.get("digest") and store_digest(reader, n) != entry["digest"]:
             problems.append(Problem("error", where, "episode ends or sources differ from the manifest's digest "
                                                     "(the shard was rewritten after it was recorded)"))
-        bad = [e for e in list(entry.get("select") or []) + list(entry.get("val", [])) if not 0 <= int(e) < n]
-        if bad:
-            problems.append(Problem("error", where, f"selected/val episode {bad[0]} outside the shard's {n} episodes"))
         if n:
             summary = geometry_summary(reader.info)
             if reference is None:
@@ -565,8 +717,8 @@ def refresh_manifest(url: str, storage_options: dict[str, Any] | None = None) ->
     as ``raydata rays --patch-size``), keeping what only the manifest knows (sources, selection, split)."""
     manifest = read_manifest(url, storage_options)
     entries = []
-    for entry in manifest["shards"]:
-        reader = StoreReader(shard_url(url, entry["path"]), storage_options)
+    for entry, shard in zip(manifest["shards"], writable_shards(url, storage_options), strict=True):
+        reader = StoreReader(shard, storage_options)
         fresh = shard_entry(reader, entry["path"], entry.get("sources"))
         fresh["episodes"], fresh["frames"] = entry["episodes"], entry.get("frames", fresh["frames"])
         fresh["digest"] = store_digest(reader, entry["episodes"])
@@ -588,7 +740,7 @@ def recompute_dataset_rays(url: str, cameras: list[str] | None = None, patch_siz
     if not is_dataset(url, storage_options):
         return recompute_rays(url, cameras, patch_size, progress=progress, storage_options=storage_options)
     done: dict[str, int] = {}
-    for shard in store_urls(url, storage_options):
+    for shard in writable_shards(url, storage_options):  # refuses a shard outside before the first write
         for cam, n in recompute_rays(shard, cameras, patch_size, progress=progress,
                                      storage_options=storage_options).items():
             done[cam] = done.get(cam, 0) + n
@@ -596,16 +748,27 @@ def recompute_dataset_rays(url: str, cameras: list[str] | None = None, patch_siz
     return done
 
 
-def _inputs_entries(url: str, out: str, storage_options: dict[str, Any] | None) -> list[tuple[str, dict[str, Any]]]:
-    """(name for messages, manifest entry rebased onto a dataset at ``out``) for each store of ``url``."""
+def _reference(entry: dict[str, Any], shard: str, out: str) -> dict[str, Any]:
+    """``entry`` of the store at ``shard`` as a read-only reference of a new dataset at ``out``: its
+    path rebased, and marked so that no command writes through it (:func:`writable_shards`)."""
+    return {**entry, "path": relative_path(out, shard), "reference": True}
+
+
+def _inputs_entries(url: str, out: str, storage_options: dict[str, Any] | None,
+                    allow_external: bool | None = None) -> list[tuple[str, dict[str, Any]]]:
+    """(name for messages, manifest entry rebased onto a dataset at ``out``) for each store of ``url``;
+    a dataset's shards outside that dataset only with ``allow_external`` (:func:`check_readable`)."""
     if is_dataset(url, storage_options):
-        return [(f"{url} shard {entry['path']}", {**entry, "path": relative_path(out, shard_url(url, entry["path"]))})
-                for entry in read_manifest(url, storage_options)["shards"]]
+        entries = read_manifest(url, storage_options)["shards"]
+        for entry in entries:
+            check_readable(url, entry["path"], allow_external)
+        return [(f"{url} shard {entry['path']}", _reference(entry, shard_url(url, entry["path"]), out))
+                for entry in entries]
     try:
         reader = StoreReader(url, storage_options)
     except StoreError as exc:
         raise DatasetError(f"{url}: neither a dataset nor a store: {exc}") from None
-    return [(url, shard_entry(reader, relative_path(out, url)))]
+    return [(url, _reference(shard_entry(reader, url), url, out))]
 
 
 def _check_entries(out: str, entries: list[tuple[str, dict[str, Any]]], storage_options: dict[str, Any] | None) -> None:
@@ -637,17 +800,21 @@ def _refuse_existing(out: str, storage_options: dict[str, Any] | None) -> None:
         raise DatasetError(f"{out}: a store exists here; choose a new output")
 
 
-def merge(inputs: Sequence[str], out: str, storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+def merge(inputs: Sequence[str], out: str, storage_options: dict[str, Any] | None = None,
+          allow_external: bool | None = None) -> dict[str, Any]:
     """A dataset at ``out`` referencing every shard of ``inputs`` (stores or datasets), in order.
 
-    Nothing is copied: the manifest lists the input stores (relative paths where possible). Task
-    lists are joined by name when read. Shards with other cameras, image sizes, patch sizes,
-    distortion model, dimensions or world frame are refused by name, as is an episode in two inputs.
+    Nothing is copied: the manifest lists the input stores (relative paths where possible) as
+    read-only references (``"reference": true``): reading them from ``out`` needs the opt-in of
+    :class:`DatasetReader` where they lie outside it, and no command writes through them. Task lists
+    are joined by name when read. Shards with other cameras, image sizes, patch sizes, distortion
+    model, dimensions or world frame are refused by name, as is an episode in two inputs. Nothing is
+    written unless every check passes.
     """
     if not inputs:
         raise DatasetError("merge needs at least one input")
     _refuse_existing(out, storage_options)
-    named = [e for url in inputs for e in _inputs_entries(url, out, storage_options)]
+    named = [e for url in inputs for e in _inputs_entries(url, out, storage_options, allow_external)]
     _check_entries(out, named, storage_options)
     manifest = build_manifest([entry for _, entry in named])
     write_manifest(out, manifest, storage_options)
@@ -686,13 +853,15 @@ def parse_episodes(text: str, count: int | None = None) -> list[int]:
 
 
 def filter_episodes(url: str, out: str, episodes: Sequence[int] | None = None, tasks: Sequence[str] | None = None,
-                    storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+                    storage_options: dict[str, Any] | None = None,
+                    allow_external: bool | None = None) -> dict[str, Any]:
     """A dataset at ``out`` holding the chosen episodes of ``url`` (a store or dataset), by dataset
-    episode index and/or task name, as per-shard selections (nothing is copied)."""
+    episode index and/or task name, as per-shard selections of read-only references (nothing is
+    copied; see :func:`merge`). The manifest is written once, after every check and its stats."""
     if episodes is None and tasks is None:
         raise DatasetError("filter needs --episodes or --task")
     _refuse_existing(out, storage_options)
-    reader = open_store(url, storage_options)
+    reader = open_store(url, storage_options, allow_external=allow_external)
     keep = np.ones(reader.num_episodes, dtype=bool)
     if episodes is not None:
         bad = [e for e in episodes if not 0 <= e < reader.num_episodes]
@@ -709,23 +878,30 @@ def filter_episodes(url: str, out: str, episodes: Sequence[int] | None = None, t
         keep &= np.isin(reader.episode_task_index, wanted)
     if not keep.any():
         raise DatasetError(f"{url}: no episode matches the filter")
-    by_url = {shard_url(out, e["path"]): e for _, e in _inputs_entries(url, out, storage_options)}
-    picked: dict[str, list[int]] = {}
-    for e in np.flatnonzero(keep):
-        where, local = reader.episode_location(int(e)) if isinstance(reader, DatasetReader) else (reader.url, int(e))
-        picked.setdefault(os.path.normpath(where) if not _is_url(where) else where, []).append(local)
+    # Episodes are matched to shards by position (shard index), never by comparing URLs: the input
+    # and the output may be named absolute and relative, or through symlinks.
+    if isinstance(reader, DatasetReader):
+        stores = [(entry, shard.url) for entry, shard in reader.shards]
+        rows = [reader._episode_rows[int(e)][:2] for e in np.flatnonzero(keep)]
+    else:
+        stores = [(shard_entry(reader, url), url)]
+        rows = [(0, int(e)) for e in np.flatnonzero(keep)]
+    picked: dict[int, list[int]] = {}
+    for s, local in rows:
+        picked.setdefault(s, []).append(local)
     result = []
-    for target, entry in by_url.items():
-        key = os.path.normpath(target) if not _is_url(target) else target
-        if key in picked:
-            entry = {**entry, "select": sorted(picked[key])}
-            entry["val"] = [v for v in entry.get("val", []) if v in entry["select"]]
-            if not entry["val"]:
-                entry.pop("val")
-            result.append(entry)
+    for s, (entry, shard) in enumerate(stores):
+        if s in picked:
+            select = sorted(picked[s])
+            ref = {**_reference(entry, shard, out), "select": select}
+            kept = set(select)
+            ref["val"] = [v for v in entry.get("val", []) if v in kept]
+            if not ref["val"]:
+                ref.pop("val")
+            result.append(ref)
     manifest = build_manifest(result)
-    write_manifest(out, manifest, storage_options)
-    filtered = DatasetReader(out, storage_options)
+    # Stats of the selection need its frames: read them through the manifest before it is written.
+    filtered = DatasetReader(out, storage_options, allow_external=True, manifest=manifest)
     keys = ["action"] + [f"state/{k}" for k in filtered.state_keys]
     manifest["stats"] = {k: filtered.stats(k).to_dict() for k in keys}
     manifest["frames"] = filtered.num_frames
@@ -733,17 +909,20 @@ def filter_episodes(url: str, out: str, episodes: Sequence[int] | None = None, t
     return manifest
 
 
-def split(url: str, val: float, seed: int = 0, storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+def split(url: str, val: float, seed: int = 0, storage_options: dict[str, Any] | None = None,
+          allow_external: bool | None = None) -> dict[str, Any]:
     """Record a random episode split in the dataset's manifest: ``round(val x episodes)`` validation
     episodes (at least one, and at least one left to train on), drawn from ``seed``. Recorded per
-    shard by the shard's own episode numbers; ``open_store(url, split="train"|"val")`` reads a side."""
+    shard by the shard's own episode numbers; ``open_store(url, split="train"|"val")`` reads a side.
+    Shards outside the dataset are read only with ``allow_external`` (:class:`DatasetReader`)."""
     if not 0 < val < 1:
         raise DatasetError(f"--val must be a fraction between 0 and 1 (exclusive), got {val}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise DatasetError(f"--seed must be a non-negative integer, got {seed!r}")
     if not is_dataset(url, storage_options):
         raise DatasetError(f"{url}: not a dataset; make one first (`raydata merge {url} -o DATASET`)")
-    reader = DatasetReader(url, storage_options)  # without a split: every episode, whatever was recorded
+    # without a split: every episode, whatever was recorded
+    reader = DatasetReader(url, storage_options, allow_external=allow_external)
     manifest = reader.manifest
     n = reader.num_episodes
     if n < 2:

@@ -54,14 +54,29 @@ class MissingDependencyError(RaydataError):
 
 
 _POSITION = re.compile(r"line \d+, column \d+")
+_WORKER = re.compile(r"Caught \w+ in DataLoader worker process \d+")
+_QUALIFIED = re.compile(r"^[\w.]+(Error|Exception): ")
 
 
 def one_line(text: str) -> str:
     """``text`` as the one line an error may take: its first line, plus the first ``line N, column M``
     the rest gives (a YAML parser's multi-line report keeps where it stopped, drops its caret art)."""
     lines = [line.strip() for line in str(text).strip().splitlines() if line.strip()]
+    if len(lines) > 1 and _WORKER.match(lines[0]):
+        # torch re-raises a DataLoader worker's error with the worker's whole traceback as its
+        # message; the error's own line is the last one, after the exception's qualified name.
+        return _QUALIFIED.sub("", lines[-1], count=1)
     if len(lines) <= 1:
         return lines[0] if lines else ""
     first, rest = lines[0], " ".join(lines[1:])
     where = _POSITION.search(rest)
     return f"{first} ({where.group(0)})" if where and not _POSITION.search(first) else first
+
+
+def plural(count: int, noun: str, nouns: str | None = None) -> str:
+    """``count`` and ``noun``, plural unless ``count`` is 1: every count a message or summary prints.
+
+    >>> plural(1, "shard"), plural(3, "error"), plural(0, "episode"), plural(2, "entry", "entries")
+    ('1 shard', '3 errors', '0 episodes', '2 entries')
+    """
+    return f"{count} {noun if count == 1 else (nouns or noun + 's')}"

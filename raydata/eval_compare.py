@@ -1,7 +1,10 @@
 """``raydata eval --compare``: the RayViT paper's Table 1 for any set of runs.
 
 Per task and run: the Default and Variant success rates, their drop, and (with the ray ablation)
-the Variant rate with the training cameras' rays; the average row over tasks; each as mean ± std
+the Variant rate with the training cameras' rays, and the ray-use probes (Default with the wrist
+rays of another training frame; Default with the static rays of another training pose, flagged as
+unable to detect ray use where the static rays were constant in training); the average row over
+tasks; each as mean ± std
 over seeds, with the binomial standard error of the pooled rate beside it. Rollouts run in
 parallel processes (spawned: robosuite, MuJoCo's EGL context and torch do not survive a fork),
 one torch thread each, one job per (run, checkpoint, task, seed, condition). A job's episodes
@@ -28,7 +31,18 @@ CELLS = {
     "default": ("default", "observed", "Default"),
     "variant": ("variant", "observed", "Variant"),
     "variant_training_rays": ("variant", "training", "Variant, training rays"),
+    "default_wrist_shuffle": ("default", "wrist-shuffle", "Default, wrist rays shuffled"),
+    "default_training_pose": ("default", "training-pose", "Default, static rays of another training pose"),
 }
+# Ray-use columns: (cell, the drop key of aggregate(), the drop's header, reference cell, static probe?)
+PROBES = (
+    ("variant_training_rays", "ray_ablation_drop", "Variant − ablation", "variant", True),
+    ("default_wrist_shuffle", "wrist_shuffle_drop", "Default − wrist shuffle", "default", False),
+    ("default_training_pose", "training_pose_drop", "Default − static pose swap", "default", True),
+)
+STATIC_CONSTANT_NOTE = ("† static rays constant over the training store (std 0): a static-ray ablation cannot "
+                        "detect ray use (a network learns nothing from an input that never varies), so its "
+                        "drop is not evidence either way.")
 
 
 @dataclass(frozen=True)
@@ -72,6 +86,7 @@ def run_job(job: Job) -> dict[str, Any]:
                       job.max_steps, rays=rays)
     records = result.records
     return {"job": asdict(job), "successes": sum(r.success for r in records), "episodes": len(records),
+            "ray_probe": result.ray_probe,
             "mean_steps": float(np.mean([r.steps for r in records])),
             "episode_seconds": float(sum(r.seconds for r in records))}
 
@@ -145,9 +160,12 @@ def aggregate(results: list[dict[str, Any]], runs: list[str], tasks: list[str], 
               cells: list[str]) -> dict[str, Any]:
     """``{run: {task | "average": {cell: Stat dict, "drop": ...}}}`` from job results."""
     counts: dict[tuple[str, str, str, int], tuple[int, int]] = {}
+    probes: dict[str, dict[str, Any]] = {}
     for r in results:
         j = r["job"]
         counts[(j["run"], j["task"], j["cell"], j["seed"])] = (r["successes"], r["episodes"])
+        if r.get("ray_probe"):
+            probes[j["run"]] = r["ray_probe"]
     table: dict[str, Any] = {}
     for run in runs:
         rows: dict[str, Any] = {}
@@ -166,8 +184,11 @@ def aggregate(results: list[dict[str, Any]], runs: list[str], tasks: list[str], 
                 row[cell] = stats[cell].to_dict()
             if "default" in stats and "variant" in stats:
                 row["drop"] = _diff(stats["default"], stats["variant"])
-            if "variant" in stats and "variant_training_rays" in stats:
-                row["ray_ablation_drop"] = _diff(stats["variant"], stats["variant_training_rays"])
+            for cell, drop, _, ref, _static in PROBES:
+                if ref in stats and cell in stats:
+                    row[drop] = _diff(stats[ref], stats[cell])
+            if run in probes:
+                row["ray_probe"] = probes[run]
             rows[task] = row
         table[run] = rows
     return table
@@ -184,10 +205,11 @@ def _fmt(stat: dict[str, Any] | None, seeds: int) -> str:
 
 def markdown(report: dict[str, Any]) -> str:
     cells, seeds = report["cells"], len(report["seeds"])
-    headers = [CELLS[c][2] for c in cells if c != "variant_training_rays"] + ["Drop"]
-    ablation = "variant_training_rays" in cells
-    if ablation:
-        headers += [CELLS["variant_training_rays"][2], "Variant − ablation"]
+    probes = [p for p in PROBES if p[0] in cells]
+    headers = [CELLS[c][2] for c in cells if c in ("default", "variant")] + ["Drop"]
+    for cell, _, drop_header, _, _ in probes:
+        headers += [CELLS[cell][2], drop_header]
+    flagged = False
     lines = [
         f"Success rate (%) over {report['episodes']} episodes per task, condition and seed; seeds "
         f"{', '.join(map(str, report['seeds']))}. Cells: mean" + (" ± std over seeds" if seeds > 1 else "")
@@ -199,12 +221,21 @@ def markdown(report: dict[str, Any]) -> str:
     for task in [*report["tasks"], "average"]:
         for run in report["runs"]:
             row = report["table"][run][task]
-            vals = [_fmt(row.get(c),
-                         seeds) for c in cells if c != "variant_training_rays"] + [_fmt(row.get("drop"), seeds)]
-            if ablation:
-                vals += [_fmt(row.get("variant_training_rays"), seeds), _fmt(row.get("ray_ablation_drop"), seeds)]
+            vals = [_fmt(row.get(c), seeds) for c in cells if c in ("default", "variant")] + [_fmt(row.get("drop"),
+                                                                                                     seeds)]
+            probe = row.get("ray_probe") or {}
+            for cell, drop, _, _, static in probes:
+                if static and probe.get("static_constant") and cell in row:
+                    vals += [_fmt(row.get(cell), seeds) + " †", "cannot detect †"]
+                    flagged = True
+                elif not static and probe and not probe.get("moving") and cell in row:
+                    vals += [_fmt(row.get(cell), seeds), "n/a: no moving camera"]
+                else:
+                    vals += [_fmt(row.get(cell), seeds), _fmt(row.get(drop), seeds)]
             name = "**Average**" if task == "average" else task
             lines.append(f"| {name} | {run} | " + " | ".join(vals) + " |")
+    if flagged:
+        lines += ["", STATIC_CONSTANT_NOTE]
     if report.get("selected"):
         lines += ["", "Checkpoints: " + "; ".join(f"{r}: {Path(p).name}" for r, p in report["selected"].items())]
     return "\n".join(lines) + "\n"
@@ -218,7 +249,8 @@ def bar_chart(report: dict[str, Any], out: Path) -> Path:
     groups = [*report["tasks"], "average"]
     cells, runs = report["cells"], report["runs"]
     fig = new_figure(((1.2 + 0.3 * len(runs) * len(cells)) * len(groups), 3.4))
-    colors = {"default": "tab:blue", "variant": "tab:orange", "variant_training_rays": "tab:gray"}
+    colors = {"default": "tab:blue", "variant": "tab:orange", "variant_training_rays": "tab:gray",
+              "default_wrist_shuffle": "tab:green", "default_training_pose": "tab:purple"}
     width = 0.8 / len(cells)
     for g, task in enumerate(groups):
         ax = fig.add_subplot(1, len(groups), g + 1)
@@ -259,13 +291,15 @@ def compare(runs: Sequence[str | Path], tasks: Sequence[str], seeds: Sequence[in
 
     for t in tasks:
         get_task(t, need_expert=False)
-    unknown = [r for r in rays if r not in ("observed", "training")]
+    from raydata.evaluate import RAY_MODES
+
+    unknown = [r for r in rays if r not in RAY_MODES]
     if unknown:
-        raise EvalError(f"--rays {unknown}: choose observed, training")
+        raise EvalError(f"--rays {unknown}: choose from {', '.join(RAY_MODES)}")
     names = run_names(runs)
     if len(set(names)) != len(names):
         raise EvalError(f"runs {list(runs)} do not have distinct names")
-    cells = ["default", "variant"] + (["variant_training_rays"] if "training" in rays else [])
+    cells = ["default", "variant"] + [c for c, (_, mode, _) in CELLS.items() if mode != "observed" and mode in rays]
     candidates = {n: (None if str(r) == EXPERT else select_checkpoints(r, select))
                   for n, r in zip(names, runs, strict=True)}
     common: dict[str, Any] = dict(episodes=episodes, ranges=dict(ranges), max_steps=max_steps, device=device,
@@ -302,7 +336,7 @@ def compare(runs: Sequence[str | Path], tasks: Sequence[str], seeds: Sequence[in
         ckpt = None if c is None else c[0]
         if ckpt is not None:
             selected[n] = str(ckpt)
-        wanted = [x for x in cells if not (ckpt is None and x == "variant_training_rays")]  # the expert has no rays
+        wanted = [x for x in cells if not (ckpt is None and CELLS[x][1] != "observed")]  # the expert has no rays
         if n in selection:
             wanted = [x for x in wanted if x != "default"]
         second += jobs_for(n, ckpt, wanted)

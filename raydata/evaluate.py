@@ -15,6 +15,7 @@ after each ``reset`` (the environment never hard-resets, which would reload the 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -36,7 +37,14 @@ from raydata.sim.perturb import PerturbRanges
 from raydata.sim.tasks import SimTask, get_task
 
 CONDITIONS = ("default", "variant")
-RAY_MODES = ("observed", "training")  # rays from the observed cameras, or from the training cameras (ablation)
+# Where a ray-conditioned policy's rays come from (docs/eval.md, "Ray-use probes"):
+# observed: the cameras the images come from; training: the ray ablation (Variant images, rays of the
+# unperturbed training cameras); wrist-shuffle: cameras that move within an episode (eye-in-hand) get
+# the K and pose of a random frame of the training store; training-pose: static cameras get the K and
+# pose of a random training frame, one per episode (detects ray use only where static poses varied in
+# training: :attr:`TrainingPoses.static_constant`).
+RAY_MODES = ("observed", "training", "wrist-shuffle", "training-pose")
+PROBE_MODES = ("wrist-shuffle", "training-pose")  # draw from the training store's poses
 
 
 @dataclass
@@ -54,6 +62,60 @@ class Observation:
     # ray ablation (``rays="training"``) substitutes the training (unperturbed) cameras' geometry.
     ray_intrinsics: dict[str, np.ndarray] | None = None
     ray_cam_from_world: dict[str, np.ndarray] | None = None
+
+
+@dataclass
+class TrainingPoses:
+    """The cameras' K and ``cam_from_world`` of every frame of a training store, for the ray probes.
+
+    ``moving``: cameras whose pose changes within an episode (eye-in-hand); ``static_std``: for the
+    other cameras, the largest standard deviation of a pose or K entry over all training frames. Where
+    it is 0 (``static_constant``) the static rays never varied in training, so no probe that swaps
+    them can tell "rays unused" from "rays never informative".
+    """
+
+    intrinsics: dict[str, np.ndarray]      # (N, 3, 3)
+    cam_from_world: dict[str, np.ndarray]  # (N, 4, 4)
+    moving: list[str]
+    static_std: dict[str, float]
+
+    @property
+    def static_constant(self) -> bool:
+        return all(v == 0.0 for v in self.static_std.values())
+
+    @classmethod
+    def from_store(cls, url: str, cameras: Sequence[str],
+                   storage_options: dict[str, Any] | None = None) -> TrainingPoses:
+        """Read the poses of ``cameras`` from the store (or dataset) at ``url``."""
+        from raydata.dataset import open_store
+        from raydata.store import format as fmt
+
+        try:
+            reader = open_store(url, storage_options)
+            n = reader.num_frames
+            K = {c: np.asarray(reader.lowdim(fmt.camera_array(c, "intrinsics")))[:n].reshape(n, 3, 3) for c in cameras}
+            T = {c: np.asarray(reader.lowdim(fmt.camera_array(c, "cam_from_world")))[:n].reshape(n, 4, 4)
+                 for c in cameras}
+            ends = np.asarray(reader.episode_ends, dtype=np.int64)
+        except Exception as exc:  # moved, deleted, uncalibrated: the probe cannot run without it
+            raise EvalError(f"ray probes need the training store's camera poses: {url}: {exc}") from None
+        starts = np.concatenate([[0], ends[:-1]])
+        first = starts[np.searchsorted(ends, np.arange(n), side="right")]
+        moving = [c for c in cameras if n and bool(np.any(np.abs(T[c] - T[c][first]) > 1e-9))]
+        static_std = {c: _largest_std(K[c], T[c]) for c in cameras if c not in moving}
+        return cls(K, T, moving, static_std)
+
+    def summary(self) -> dict[str, Any]:
+        return {"moving": list(self.moving), "static_std": dict(self.static_std),
+                "static_constant": self.static_constant}
+
+
+def _largest_std(*arrays: np.ndarray) -> float:
+    """The largest per-entry std over frames, exactly 0 for identical frames (float32 std is not)."""
+    values = [np.asarray(a, dtype=np.float64) for a in arrays if len(a)]
+    if not values or all(np.ptp(a, axis=0).max() == 0 for a in values):
+        return 0.0
+    return float(max(a.std(axis=0).max() for a in values))
 
 
 class ChunkPolicy(Protocol):
@@ -106,6 +168,17 @@ class TrainedPolicy:
         self.image_size = tuple(policy.meta["image_size"])
         self.world_frame = world_frame
         self._generator = torch.Generator(device=policy.device)
+        self._training_poses: TrainingPoses | None = None
+        self.storage_options: dict[str, Any] | None = None
+
+    def training_poses(self) -> TrainingPoses:
+        """The poses of the store the checkpoint was trained on (read once), for the ray probes."""
+        if self._training_poses is None:
+            store = self.policy.meta.get("store")
+            if not store:
+                raise EvalError(f"{self.name}: its metadata names no training store; the ray probes need its poses")
+            self._training_poses = TrainingPoses.from_store(store, self.cameras, self.storage_options)
+        return self._training_poses
 
     @classmethod
     def load(cls, checkpoint: str | Path, device: str | None = None, world_frame: str | None = None,
@@ -120,7 +193,9 @@ class TrainedPolicy:
         path = resolve_checkpoint(checkpoint)
         policy = Policy.load(path, device=device)
         frame = world_frame or policy.meta.get("world_frame") or _store_world_frame(policy.meta, path, storage_options)
-        return cls(policy, frame, name=str(path))
+        loaded = cls(policy, frame, name=str(path))
+        loaded.storage_options = storage_options
+        return loaded
 
     def reset(self, sim: SimEnv, seed: int) -> None:
         action_dim = int(self.policy.meta["action_dim"])
@@ -239,6 +314,7 @@ class EvalResult:
     max_steps: int
     world_frame: str
     rays: str = "observed"
+    ray_probe: dict[str, Any] | None = None  # TrainingPoses.summary() of the probe modes
     records: list[EpisodeRecord] = field(default_factory=list)
     first_observation: dict[str, Observation] = field(default_factory=dict)  # condition -> episode 0, step 0
 
@@ -261,7 +337,7 @@ class EvalResult:
                           "mean_steps": float(np.mean([r.steps for r in rows])) if rows else None}
         return {"task": self.task, "policy": self.policy, "episodes": self.episodes, "seed": self.seed,
                 "max_steps": self.max_steps, "world_frame": self.world_frame, "rays": self.rays,
-                "ranges": asdict(self.ranges),
+                "ray_probe": self.ray_probe, "ranges": asdict(self.ranges),
                 "conditions": summary, "drop": self.drop, "records": [asdict(r) for r in self.records]}
 
 
@@ -289,6 +365,16 @@ class _Session:
         # Ray ablation: the geometry of the cameras the Variant perturbs, as built (no reset has
         # perturbed them yet). Static cameras: fixed for the whole session.
         self.training_geometry: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+        self.rays = rays
+        self.probe: TrainingPoses | None = None
+        self._probe_rng = np.random.default_rng(seed)
+        self._static_frame = 0
+        if rays in PROBE_MODES:
+            poses = getattr(policy, "training_poses", None)
+            if poses is None:
+                self.sim.close()
+                raise EvalError(f"--rays {rays}: {policy.name} has no training store poses (it uses no rays)")
+            self.probe = poses()
         if rays == "training" and self.sim.perturbed:
             mujoco.mj_forward(self.sim.model, self.sim.data)
             geometry = self.rig.geometry(self.sim.data)
@@ -305,7 +391,22 @@ class _Session:
         if self.training_geometry is not None:
             obs.ray_intrinsics = {**obs.intrinsics, **{n: g[0] for n, g in self.training_geometry.items()}}
             obs.ray_cam_from_world = {**obs.cam_from_world, **{n: g[1] for n, g in self.training_geometry.items()}}
+        if self.probe is not None:
+            p = self.probe
+            n = len(next(iter(p.cam_from_world.values())))
+            if self.rays == "wrist-shuffle":  # a fresh random training frame at every re-plan
+                frame, swapped = int(self._probe_rng.integers(n)), p.moving
+            else:  # one training pose per episode, as a static camera has
+                frame, swapped = self._static_frame, [c for c in p.cam_from_world if c not in p.moving]
+            obs.ray_intrinsics = {**obs.intrinsics, **{c: p.intrinsics[c][frame] for c in swapped}}
+            obs.ray_cam_from_world = {**obs.cam_from_world, **{c: p.cam_from_world[c][frame] for c in swapped}}
         return obs
+
+    def start_episode(self, seed: int) -> None:
+        """Seed the probes' draws from the episode's seed (same draws whatever ran before)."""
+        self._probe_rng = np.random.default_rng([seed, 7])
+        if self.probe is not None:
+            self._static_frame = int(self._probe_rng.integers(len(next(iter(self.probe.cam_from_world.values())))))
 
     def look_at(self) -> dict[str, list[float]]:
         """The orbit centres of the perturbed cameras in the rig's frame."""
@@ -333,6 +434,7 @@ def run_episode(session: _Session, policy: ChunkPolicy, condition: str, episode:
     np.random.seed(s)  # robosuite's placement samplers draw from numpy's global generator
     env_obs = sim.reset(np.random.default_rng(s))
     policy.reset(sim, s)
+    session.start_episode(s)
     steps = replans = 0
     success = False
     first: Observation | None = None
@@ -369,6 +471,9 @@ def evaluate(policy: ChunkPolicy, task_name: str, episodes: int = 10, conditions
     ``max_steps`` defaults to twice the task's expert attempt limit (control steps at 20 Hz).
     ``rays="training"`` is the ray ablation: the images come from the (perturbed) cameras, the
     rays from the training cameras' K and poses, so a policy that ignores geometry scores the same.
+    ``rays="wrist-shuffle"`` / ``"training-pose"`` are the ray-use probes of :data:`RAY_MODES`
+    (rays of another training frame for the moving / the static cameras); ``result.ray_probe``
+    says which cameras moved and whether the static ones ever varied in training.
     """
     if rays not in RAY_MODES:
         raise EvalError(f"unknown ray mode {rays!r}; choose from {', '.join(RAY_MODES)}")
@@ -383,6 +488,13 @@ def evaluate(policy: ChunkPolicy, task_name: str, episodes: int = 10, conditions
                         ranges=ranges, seed=seed, max_steps=limit, world_frame=policy.world_frame, rays=rays)
     for condition in conditions:
         session = _Session(task, policy, condition, ranges, seed, rays)
+        if session.probe is not None:
+            result.ray_probe = session.probe.summary()
+        elif rays == "training" and hasattr(policy, "training_poses"):
+            # Qualifies the ablation (did the static rays ever vary in training?); with the training
+            # store gone it still runs, unqualified.
+            with contextlib.suppress(EvalError):
+                result.ray_probe = policy.training_poses().summary()
         try:
             for e in range(episodes):
                 record, first = run_episode(session, policy, condition, e, seed, limit)

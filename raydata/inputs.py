@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import errno
 import os
-import re
 import stat
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from typing import Any
 import yaml
 
 from raydata.errors import InputError, RaydataError
+from raydata.urls import names_scheme
 
 #: YAML nodes a small input may expand to with every alias followed ("billion laughs" stops here)
 MAX_YAML_NODES = 100_000
@@ -128,9 +128,6 @@ def display_path(path: str | os.PathLike[str]) -> str:
         return os.path.abspath(path)
 
 
-_URL_SCHEME = re.compile(r"[A-Za-z][A-Za-z0-9+.-]+:")
-
-
 def check_new_output(path: str | os.PathLike[str], *, directory: bool,
                      error: type[RaydataError] = InputError) -> Path:
     """``path`` as a place to create an output file (``directory=False``) or directory: nothing may
@@ -141,8 +138,7 @@ def check_new_output(path: str | os.PathLike[str], *, directory: bool,
     if not str(path).strip():
         raise error(f"the output path is empty; name a new output {what}")
     p = Path(path)
-    # "s3://b/x" (pathlib makes it "s3:/b/x") would quietly become a local folder named "s3:".
-    if "://" in str(path) or (p.parts and _URL_SCHEME.fullmatch(p.parts[0])):
+    if names_scheme(path):
         raise error(f"{path}: this command writes local files only; write to a local path and copy it up")
     if p.is_symlink() and not p.exists():
         raise error(f"{path}: is a symlink to a missing target; choose a new output {what}")

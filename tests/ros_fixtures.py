@@ -382,8 +382,9 @@ def write_foxglove_protobuf_mcap(path: Path, events: list[Event]) -> Path:
     return path
 
 
-def write_foxglove_json_mcap(path: Path, events: list[Event]) -> Path:
-    """Foxglove JSON-schema channels: protobuf messages rendered as JSON with base64 bytes."""
+def write_foxglove_json_mcap(path: Path, events: list[Event], message_encoding: str = "json") -> Path:
+    """Foxglove JSON-schema channels: protobuf messages rendered as JSON with base64 bytes (under
+    another ``message_encoding`` to stand for an encoding raydata has no decoder for)."""
     from google.protobuf.json_format import MessageToDict
     from mcap.writer import Writer
 
@@ -399,7 +400,7 @@ def write_foxglove_json_mcap(path: Path, events: list[Event]) -> Path:
             _json_timestamps(msg, body)
             if e.topic not in channels:
                 sid = w.register_schema(msg.DESCRIPTOR.full_name, "jsonschema", b"{}")
-                channels[e.topic] = w.register_channel(e.topic, "json", sid)
+                channels[e.topic] = w.register_channel(e.topic, message_encoding, sid)
             w.add_message(channels[e.topic], e.t_ns, json.dumps(body).encode(), e.t_ns)
         w.finish()
     return path

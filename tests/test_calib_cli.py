@@ -168,4 +168,4 @@ def test_without_pycolmap_boards_calibrate_and_bundle_adjustment_names_the_extra
     result = CliRunner().invoke(main, ["calibrate", "--apriltag", "--images", str(tags), "--tags",
                                        str(layout_file(tmp_path)), "--intrinsics", str(intrinsics_file(tmp_path))])
     assert result.exit_code == 1 and "Traceback" not in result.output
-    assert "pip install 'raydata[calib]'" in result.output and "pycolmap" in result.output
+    assert "pip install '.[calib]'" in result.output and "pycolmap" in result.output

@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import zarr
 from click.testing import CliRunner
 from store_fixtures import synthetic_episode
 
 from raydata.cli import main
-from raydata.store import StoreReader, StoreWriter
+from raydata.store import CameraFrames, CameraInfo, StoreReader, StoreWriter
 
 
 def _store(url: str) -> None:
@@ -75,3 +76,68 @@ def test_help_everywhere() -> None:
     for cmd in (["--help"], ["info", "--help"], ["validate", "--help"], ["rays", "--help"], ["convert", "--help"]):
         result = CliRunner().invoke(main, cmd)
         assert result.exit_code == 0 and "Usage" in result.output
+
+
+def _one_store(url: str) -> None:
+    """One episode: ``front`` calibrated, ``konly`` with K but no pose (a camera_info without TF), ``raw`` neither."""
+    ep = synthetic_episode(0)
+    ep.frames.cameras["konly"] = CameraFrames(rgb=ep.frames.cameras["raw"].rgb,
+                                              intrinsics=ep.frames.cameras["front"].intrinsics)
+    # Provenance without a "method" key: info used to call such a camera "calibrated".
+    ep.cameras["konly"] = CameraInfo(32, 48, calibration={"intrinsics": "camera_info /konly/info",
+                                                          "extrinsics": "none"})
+    with StoreWriter(url, fps=20) as w:
+        w.append_episode(ep)
+
+
+def test_calibration_labels_and_counts_agree_everywhere(tmp_path: Path) -> None:
+    """info said `calibrated` for a camera with no pose while --json, convert, sheet and train said
+    uncalibrated; one function (format.calibration_label) now decides. Counts of one are singular."""
+    url = str(tmp_path / "one.zarr")
+    _one_store(url)
+    d = json.loads(CliRunner().invoke(main, ["info", url, "--json"]).output)
+    labels = {cam: c["calibration_status"] for cam, c in d["cameras"].items()}
+    assert labels == {"front": "simulation", "wrist": "calibrated", "konly": "uncalibrated (no pose)",
+                      "raw": "uncalibrated (no K, no pose)"}
+    reader = StoreReader(url)
+    assert {cam for cam, c in reader.cameras.items() if c["calibrated"]} == {"front", "wrist"}
+    human = CliRunner().invoke(main, ["info", url])
+    assert human.exit_code == 0, human.output
+    rows = {line.split()[0]: line for line in human.output.splitlines() if line.split()[:1] in (["konly"], ["raw"])}
+    assert "uncalibrated (no pose)" in rows["konly"] and "uncalibrated (no K, no pose)" in rows["raw"]
+    assert "1 episode ·" in human.output and "episodes" not in human.output.splitlines()[1]
+    root = zarr.open_group(url, mode="r+")
+    poses = root["data/cameras/wrist/cam_from_world"][:]
+    poses[3, :3, :3] *= 1.1
+    root["data/cameras/wrist/cam_from_world"][:] = poses
+    bad = CliRunner().invoke(main, ["validate", url, "--no-rays"])
+    assert bad.exit_code == 1 and bad.output.strip().splitlines()[-1].endswith(": 1 error"), bad.output
+
+
+def test_user_text_in_brackets_is_printed_verbatim(tmp_path: Path) -> None:
+    """rich read `[binomial standard error of the pooled rate]` (eval --compare's table.md) and paths
+    like `runs/[a]/x` as markup and printed nothing of them."""
+    from raydata.cli.common import console
+
+    with console.capture() as captured:
+        console.print("Cells: mean [binomial standard error of the pooled rate].")
+    assert captured.get().strip() == "Cells: mean [binomial standard error of the pooled rate]."
+    url = str(tmp_path / "[run 1]" / "ds.zarr")
+    _one_store(url)
+    result = CliRunner().invoke(main, ["info", url])
+    assert result.exit_code == 0 and result.output.splitlines()[0] == url, result.output
+
+
+def test_narrow_terminal_and_pipes_name_a_failed_file_whole(tmp_path: Path) -> None:
+    """At 80 columns the summary table cut source paths to `.../s...`, so a failed file could not be named."""
+    deep = tmp_path / ("a_rather_long_folder_name_of_recordings_" * 3) / "session_2024_with_a_long_name"
+    deep.mkdir(parents=True)
+    bad = deep / "broken_recording.mcap"
+    bad.write_bytes(b"not an mcap")
+    for env in ({"COLUMNS": "80"}, {}):  # a narrow terminal, and a pipe (no terminal width at all)
+        result = CliRunner(env=env).invoke(main, ["convert", str(deep), "-o", str(tmp_path / "o.zarr")])
+        assert result.exit_code == 1
+        failed = [line for line in result.output.splitlines() if line.startswith("failed ")]
+        assert failed and failed[0].startswith(f"failed {bad.resolve()}: "), result.output
+        if not env:
+            assert any(str(bad.resolve()) in line and "│ failed" in line for line in result.output.splitlines())

@@ -361,3 +361,26 @@ def test_ray_executor_says_how_to_install(tmp_path: Path, monkeypatch: pytest.Mo
     rec = F.write_recording("ros1_bag", tmp_path)
     with pytest.raises(RaydataError, match="pip install"):
         convert([rec], str(tmp_path / "o.zarr"), ConvertOptions(size=SIZE), workers=2, executor="ray")
+
+
+def test_suggested_recipe_converts_a_file_whose_state_covers_no_frame(tmp_path: Path) -> None:
+    """inspect suggested a recipe naming /joint_state, whose messages (all after the images) cover no
+    frame: a recipe's states are required, so the suggestion made convert fail on its own file.
+    Without a recipe the state is dropped, and that is now said on screen, not only in --json."""
+    late = F.T0 + 60_000_000_000  # a minute after the last image
+    events = [e for e in F.scene_events() if e.kind in {"png", "info", "tf"}]
+    events += [F.Event("/joint_state", "joints", late + k * 20_000_000,
+                       {"names": F.JOINTS, "position": F.follower(k / 50)}) for k in range(5)]
+    rec = F.write_ros2_mcap(tmp_path / "rec.mcap", sorted(events, key=lambda e: e.t_ns))
+    res = CliRunner().invoke(main, ["inspect", str(rec), "--json"])
+    assert res.exit_code == 0, res.output
+    suggested = json.loads(res.output)["suggested_recipe"]
+    assert "state" not in yaml.safe_load(suggested) and "/joint_state) left out" in suggested
+    recipe = tmp_path / "recipe.yaml"
+    recipe.write_text(suggested)
+    res = CliRunner().invoke(main, ["convert", str(rec), "-o", str(tmp_path / "r.zarr"), "--recipe", str(recipe),
+                                    "--size", "32x32"])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(main, ["convert", str(rec), "-o", str(tmp_path / "auto.zarr"), "--size", "32x32"])
+    assert res.exit_code == 0, res.output
+    assert "joint_state: its messages cover none of the frames" in res.output  # on screen, without --json

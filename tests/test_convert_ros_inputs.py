@@ -229,3 +229,34 @@ def test_ros2_bag_directory_named_like_a_ros1_bag(tmp_path: Path) -> None:
         (tmp_path / storage).mkdir()
         r, _ = _convert(tmp_path / storage, bag, WRIST_ONLY, patch_size=20)
         assert r.num_frames == F.N_IMAGES
+
+
+# -- MCAP message encodings ------------------------------------------------------------------------------------
+
+
+def test_a_new_mcap_encoding_is_one_registration(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An encoding with no decoder is one line naming the file, topic and encoding; registering a
+    factory for it (mcap's ``decoder_for`` interface) is all it takes to convert the recording."""
+    import json
+    from types import SimpleNamespace
+
+    from converters.ros import sources
+
+    rec = F.write_foxglove_json_mcap(tmp_path / "x.mcap", F.scene_events(), message_encoding="x-test-json")
+    out = str(tmp_path / "refused.zarr")
+    summary = convert([rec], out, ConvertOptions(recipe=None))
+    assert len(summary.failed) == 1
+    assert summary.failed[0].error == (f"{rec}: topic /tf: no decoder for jsonschema/x-test-json "
+                                       "(raydata decodes cdr, json, protobuf, ros1 messages)")
+
+    class Factory:
+        def decoder_for(self, message_encoding: str, schema: object) -> object:
+            assert message_encoding == "x-test-json" and schema is not None
+            return lambda data: json.loads(data, object_hook=lambda d: SimpleNamespace(**d))
+
+    monkeypatch.setattr(sources, "MCAP_DECODER_FACTORIES", dict(sources.MCAP_DECODER_FACTORIES))
+    sources.register_mcap_decoder("x-test-json", Factory)
+    (tmp_path / "recipe.yaml").write_text(WRIST_ONLY)
+    summary = convert([rec], str(tmp_path / "out.zarr"), ConvertOptions(recipe=tmp_path / "recipe.yaml", patch_size=20))
+    assert not summary.failed, summary.failed[0].error
+    assert StoreReader(str(tmp_path / "out.zarr")).num_frames == F.N_IMAGES

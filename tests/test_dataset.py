@@ -216,10 +216,11 @@ def test_merge_reindexes_tasks_and_refuses_duplicates(recordings: list[Path], tm
     convert(recordings[:2], a, ConvertOptions(size=DF.SIZE, task="stack"))
     convert(recordings[3:4], b, ConvertOptions(size=DF.SIZE, task="pour"))
     convert(recordings[4:5], b, ConvertOptions(size=DF.SIZE, task="stack"))
-    merged = open_store(str(tmp_path / "m")) if merge([b, a], str(tmp_path / "m")) else None
+    # The merged dataset references its inputs outside it: reading them is opted into.
+    merged = open_store(str(tmp_path / "m"), allow_external=True) if merge([b, a], str(tmp_path / "m")) else None
     assert merged.tasks == ["pour", "stack"]
     assert [merged.episode_task(e) for e in range(merged.num_episodes)] == ["pour", "stack", "stack", "stack"]
-    assert validate_dataset(str(tmp_path / "m")) == []
+    assert validate_dataset(str(tmp_path / "m"), allow_external=True) == []
     with pytest.raises(DatasetError, match="is in both"):
         merge([a, a], str(tmp_path / "m2"))
 
@@ -274,14 +275,14 @@ def test_split_and_filter(sharded: str, tmp_path: Path) -> None:
         open_store(sharded, split="val")
 
     picked = filter_episodes(str(copy), str(tmp_path / "f"), episodes=[1, 3, 4])
-    f = open_store(str(tmp_path / "f"))
+    f = open_store(str(tmp_path / "f"), allow_external=True)  # references copy's shards, outside f
     assert f.episode_sources == [whole.episode_sources[i] for i in (1, 3, 4)] and picked["episodes"] == 3
     for i, src in zip(range(3), f.episode_sources, strict=True):
         a, b = f.episode_range(i)
         c, d = whole.episode_range(whole.episode_sources.index(src))
         np.testing.assert_array_equal(f.read("data/action", a, b), whole.read("data/action", c, d))
     np.testing.assert_allclose(f.stats().mean, f.lowdim("data/action").astype(np.float64).mean(axis=0), rtol=1e-9)
-    assert validate_dataset(str(tmp_path / "f")) == []
+    assert validate_dataset(str(tmp_path / "f"), allow_external=True) == []
     bad = CliRunner().invoke(main, ["filter", str(copy), "-o", str(tmp_path / "g"), "--task", "nope"])
     assert bad.exit_code == 1 and "no task 'nope'" in bad.output
 
@@ -377,7 +378,7 @@ def test_reads_across_shard_and_selection_boundaries(sharded: str, tmp_path: Pat
     whole = open_store(sharded)
     keep = [0, 2, 3]
     filter_episodes(sharded, str(tmp_path / "f"), episodes=keep)
-    picked = open_store(str(tmp_path / "f"))
+    picked = open_store(str(tmp_path / "f"), allow_external=True)
     expected = np.concatenate([whole.read("data/action", *whole.episode_range(e)) for e in keep])
     rng = np.random.default_rng(1)
     n = picked.num_frames

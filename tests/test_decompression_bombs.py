@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -242,3 +243,137 @@ def test_a_bad_limit_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     res = _run(["inspect", str(rec)], tmp_path)
     assert res.returncode == 1 and "RAYDATA_MAX_CHUNK_BYTES='1GiB': must be a positive whole number of bytes" \
         in res.stderr, res.stderr
+
+
+# -- bombs in store chunks and HDF5 demos ----------------------------------------------------------
+
+BOMB_SIDE = 10_000  # a 10000x10000 RGB frame: 300 MB of pixels from a ~0.3 MB PNG
+
+
+def _png_bomb(side: int) -> bytes:
+    """A valid PNG of ``side`` x ``side`` black RGB pixels, deflated row block by row block (never whole)."""
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    z, rows = zlib.compressobj(9), bytes(100 * (1 + 3 * side))  # 100 rows: filter byte 0, then black pixels
+    idat = b"".join(z.compress(rows) for _ in range(side // 100)) + z.flush()
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", side, side, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+def _replace_inner_chunk(shard: Path, k: int, payload: bytes, per_shard: int) -> None:
+    """Make inner chunk ``k`` of a zarr v3 shard (index at the end: (offset, nbytes) per chunk, crc32c)
+    hold ``payload`` followed by its own crc32c, with a valid index checksum: only the content lies."""
+    import google_crc32c
+    import numpy as np
+
+    data = shard.read_bytes()
+    body = data[: -(per_shard * 16 + 4)]
+    index = np.frombuffer(data[len(body):-4], "<u8").reshape(per_shard, 2).copy()
+    chunk = payload + struct.pack("<I", google_crc32c.value(payload))
+    index[k] = (len(body), len(chunk))
+    raw = index.tobytes()
+    shard.write_bytes(body + chunk + raw + struct.pack("<I", google_crc32c.value(raw)))
+
+
+def _store_with_codec(path: Path, codec: str) -> Path:
+    from raydata.store import StoreLayout
+    from raydata.train.synthetic import make_store
+
+    make_store(path, episodes=1, frames=8, size=32, layout=StoreLayout(rgb_codec=codec, frames_per_shard=8))
+    return path
+
+
+def _hostile_chunk(codec: str, shard: Path) -> bytes:
+    """The inner chunk payload a hostile store holds for ``codec``: a real PNG bomb; a JPEG and a
+    Blosc chunk whose headers declare more than their frame (their decoders allocate what is declared)."""
+    import numpy as np
+
+    if codec == "png":
+        return _png_bomb(BOMB_SIDE)
+    if codec == "jpeg":
+        import simplejpeg
+
+        jpeg = bytearray(simplejpeg.encode_jpeg(np.zeros((32, 32, 3), np.uint8), quality=90))
+        sof = jpeg.index(b"\xff\xc0")
+        struct.pack_into(">HH", jpeg, sof + 5, 60000, 60000)  # SOF0: precision, then height, width
+        return bytes(jpeg)
+    from numcodecs import blosc
+
+    packed = bytearray(blosc.compress(bytes(32 * 32 * 3), b"lz4", 5, 0))
+    struct.pack_into("<I", packed, 4, 1 << 31)  # nbytes: 2 GiB
+    return bytes(packed)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("codec", ["png", "jpeg", "raw"])
+def test_a_store_chunk_declaring_a_huge_frame_is_refused_before_decoding(tmp_path: Path, codec: str) -> None:
+    """A chunk with a valid checksum whose header declares more than the array's frame: `validate` and
+    the reader report it in one line naming the array and frame, and decode nothing first (peak RSS)."""
+    store = _store_with_codec(tmp_path / "s.zarr", codec)
+    cam = next(p.name for p in (store / "data" / "cameras").iterdir())
+    rgb = f"data/cameras/{cam}/rgb"
+    shard = store / rgb / "c" / "0" / "0" / "0" / "0"
+    _replace_inner_chunk(shard, 5, _hostile_chunk(codec, shard), 8)
+    read = _PEAK_RSS.replace("from raydata.cli import main", "from raydata.store import StoreReader").replace(
+        "    main(sys.argv[1:])", "    StoreReader(sys.argv[1]).read(sys.argv[2], 0, 8)\n"
+        "except Exception as exc:\n    print('error:', exc, file=sys.stderr)\n    sys.exit(1)")
+    for how, code, args in (("validate", _PEAK_RSS, ["validate", str(store)]), ("read", read, [str(store), rgb])):
+        res = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=90,
+                             env={**os.environ, "OMP_NUM_THREADS": "1"})
+        text = res.stdout + res.stderr
+        assert res.returncode == 1 and "Traceback" not in text, text
+        lines = [line for line in text.splitlines() if line.startswith("error") and rgb in line]
+        assert len(lines) == 1 and "declares" in lines[0], text
+        if how == "validate":
+            assert "frame 5" in lines[0], lines
+        peak_mib = int(re.findall(r"peak_rss_kib (\d+)", res.stderr)[-1]) / 1024
+        assert peak_mib < 250, (how, peak_mib)  # the PNG alone would take 300 MB decoded
+        print(codec, how, f"peak RSS {peak_mib:.0f} MiB")
+
+
+def _robosuite_bomb(path: Path, rows: int, cols: int | None) -> Path:
+    """A robomimic file whose ``states`` declare ``rows`` x ``cols`` float64 (the model's state size
+    when None) in gzip chunks that are never written: a few kB on disk, read back as zeros."""
+    import json
+
+    import h5py
+
+    from raydata.sim.env import default_model_xml
+    from raydata.sim.modelxml import compile_model
+    from raydata.sim.state import state_size
+
+    xml = default_model_xml("Lift", "Panda")
+    n = state_size(compile_model(xml)) if cols is None else cols
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps({"env_name": "Lift", "type": 1, "env_kwargs": {"robots": "Panda"}})
+        demo = data.create_group("demo_0")
+        demo.attrs["model_file"] = xml
+        demo.create_dataset("states", shape=(rows, n), dtype="f8", chunks=(1024, n), compression="gzip")
+        demo.create_dataset("actions", shape=(rows, 7), dtype="f8", chunks=(1024, 7), compression="gzip")
+    return path
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("kind", ["rows_8GiB", "other_model_8GiB"])
+def test_an_hdf5_demo_declaring_gigabytes_is_refused_before_reading(tmp_path: Path, kind: str) -> None:
+    """`convert` of a robosuite file whose datasets declare 8 GiB (gzip chunks of zeros): one line naming
+    the file and demo, exit 1, no store, and memory that stays far below what the datasets declare."""
+    pytest.importorskip("robosuite")
+    rows = (8 << 30) // 8 // (72 if kind == "rows_8GiB" else 1024)
+    rec = _robosuite_bomb(tmp_path / "demo.hdf5", rows, None if kind == "rows_8GiB" else 1024)
+    assert rec.stat().st_size < 1 << 20
+    res = subprocess.run([sys.executable, "-c", _PEAK_RSS, "convert", str(rec), "-o", str(tmp_path / "o.zarr"),
+                          "--size", "32x32"], capture_output=True, text=True, timeout=150,
+                         env={**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"})
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    lines = [line for line in res.stderr.splitlines() if f"{rec}#demo_0" in line]
+    want = "declares" if kind == "rows_8GiB" else "states have shape"
+    assert len(lines) == 1 and want in lines[0], res.stderr
+    peak_mib = int(res.stderr.rsplit("peak_rss_kib", 1)[1]) / 1024
+    assert peak_mib < 1024, peak_mib  # 8 GiB declared; the interpreter, MuJoCo and robosuite take ~500 MiB
+    assert not (tmp_path / "o.zarr").exists()
+    print(kind, f"peak RSS {peak_mib:.0f} MiB")

@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch")
 from click.testing import CliRunner  # noqa: E402
 
 from raydata.cli import main  # noqa: E402
-from raydata.evaluate import ExpertPolicy, evaluate  # noqa: E402
+from raydata.evaluate import EvalError, ExpertPolicy, evaluate  # noqa: E402
 from raydata.geometry import camera_center, patch_rays, project_points  # noqa: E402
 from raydata.sim.collect import collect  # noqa: E402
 from raydata.sim.perturb import azimuth_elevation_distance  # noqa: E402
@@ -218,6 +218,78 @@ def test_ray_ablation_feeds_the_training_cameras_rays_with_variant_images(run_di
     assert ablated.to_dict()["rays"] == "training"
 
 
+def test_training_poses_tell_moving_from_static_and_whether_static_rays_varied(tmp_path):
+    from raydata.evaluate import TrainingPoses
+    from raydata.train.synthetic import HAND_CAMERA, make_store
+
+    cams = ("agentview", HAND_CAMERA)
+    varied = TrainingPoses.from_store(make_store(tmp_path / "v.zarr", episodes=2, frames=4, size=32, cameras=cams),
+                                      cams)
+    assert varied.moving == [HAND_CAMERA] and varied.static_std["agentview"] > 1e-3 and not varied.static_constant
+    one = TrainingPoses.from_store(make_store(tmp_path / "c.zarr", episodes=1, frames=4, size=32, cameras=cams), cams)
+    assert one.static_std == {"agentview": 0.0} and one.static_constant  # one placement: never varied
+    with pytest.raises(EvalError, match="ray probes need the training store's camera poses: .*gone.zarr"):
+        TrainingPoses.from_store(str(tmp_path / "gone.zarr"), cams)
+
+
+@pytest.mark.slow
+def test_ray_probes_swap_in_training_frames_rays(run_dir, monkeypatch):
+    """wrist-shuffle: the wrist gets a training frame's pose, not its own; training-pose: the static
+    camera gets a training pose, and a protocol-(a) store (one placement) is reported as constant."""
+    from raydata.evaluate import TrainedPolicy
+
+    seen = []
+    original = Policy.rays
+
+    def spy(self, intrinsics, cam_from_world):
+        seen.append({c: np.copy(t) for c, t in cam_from_world.items()})
+        return original(self, intrinsics, cam_from_world)
+
+    monkeypatch.setattr(Policy, "rays", spy)
+    policy = TrainedPolicy.load(run_dir / "run", device="cpu")
+    reader = StoreReader(run_dir / "lift.zarr")
+    hand, static = "robot0_eye_in_hand", "agentview"
+    trained = {c: reader.lowdim(fmt.camera_array(c, "cam_from_world")) for c in (hand, static)}
+    for mode, swapped, kept in (("wrist-shuffle", hand, static), ("training-pose", static, hand)):
+        seen.clear()
+        res = evaluate(policy, "Lift", episodes=1, conditions=["default"], seed=2, max_steps=30, rays=mode)
+        obs = res.first_observation["default"]
+        T = seen[0]
+        assert min(np.abs(trained[swapped] - T[swapped]).max(axis=(1, 2))) < 1e-9  # one of the training frames
+        np.testing.assert_allclose(T[kept], obs.cam_from_world[kept], atol=1e-12)  # the other camera: observed
+        assert res.ray_probe == {"moving": [hand], "static_std": {static: 0.0}, "static_constant": True}
+        frames = {int(np.argmin(np.abs(trained[swapped] - t[swapped]).max(axis=(1, 2)))) for t in seen}
+        # the wrist draws a new training frame at each re-plan; a static camera keeps one per episode
+        assert len(seen) > 1 and (len(frames) > 1 if mode == "wrist-shuffle" else len(frames) == 1)
+    with pytest.raises(EvalError, match="no training store poses"):
+        evaluate(ExpertPolicy(CAMS, (32, 32)), "Lift", episodes=1, rays="wrist-shuffle", max_steps=5)
+
+
+def test_table_says_a_constant_static_ray_ablation_cannot_detect_ray_use():
+    from raydata.eval_compare import STATIC_CONSTANT_NOTE, aggregate, markdown
+
+    cells = ["default", "variant", "variant_training_rays", "default_wrist_shuffle", "default_training_pose"]
+
+    def results(run, probe, rates):
+        return [{"job": {"run": run, "task": "Lift", "cell": c, "seed": 0}, "successes": r, "episodes": 10,
+                 "ray_probe": probe if c not in ("default", "variant") else None}
+                for c, r in zip(cells, rates, strict=True)]
+
+    constant = {"moving": ["robot0_eye_in_hand"], "static_std": {"agentview": 0.0}, "static_constant": True}
+    varied = {"moving": ["robot0_eye_in_hand"], "static_std": {"agentview": 0.02}, "static_constant": False}
+    rows = results("a", constant, [8, 4, 4, 2, 8]) + results("c", varied, [8, 6, 3, 2, 5])
+    report = {"cells": cells, "seeds": [0], "episodes": 10, "tasks": ["Lift"], "runs": ["a", "c"],
+              "table": aggregate(rows, ["a", "c"], ["Lift"], [0], cells)}
+    assert report["table"]["c"]["Lift"]["training_pose_drop"]["mean"] == pytest.approx(0.3)
+    assert report["table"]["c"]["Lift"]["wrist_shuffle_drop"]["mean"] == pytest.approx(0.6)
+    table = markdown(report)
+    line_a = next(x for x in table.splitlines() if x.startswith("| Lift | a |"))
+    line_c = next(x for x in table.splitlines() if x.startswith("| Lift | c |"))
+    assert line_a.count("cannot detect †") == 2 and "| 60.0 [17.9] |" in line_a  # the wrist shuffle still counts
+    assert "cannot detect" not in line_c and "30.0 [" in line_c
+    assert STATIC_CONSTANT_NOTE in table
+
+
 @pytest.mark.slow
 def test_select_best_of_evaluates_each_kept_checkpoint(second_run, tmp_path):
     import shutil
@@ -268,7 +340,7 @@ def test_compare_writes_table_one_with_expert_and_two_checkpoints(run_dir, secon
     (["somewhere", "--expert"], 2, "go with --compare"),
     (["--expert", "--task", "Lift,Stack"], 2, "one task without --compare"),
     (["--compare", "--expert", "--rays", "sideways", "--out", "t"], 1,
-     "--rays ['sideways']: choose observed, training"),
+     "--rays ['sideways']: choose from observed, training, wrist-shuffle, training-pose"),
     (["--compare", "nope", "--out", "t"], 1, "not found"),
     (["--checkpoint", "nope", "--select", "worst"], 1, "choose last, best-of or epoch:N"),
 ])

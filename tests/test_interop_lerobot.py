@@ -59,6 +59,7 @@ def test_round_trip_exact_geometry_and_psnr(exported: tuple[Path, Path], tmp_pat
     assert validate_store(str(tmp_path / "back.zarr")) == []
     assert b.num_episodes == a.num_episodes and b.tasks == a.tasks
     assert b.info["world_frame"] == a.info["world_frame"]
+    assert a.fps == 20 and b.fps == a.fps  # came back `irregular` although info.json says 20
     worst = np.inf
     for e in range(a.num_episodes):
         ea, eb = a.load_episode(e), b.load_episode(e)
@@ -167,6 +168,8 @@ def test_fps_must_be_an_integer(tmp_path: Path) -> None:
         export_lerobot(store, tmp_path / "ds")
     assert not (tmp_path / "ds").exists()
     assert export_lerobot(store, tmp_path / "ds", fps=30)["fps"] == 30
+    # the export keeps the store's own 29.97 Hz timestamps: read back, they are not a 30 fps clock
+    assert import_store(tmp_path / "ds", tmp_path / "back.zarr").fps is None
 
 
 def test_export_refuses_a_non_empty_target_and_leaves_it(tmp_path: Path) -> None:
@@ -266,11 +269,13 @@ def test_rerun_lerobot_reader_opens_the_export(exported: tuple[Path, Path]) -> N
         assert rows[f"/camera_intrinsics.{cam}"] >= n and rows[f"/camera_extrinsics.{cam}"] >= n
 
 
-def test_a_dataset_of_shards_exports_as_one_lerobot_dataset(tmp_path: Path) -> None:
+def test_a_dataset_of_shards_exports_as_one_lerobot_dataset(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from interop_fixtures import sim_like_episode
 
-    from raydata.dataset import merge
+    from raydata.dataset import ALLOW_EXTERNAL_ENV, merge
     from raydata.store import StoreWriter
+
+    monkeypatch.setenv(ALLOW_EXTERNAL_ENV, "1")  # the merged dataset references the shard stores beside it
 
     for i in range(2):
         with StoreWriter(str(tmp_path / f"shard{i}.zarr"), fps=20, world_frame="robot0_base") as w:

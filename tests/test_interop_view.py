@@ -197,5 +197,5 @@ def test_missing_extra_error_names_the_extra_with_its_brackets(stores: dict[str,
     monkeypatch.setattr(sys, "meta_path", [NoRerun(), *sys.meta_path])
     result = CliRunner().invoke(main, ["view", stores["sim"], "-o", str(tmp_path / "x.rrd")])
     assert result.exit_code == 1
-    assert "pip install 'raydata[viz]'" in result.output and "\n" not in result.output.strip()
+    assert "raydata[viz] extra (pip install '.[viz]'" in result.output and "\n" not in result.output.strip()
     assert not (tmp_path / "x.rrd").exists()

@@ -380,7 +380,7 @@ def test_missing_bucket_is_one_line(s3_server: S3Server, tmp_path: Path) -> None
 def test_without_s3fs_the_line_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "s3fs", None)  # as if not installed: importing it fails
     line = one_error_line(run("info", "s3://some-bucket/never-checked.zarr"))
-    assert "pip install 'raydata[s3]'" in line, line
+    assert "pip install '.[s3]'" in line, line
 
 
 def test_bad_storage_option_is_a_usage_error() -> None:

@@ -23,7 +23,7 @@ from raydata.sim import SimError  # noqa: E402
 from raydata.sim.collect import collect  # noqa: E402
 from raydata.sim.env import default_model_xml  # noqa: E402
 from raydata.sim.tasks import get_task  # noqa: E402
-from raydata.store import StoreWriter, validate_store  # noqa: E402
+from raydata.store import StoreReader, StoreWriter, validate_store  # noqa: E402
 
 V10_LIFT = "robosuite_hdf5/StanfordVL_robosuite/robosuite/models/assets/demonstrations/lift/panda/demo.hdf5"
 
@@ -85,9 +85,11 @@ def test_robosuite_v10_lift_demo_converts(tmp_path, corpus_path: Callable[[str],
     # The human lifted the cube: the end effector ends higher than its lowest point.
     eef = frames.state["robot0_eef_pos"]
     assert eef[-1, 2] - eef[:, 2].min() > 0.03
-    with StoreWriter(tmp_path / "s.zarr", fps=20) as w:
+    assert episode.fps == 20  # v1.0 records no control_freq: robosuite's default, as docs/sim.md says
+    with StoreWriter(tmp_path / "s.zarr") as w:  # no fps given: the episode's is stored
         w.append_episode(episode)
     assert validate_store(tmp_path / "s.zarr") == []
+    assert StoreReader(tmp_path / "s.zarr").fps == 20
     assert conv.inspect(path)["env"] == "Lift"
 
 

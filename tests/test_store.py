@@ -98,7 +98,8 @@ def test_rays_match_geometry_module(store_url: str) -> None:
     start, stop = reader.episode_range(1)
     cam = episodes[1].frames.cameras["wrist"]
     expected = patch_rays(cam.intrinsics.astype(np.float32), cam.cam_from_world, H, W, 16, info.distortion)
-    np.testing.assert_allclose(reader.rays("wrist", start, stop), expected, atol=1e-6)
+    # Compact rays are rounded to RAY_QUANTUM: within half of it of patch_rays.
+    np.testing.assert_allclose(reader.rays("wrist", start, stop), expected, atol=fmt.RAY_QUANTUM / 2 + 1e-6)
 
 
 def test_streamed_episode_equals_whole_episode(tmp_path: Path) -> None:
@@ -322,7 +323,8 @@ def test_set_camera_geometry_calibrates_a_raw_camera(store_url: str) -> None:
                         calibration={"method": "apriltag", "reprojection_rms_px": 0.4})
     reader = StoreReader(store_url)
     assert reader.cameras["raw"]["calibrated"] and reader.cameras["raw"]["calibration"]["method"] == "apriltag"
-    np.testing.assert_allclose(reader.rays("raw", 0, 1)[0], patch_rays(K, np.eye(4), H, W, 16)[...], atol=1e-6)
+    np.testing.assert_allclose(reader.rays("raw", 0, 1)[0], patch_rays(K, np.eye(4), H, W, 16)[...],
+                               atol=fmt.RAY_QUANTUM / 2 + 1e-6)
     assert validate_store(store_url) == []
 
 

@@ -18,6 +18,7 @@ from raydata.store import format as fmt
 from raydata.train.data import (
     BatchIndexSampler,
     DecodedCache,
+    GeometryRays,
     StoreDataset,
     StreamedFrames,
     decoded_bytes,
@@ -49,7 +50,9 @@ def test_streamed_batches_equal_cached(stores: dict[str, str], codec: str, worke
     frames (for jpeg: the same lossy decode), and both equal what zarr itself decodes."""
     url = stores[codec]
     streamed, cached = _arrays(url, None, True), _arrays(url, tmp_path / "cache", False)
-    assert all(isinstance(v, StreamedFrames) for v in streamed.rgb + streamed.rays)
+    # Compact rays (a shard per chunk) are pooled from K and poses, rounded like the stored ones.
+    assert all(isinstance(v, StreamedFrames) for v in streamed.rgb)
+    assert all(isinstance(v, GeometryRays) for v in streamed.rays)
     loaders = [DataLoader(StoreDataset(a), batch_size=None, num_workers=workers,
                           sampler=BatchIndexSampler(80, 16, seed=1)) for a in (streamed, cached)]
     reader = StoreReader(url)

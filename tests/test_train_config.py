@@ -21,6 +21,18 @@ def test_dotted_overrides_reach_every_section() -> None:
     assert cfg.run.bf16 is True and cfg.encoder.cos_weight == 0.0 and cfg.optim.steps is None and cfg.optim.lr == 2e-4
 
 
+def test_cosine_loss_defaults_per_preset() -> None:
+    """tiny: one setting (none) for every encoder, so encoders compare on equal losses; paper: the
+    paper's recipe (ray encoders 0.01, rgb 0); an explicit weight applies to every encoder alike."""
+    for name in ("rgb", "rayvit-cls", "rayvit", "campose"):
+        tiny, paper = preset("tiny"), preset("paper")
+        tiny.encoder.name = paper.encoder.name = name
+        assert tiny.encoder.resolved_cos_weight() == 0.0
+        assert paper.encoder.resolved_cos_weight() == (0.0 if name == "rgb" else 0.01)
+        paper.encoder.cos_weight = 0.02
+        assert paper.encoder.resolved_cos_weight() == 0.02
+
+
 @pytest.mark.parametrize("item, message", [
     ("policy.num_blocks=four", "expected int"), ("policy.nope=1", "no field 'nope'"), ("nope.x=1", "SECTION.FIELD"),
     ("policy.num_blocks", "SECTION.FIELD=VALUE"), ("optim.betas=[1]", "expected 2 values"),

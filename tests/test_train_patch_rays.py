@@ -50,7 +50,8 @@ def test_rays_are_pooled_at_the_backbone_patch_size(patch8_store: str, tmp_path:
         # Independent of patch_rays at 16: pooling is an average, so 2x2 blocks of the stored patch-8 rays agree.
         stored = reader.rays(cam, 0, reader.num_frames)[frames]
         pooled = stored.reshape(4, 2, 2, 2, 2, 6).mean(axis=(2, 4))
-        np.testing.assert_allclose(batch["rays"][:, v].numpy(), pooled, atol=1e-5)
+        # The stored rays are rounded to RAY_QUANTUM (compact rays): within half of it.
+        np.testing.assert_allclose(batch["rays"][:, v].numpy(), pooled, atol=fmt.RAY_QUANTUM / 2 + 1e-6)
     if mode == "cache":
         assert isinstance(arrays.rays[0], np.memmap)
     if mode == "stream":

@@ -5,7 +5,7 @@ bz2). The libraries that read them inflate a chunk whole, and none takes a limit
 allocate the size the zstd frame declares (else the chunk header's ``uncompressed_size``, whatever it
 claims) and inflates lz4 without any bound; rosbags inflates bz2, lz4 and zstd without one. A 64 KiB
 chunk of zeros can therefore inflate to many GiB (a decompression bomb) and exhaust memory. Each chunk
-is checked against :func:`max_chunk_bytes` before the library inflates it: from the headers where the
+is checked against :func:`raydata.limits.max_chunk_bytes` before the library inflates it: from the headers where the
 library's own allocation is bounded by them (zstd in mcap), by inflating it in bounded pieces where
 it is not (lz4 chunks large enough to reach the limit, bz2, zstd in rosbags).
 """
@@ -21,10 +21,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from raydata.errors import ConversionError
-
-#: Far above any real chunk (MCAP writers default to 1-4 MiB chunks, ROS 1 bags to 768 KiB).
-DEFAULT_MAX_CHUNK_BYTES = 1 << 30
-MAX_CHUNK_BYTES_ENV = "RAYDATA_MAX_CHUNK_BYTES"
+from raydata.limits import MAX_CHUNK_BYTES_ENV, max_chunk_bytes
 
 _PIECE = 1 << 22  # inflate in pieces this large, so a refused chunk costs at most this much beyond the limit
 _ZSTD_FRAME_HEADER_MAX = 18
@@ -33,20 +30,6 @@ _MCAP_CHUNK_FIXED = 40  # bytes of a Chunk record's fields besides its compressi
 # chunk whose compressed size times this is within the limit cannot exceed it: at the default limit
 # real chunks (under 4 MiB) are neither read nor inflated twice when the recording is opened.
 _LZ4_MAX_RATIO = 256
-
-
-def max_chunk_bytes() -> int:
-    """The most bytes one chunk may inflate to: ``RAYDATA_MAX_CHUNK_BYTES`` if set, else 1 GiB."""
-    text = os.environ.get(MAX_CHUNK_BYTES_ENV, "").strip()
-    if not text:
-        return DEFAULT_MAX_CHUNK_BYTES
-    try:
-        limit = int(text)
-    except ValueError:
-        limit = 0
-    if limit <= 0:
-        raise ConversionError(f"{MAX_CHUNK_BYTES_ENV}={text!r}: must be a positive whole number of bytes")
-    return limit
 
 
 def _too_large(path: Path, offset: int, size: int | None, limit: int) -> ConversionError:

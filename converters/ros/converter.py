@@ -32,6 +32,7 @@ import numpy as np
 from converters.base import ConvertOptions, FrameStream, Source
 from converters.ros import messages as M
 from converters.ros.cameras import detect_cameras, image_topic_problem
+from converters.ros.inspect import describe as describe_recording
 from converters.ros.recipe import (
     MAX_RECIPE_BYTES,
     SIGNAL_FIELDS,
@@ -49,7 +50,7 @@ from raydata.geometry import invert_transform
 from raydata.imageops import crop_resize, crop_warning, stored_intrinsics
 from raydata.inputs import check_input, read_small
 from raydata.store import CameraFrames, CameraInfo, Episode, Frames
-from raydata.store.format import StoreLayout
+from raydata.store.format import StoreLayout, uncalibrated_reason
 from raydata.sync import check_monotonic, fixed_rate_clock, interpolate, nearest
 from raydata.tf_tree import TFBuffer, TFError
 
@@ -401,8 +402,10 @@ class _Plan:
     def report(self) -> dict[str, Any]:
         def describe(cam: _CameraPlan) -> str:
             if cam.calib.K is None:
-                return "uncalibrated (no camera_info or calibration file)"
-            return f"K: {cam.calib.k_source}; pose: {cam.pose_source or 'none'}"
+                return "uncalibrated (no K: no camera_info or calibration file)"
+            # the store's own rule (K and a pose), so convert's summary and `raydata info` agree
+            status = uncalibrated_reason(True, cam.cam_from_world is not None)
+            return (f"{status}; " if status else "") + f"K: {cam.calib.k_source}; pose: {cam.pose_source or 'none'}"
 
         out = {"dropped_frames": int((~self.keep).sum()),
                "dropped_reasons": {k: v for k, v in self.dropped.items() if v},
@@ -612,6 +615,20 @@ def _plan(index: _PassOne, recipe: Recipe, options: ConvertOptions, window: tupl
                  world or "world", fps, skipped, options.size, warnings)
 
 
+def states_left_out(rec: Recording) -> list[str]:
+    """State keys a conversion without a recipe leaves out (their messages cover none of the frames).
+
+    ``inspect`` must not suggest a recipe naming them: a recipe's states are required, so it would
+    not convert the file it was suggested for. ``[]`` when the recording does not plan at all
+    (``convert`` says why).
+    """
+    recipe, options = Recipe(), ConvertOptions()
+    try:
+        return list(_plan(_read_pass_one(rec, recipe, options), recipe, options, None).skipped_state)
+    except RaydataError:
+        return []
+
+
 def _covers_any(signals: tuple[_SeenSignal, ...], clock: np.ndarray, tolerance: int) -> bool:
     """Whether auto-detected signals overlap the clock at all (else they are left out, not fatal)."""
     return all(s.times.size and interpolate(s.times, s.values, clock, tolerance)[1].any() for s in signals)
@@ -771,6 +788,4 @@ class RosConverter:
             raise
 
     def inspect(self, path: Path) -> dict[str, Any]:
-        from converters.ros.inspect import describe
-
-        return describe(Path(path))
+        return describe_recording(Path(path), states_left_out)

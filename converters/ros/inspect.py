@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -10,12 +11,16 @@ import yaml
 from converters.ros import messages as M
 from converters.ros.cameras import detect_cameras
 from converters.ros.recipe import default_signal_topics, signal_key
-from converters.ros.sources import open_recording
+from converters.ros.sources import Recording, open_recording
 from raydata.tf_tree import TFBuffer
 
 
-def describe(path: Path) -> dict[str, Any]:
-    """A JSON-able summary. Reads TF, camera_info and the first message of each image topic."""
+def describe(path: Path, states_left_out: Callable[[Recording], Iterable[str]]) -> dict[str, Any]:
+    """A JSON-able summary. Reads TF, camera_info and the first message of each image topic.
+
+    ``states_left_out`` names the state keys a conversion of the recording leaves out
+    (:func:`converters.ros.converter.states_left_out`, passed in: the converter imports this module).
+    """
     with open_recording(path) as rec:
         span_s = max(rec.end_ns - rec.start_ns, 0) / 1e9
         topics = [{"topic": t.topic, "type": t.msgtype, "encoding": t.encoding, "count": t.count,
@@ -55,13 +60,19 @@ def describe(path: Path) -> dict[str, Any]:
         action, state = default_signal_topics(joints)
         if action:
             recipe["action"] = [{"topic": action, "field": "position"}]
-        if state:
-            recipe["state"] = {signal_key(t): {"topic": t, "field": "position"} for t in state}
+        # A recipe's states are required: one whose messages cover no frame would make convert fail.
+        left_out = set(states_left_out(rec)) if state else set()
+        kept = {signal_key(t): t for t in state if signal_key(t) not in left_out}
+        if kept:
+            recipe["state"] = {key: {"topic": t, "field": "position"} for key, t in kept.items()}
+        suggested = yaml.safe_dump(recipe, sort_keys=False)
+        suggested += "".join(f"# state {signal_key(t)} ({t}) left out: its messages cover none of the image frames\n"
+                             for t in state if signal_key(t) in left_out)
         return {
             "path": str(path),
             "start_ns": rec.start_ns, "end_ns": rec.end_ns, "duration_s": span_s,
             "topics": topics,
             "cameras": cameras,
             "tf": {"roots": roots, "frames": tf.tree()},
-            "suggested_recipe": yaml.safe_dump(recipe, sort_keys=False),
+            "suggested_recipe": suggested,
         }

@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import IO, Any, NamedTuple
+from typing import IO, Any, NamedTuple, Protocol
 
 from converters.ros.chunks import bound_ros1_chunks, check_mcap_chunks, check_rosbag2_mcap_chunks
 from raydata.errors import ConversionError, one_line
@@ -92,8 +92,38 @@ class Recording:
 # -- MCAP ------------------------------------------------------------------------------------------
 
 
+class McapDecoderFactory(Protocol):
+    """What the mcap reader calls a decoder factory (:class:`mcap.decoder.DecoderFactory`, e.g.
+    ``mcap_ros2.decoder.DecoderFactory``): the decode function for a channel's message encoding and
+    schema, or ``None`` when it does not handle them."""
+
+    def decoder_for(self, message_encoding: str, schema: Any) -> Callable[[bytes], Any] | None: ...
+
+
+#: MCAP message encoding -> a zero-argument callable making its decoder factory. Each recording makes
+#: its own factories (they cache decoders by schema id, which only means something within one file).
+MCAP_DECODER_FACTORIES: dict[str, Callable[[], McapDecoderFactory]] = {}
+
+
+def register_mcap_decoder(encoding: str, make_factory: Callable[[], McapDecoderFactory]) -> None:
+    """Decode MCAP channels whose message encoding is ``encoding`` with factories ``make_factory()``
+    builds (replacing any registered before), such as an ``mcap.decoder.DecoderFactory`` subclass.
+
+    Decoded messages must carry the fields raydata reads under their ROS names (``header.stamp``,
+    ``data``, ``format``...; see docs/convert.md).
+    """
+    MCAP_DECODER_FACTORIES[encoding] = make_factory
+
+
 def _json_decoder(data: bytes) -> Any:
     return json.loads(data, object_hook=lambda d: SimpleNamespace(**d))
+
+
+class _JsonDecoders:
+    """``json`` channels (Foxglove's JSON encoding): decoded without a schema, objects as attributes."""
+
+    def decoder_for(self, message_encoding: str, schema: Any) -> Callable[[bytes], Any] | None:
+        return _json_decoder
 
 
 class _Ros1Decoders:
@@ -104,13 +134,35 @@ class _Ros1Decoders:
 
         self.typestore = get_typestore(Stores.EMPTY)
 
-    def decoder(self, schema: Any) -> Callable[[bytes], Any]:
+    def decoder_for(self, message_encoding: str, schema: Any) -> Callable[[bytes], Any] | None:
         from rosbags.typesys import get_types_from_msg
 
+        if schema is None:
+            return None
         name = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
         if name not in self.typestore.fielddefs:
             self.typestore.register(get_types_from_msg(schema.data.decode(), name))
         return lambda data: self.typestore.deserialize_ros1(data, name)
+
+
+def _ros2_decoders() -> McapDecoderFactory:
+    from mcap_ros2.decoder import DecoderFactory
+
+    factory: McapDecoderFactory = DecoderFactory()
+    return factory
+
+
+def _protobuf_decoders() -> McapDecoderFactory:
+    from mcap_protobuf.decoder import DecoderFactory
+
+    factory: McapDecoderFactory = DecoderFactory()
+    return factory
+
+
+register_mcap_decoder("json", _JsonDecoders)
+register_mcap_decoder("ros1", _Ros1Decoders)
+register_mcap_decoder("cdr", _ros2_decoders)
+register_mcap_decoder("protobuf", _protobuf_decoders)
 
 
 class McapRecording(Recording):
@@ -119,7 +171,7 @@ class McapRecording(Recording):
 
         self.path = path
         self._file: IO[bytes] = open(path, "rb")  # noqa: SIM115  (the reader streams from it until close())
-        self._ros1 = _Ros1Decoders()
+        self._factories: dict[str, McapDecoderFactory] = {}
         try:
             self._reader = make_reader(self._file)
             summary = self._reader.get_summary()
@@ -162,26 +214,19 @@ class McapRecording(Recording):
         return [(channel, schema, count) for channel, schema, count in seen.values()]
 
     def _decoder(self, schema: Any, channel: Any) -> Callable[[bytes], Any]:
+        """The decode function of ``channel``, from the factory registered for its message encoding."""
         encoding = channel.message_encoding
-        if encoding == "json":
-            return _json_decoder
-        if schema is None:
+        factory = self._factories.get(encoding)
+        if factory is None and encoding in MCAP_DECODER_FACTORIES:
+            factory = self._factories[encoding] = MCAP_DECODER_FACTORIES[encoding]()
+        decoder = factory.decoder_for(encoding, schema) if factory is not None else None
+        if decoder is not None:
+            return decoder
+        if schema is None and factory is not None:
             raise ConversionError(f"{self.path}: topic {channel.topic} has no schema; cannot decode {encoding}")
-        if encoding == "ros1":
-            return self._ros1.decoder(schema)
-        if encoding == "cdr":
-            from mcap_ros2.decoder import DecoderFactory as Ros2Factory
-
-            decoder = Ros2Factory().decoder_for(encoding, schema)
-        elif encoding == "protobuf":
-            from mcap_protobuf.decoder import DecoderFactory as ProtobufFactory
-
-            decoder = ProtobufFactory().decoder_for(encoding, schema)
-        else:
-            decoder = None
-        if decoder is None:
-            raise ConversionError(f"{self.path}: topic {channel.topic}: no decoder for {schema.encoding}/{encoding}")
-        return decoder
+        raise ConversionError(f"{self.path}: topic {channel.topic}: no decoder for "
+                              f"{schema.encoding if schema is not None else 'none'}/{encoding} (raydata decodes "
+                              f"{', '.join(sorted(MCAP_DECODER_FACTORIES))} messages)")
 
     def messages(self, topics: Iterable[str]) -> Iterator[Message]:
         wanted = list(topics)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import click
 import numpy as np
+from rich.markup import escape
 
 from raydata.calib.errors import CalibrationError
 from raydata.calib.recording import RecordingCamera, load_recording_camera
@@ -25,11 +26,16 @@ from raydata.cli.common import LENGTH, POSITIVE, console, console_err, print_jso
 from raydata.geometry import Distortion, invert_transform
 
 
-def _intrinsics(path: str | None, camera: str | None,
-                rec: RecordingCamera | None = None) -> tuple[np.ndarray, Distortion | None, str]:
-    """K, distortion and their source: ``--intrinsics``, else the recording's camera_info (said on stderr)."""
+def _intrinsics(path: str | None, camera: str | None, rec: RecordingCamera | None = None,
+                store: str | None = None) -> tuple[np.ndarray, Distortion | None, str]:
+    """K, distortion and their source: ``--intrinsics``, else the recording's camera_info or the
+    store camera's own K (said on stderr)."""
     if path is None and rec is not None:
         K, dist, source = rec.intrinsics()
+        console_err.print(f"intrinsics: {source}")
+        return K, dist, source
+    if path is None and store is not None and camera:
+        K, dist, source = _store_intrinsics(store, camera)
         console_err.print(f"intrinsics: {source}")
         return K, dist, source
     if path is None:
@@ -178,7 +184,7 @@ def calibrate(file, from_format, hand_cameras, use_apriltag, board, images, stor
     if use_apriltag and mode == "static":
         from raydata.calib.static import calibrate_static_camera
 
-        K, dist, k_source = _intrinsics(intrinsics, camera, rec)
+        K, dist, k_source = _intrinsics(intrinsics, camera, rec, store)
         result = calibrate_static_camera(frames, load_tag_layout(tags), K, dist, camera=name,
                                          refine_intrinsics=refine_intrinsics, max_rms_px=max_rms)
     elif mode == "static":
@@ -196,7 +202,7 @@ def calibrate(file, from_format, hand_cameras, use_apriltag, board, images, stor
             assert world_from_ee is not None  # robot poses come from --poses, --ee-frame or --ee-pose-key
             robot = {f"frame {i}": T for i, T in enumerate(world_from_ee)}
             no_tf = {}
-        K, dist, k_source = _intrinsics(intrinsics, camera, rec)
+        K, dist, k_source = _intrinsics(intrinsics, camera, rec, store)
         if use_apriltag:
             obs, missing = target_observations(frames, load_tag_layout(tags))
         else:
@@ -223,7 +229,11 @@ def _convert_file(path: Path, from_format: str, hand_cameras: tuple[str, ...], o
 
     # both readers refuse a FIFO or an oversized file themselves (check_input / read_small)
     if from_format == "droid":  # a .json of any name: detection knows DROID files by their suffix only
-        cams = read_droid_calibration(path, hand_cameras)
+        try:
+            cams = read_droid_calibration(path, hand_cameras)
+        except CalibrationFileError:
+            _name_other_format(path, from_format)
+            raise
         unknown = [h for h in hand_cameras if not any(c.name.startswith(h) for c in cams)]
         if unknown:
             raise CalibrationFileError(f"{path}: --hand-camera {unknown[0]} is none of its cameras "
@@ -255,6 +265,22 @@ def _convert_file(path: Path, from_format: str, hand_cameras: tuple[str, ...], o
     console.print(table)
 
 
+def _name_other_format(path: Path, wanted: str) -> None:
+    """Raise naming what ``path`` is when it is a calibration file of another format than ``wanted``
+    (a ROS YAML handed to ``--from droid`` is not "unreadable JSON"); return when it is none of them."""
+    from raydata.errors import CalibrationFileError
+
+    if path.suffix.lower() == ".json":  # detection by content only: a .json is taken for DROID by its name
+        return
+    try:
+        detected = detect_format(path)
+    except CalibrationFileError:
+        return
+    if detected != wanted:
+        raise CalibrationFileError(f"{path}: is a {detected} calibration file, not {wanted} (--from {wanted}); "
+                                   f"use --from {detected}") from None
+
+
 def _camera_json(c: CameraCalibration) -> dict:
     from raydata.jsonutil import plain
 
@@ -262,6 +288,26 @@ def _camera_json(c: CameraCalibration) -> dict:
             "distortion": c.distortion.to_dict() if c.distortion else None,
             "cam_from_world": None if c.cam_from_world is None else c.cam_from_world.tolist(),
             "cam_from_ee": None if c.cam_from_ee is None else c.cam_from_ee.tolist(), "extra": plain(c.extra)}
+
+
+def _store_intrinsics(store: str, camera: str) -> tuple[np.ndarray, Distortion | None, str]:
+    """The K and lens model ``camera`` already has in ``store``; one K for every frame (a zooming
+    camera's per-frame K cannot stand for the whole calibration)."""
+    from raydata.store import StoreReader
+    from raydata.store import format as fmt
+
+    reader = StoreReader(store)
+    info = reader.cameras.get(camera)
+    if info is None:
+        raise CalibrationError(f"{store}: no camera {camera!r}; cameras are {sorted(reader.cameras)}")
+    if not info.get("has_intrinsics"):
+        raise CalibrationError(f"{store}: camera {camera} has no K; pass --intrinsics FILE (get one with "
+                               "`raydata calibrate --board ...`)")
+    K = np.asarray(reader.lowdim(fmt.camera_array(camera, "intrinsics")), dtype=np.float64).reshape(-1, 3, 3)
+    if not np.allclose(K, K[0], rtol=1e-6, atol=1e-9):
+        raise CalibrationError(f"{store}: camera {camera} has a K that changes over frames; pass --intrinsics FILE "
+                               "with the one K to calibrate with")
+    return K[0], Distortion.from_dict(info.get("distortion")), f"{store} camera {camera} (the store's K)"
 
 
 def _store_ee_poses(store: str, key: str) -> np.ndarray:
@@ -293,9 +339,11 @@ def _finish(result: CalibrationResult, frames, store, camera, world_from_ee, out
         print_json({"cameras": {result.camera: result.to_json()}})
     else:
         before = result.rms_before_refinement_px
-        console_err.print(f"[bold]{result.camera}[/]: {result.method}, rms {result.reprojection_rms_px:.3f} px"
+        console_err.print(f"[bold]{escape(result.camera)}[/]: {escape(result.method)}, rms "
+                          f"{result.reprojection_rms_px:.3f} px"
                           + (f" ({before:.3f} px before refinement)" if before is not None else "")
-                          + f", frames used {len(result.frames_used)}, rejected {len(result.frames_rejected)}")
+                          + f", frames used {len(result.frames_used)}, rejected {len(result.frames_rejected)}",
+                          markup=True)
 
 
 def _write_store(result: CalibrationResult, store: str, camera: str, world_from_ee: np.ndarray | None,

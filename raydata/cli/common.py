@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -13,8 +15,25 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from raydata.jsonutil import dumps
 from raydata.sim.options import PerturbRanges
 
-console = Console(soft_wrap=True)
-console_err = Console(stderr=True, soft_wrap=True)
+# markup=False: what raydata prints is mostly user text (paths, task names, table.md lines with
+# [brackets]) that rich would eat as markup; a styled line passes markup=True and escapes its parts.
+console = Console(soft_wrap=True, markup=False)
+console_err = Console(stderr=True, soft_wrap=True, markup=False)
+
+#: Width of output that is not a terminal (a pipe, a CI log): wide enough that no table cuts a path.
+UNLIMITED_WIDTH = 100_000
+
+
+def fit_consoles() -> None:
+    """Size both consoles for the output at hand, when a command starts.
+
+    A terminal keeps its width (``COLUMNS`` overrides it, as for rich); a pipe or a file gets no
+    limit, so tables print whole names (a log must name a failed file) instead of rich's 80 columns.
+    """
+    columns = os.environ.get("COLUMNS", "")
+    for c in (console, console_err):
+        c.width = (int(columns) if columns.isdigit() and int(columns) > 0
+                   else None if c.is_terminal else UNLIMITED_WIDTH)  # type: ignore[assignment]
 
 
 def print_json(data: Any) -> None:
@@ -24,7 +43,7 @@ def print_json(data: Any) -> None:
 def progress_bar(transient: bool = False) -> Progress:
     """A rich progress bar on stderr, so ``--json`` output on stdout stays clean."""
     return Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("{task.description}", style="bold", markup=False), BarColumn(), MofNCompleteColumn(),
         TimeElapsedColumn(), TimeRemainingColumn(), console=console_err, transient=transient,
     )
 
@@ -44,18 +63,22 @@ def perturb_range_options(command: Any) -> Any:
 
 
 def image_codec_options(default: str = "jpeg", with_camera_codecs: bool = True) -> Any:
-    """``--image-codec --jpeg-quality [--camera-codec]``: the store codec of camera images, for every writing CLI."""
-    from raydata.store.codecs import DEFAULT_JPEG_QUALITY, IMAGE_CODECS
+    """``--image-codec --jpeg-quality --avif-quality [--camera-codec]``: the store codec of camera images, for
+    every writing CLI."""
+    from raydata.store.codecs import DEFAULT_AVIF_QUALITY, DEFAULT_JPEG_QUALITY, IMAGE_CODECS
 
     def add(command: Any) -> Any:
         if with_camera_codecs:
             command = click.option("--camera-codec", "camera_codecs", multiple=True, metavar="CAM=CODEC",
                                    callback=_camera_codecs,
                                    help="Another codec for one camera (repeatable), e.g. wrist=png.")(command)
+        command = click.option("--avif-quality", type=click.IntRange(0, 100), default=DEFAULT_AVIF_QUALITY,
+                               show_default=True, help="AVIF quality (0..100) of --image-codec avif.")(command)
         command = click.option("--jpeg-quality", type=click.IntRange(1, 100), default=DEFAULT_JPEG_QUALITY,
                                show_default=True, help="JPEG quality of --image-codec jpeg.")(command)
         return click.option("--image-codec", type=click.Choice(IMAGE_CODECS), default=default, show_default=True,
                             help="Store codec of camera images: jpeg (lossy, ~10-15x smaller), png (lossless), "
+                                 "avif (AV1 intra, ~3x smaller than jpeg; needs raydata[avif]), "
                                  "raw (exact pixels, Blosc). See docs/format.md.")(command)
     return add
 
@@ -189,3 +212,43 @@ def storage_options_option(command: Any) -> Any:
         help="fsspec option for s3:// (or other URL) stores, repeatable; values are JSON when they parse, "
              "e.g. endpoint_url=http://127.0.0.1:9000, key=..., secret=..., anon=true. "
              "Default: the AWS_* environment variables.")(command)
+
+
+#: errno values of a write the machine refused: a full disk, a file size limit, a quota, no
+#: permission, a read-only file system. The user's environment, not a bug: one line, not a traceback.
+WRITE_REFUSED = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS)
+_TARGET = "raydata.writes_to"
+
+
+def writes_to(path: str | os.PathLike[str]) -> None:
+    """Record what the running command writes (its ``-o``, or the store it rewrites), so that a refused
+    write whose error names no file (a zarr chunk, an encoder's buffer) is still reported against it."""
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None:
+        ctx.meta[_TARGET] = str(path)
+
+
+def os_error_line(exc: BaseException, ctx: click.Context) -> str | None:
+    """The one line for an :class:`OSError` the system raised (found along ``exc``'s causes), naming
+    its file, else the path the command recorded with :func:`writes_to`; None for anything else."""
+    seen: set[int] = set()
+    found: BaseException | None = exc
+    while found is not None and not isinstance(found, OSError) and id(found) not in seen:
+        seen.add(id(found))
+        found = found.__cause__ or found.__context__
+    if not isinstance(found, OSError):
+        return None
+    refused = found.errno in WRITE_REFUSED
+    if found is not exc and not refused:  # a bug while handling some OSError stays a traceback
+        return None
+    path = found.filename if found.filename is not None else ctx.meta.get(_TARGET) if refused else None
+    if path is None:
+        return None
+    where = f"{path}" + (f" -> {found.filename2}" if found.filename2 else "")
+    # h5py and pyarrow put pages of driver detail in strerror; the errno's own words are the line
+    why = os.strerror(found.errno) if refused and found.errno is not None else found.strerror or type(found).__name__
+    if found.errno in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+        why += " (disk full or file size limit reached; free space, or write elsewhere with -o)"
+    elif refused:
+        why += " (not writable here; write elsewhere with -o)"
+    return f"{where}: cannot write: {why}" if refused else f"{where}: {why}"

@@ -28,7 +28,7 @@ from raydata.cli.common import (
 )
 from raydata.convert import SourceResult, plan_sources
 from raydata.convert import convert as run_convert
-from raydata.errors import one_line
+from raydata.errors import one_line, plural
 from raydata.sim.options import PerturbRequest
 from raydata.store.group import check_reachable
 
@@ -73,8 +73,8 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
             calibration: dict[str, Path] | None, workers: int,
             executor: str | None, ray_address: str | None, shard_episodes: int | None, retries: int, perturb: bool,
             azimuth: float, elevation: float,
-            distance: float, seed: int, image_codec: str, jpeg_quality: int, camera_codecs: dict[str, str] | None,
-            storage_options: dict, as_json: bool) -> None:
+            distance: float, seed: int, image_codec: str, jpeg_quality: int, avif_quality: int,
+            camera_codecs: dict[str, str] | None, storage_options: dict, as_json: bool) -> None:
     """Convert recordings (MCAP, ROS 1/2 bags, robosuite/robomimic HDF5, LeRobot datasets) in PATHS into a store.
 
     With --workers N or --executor process|ray, parallel shard writers make a dataset of shards
@@ -85,7 +85,8 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
     options = ConvertOptions(
         size=parse_size(size), patch_size=patch_size, fps=fps, task=task, world_frame=world_frame,
         cameras=cameras, recipe=recipe, calibration=calibration,
-        ray_address=ray_address, image_codec=image_codec, jpeg_quality=jpeg_quality, camera_codecs=camera_codecs,
+        ray_address=ray_address, image_codec=image_codec, jpeg_quality=jpeg_quality, avif_quality=avif_quality,
+        camera_codecs=camera_codecs,
         perturbation=PerturbRequest(perturb_ranges(azimuth, elevation, distance), seed) if perturb else None,
     )
     check_reachable(out, storage_options)  # a wrong endpoint, credentials or bucket: one line, before any input is read
@@ -107,10 +108,11 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
             if result.source.id in recording_bars:
                 bar.remove_task(recording_bars.pop(result.source.id))
             if result.status == "failed":
-                bar.console.print(f"[red]failed[/] {escape(_without_path(result))}", highlight=False)
-            for warning in result.report.get("warnings", ()):
+                bar.console.print(f"[red]failed[/] {escape(_without_path(result))}", markup=True, highlight=False)
+            # skipped_state: topics the auto-detection dropped, said here and not only in --json
+            for warning in [*result.report.get("warnings", ()), *result.report.get("skipped_state", ())]:
                 bar.console.print(f"[yellow]warning[/] {escape(result.source.id)}: {escape(str(warning))}",
-                                  highlight=False)
+                                  markup=True, highlight=False)
 
         summary = run_convert(plan, out, options, workers=workers, executor=executor, shard_episodes=shard_episodes,
                               retries=retries, on_source=on_source,
@@ -123,19 +125,21 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
     if unused:
         d.setdefault("warnings", []).append(f"--camera-codec {unused[0]}: no converted recording has a camera "
                                             f"{unused[0]!r} (cameras: {', '.join(sorted(seen))}); it was not used")
-        console_err.print(f"[yellow]warning[/] {escape(d['warnings'][-1])}", highlight=False)
+        console_err.print(f"[yellow]warning[/] {escape(d['warnings'][-1])}", markup=True, highlight=False)
     if as_json:
         print_json(d)
     else:
         table = Table("source", "status", "frames", "dropped", "cameras / calibration")
+        # A narrow terminal folds a long path over lines rather than cutting it: a failure stays named.
+        table.columns[0].overflow = "fold"
         for s in d["sources"]:
             calib = s.get("calibration") or {}
             table.add_row(s["id"], s["status"], str(s["frames"]), str(s.get("dropped_frames", "")),
                           ", ".join(f"{k}: {v}" for k, v in calib.items()))
         console.print(table)
-        where = f" in {d['shards']} shards" if "shards" in d else ""
+        where = f" in {plural(d['shards'], 'shard')}" if "shards" in d else ""
         console.print(f"{out}: {d['converted']} converted, {d['skipped']} skipped (already in store), "
-                      f"{d['failed']} failed, {d['frames']} frames written{where}")
+                      f"{d['failed']} failed, {plural(d['frames'], 'frame')} written{where}", highlight=False)
     sys.exit(1 if summary.failed else 0)
 
 

@@ -6,19 +6,24 @@ from typing import Any
 
 import click
 
-from raydata.cli.common import SEED, console, print_json, storage_options_option
-from raydata.dataset import filter_episodes, parse_episodes
+from raydata.cli.common import SEED, console, print_json, storage_options_option, writes_to
+from raydata.dataset import ALLOW_EXTERNAL_ENV, external_allowed, filter_episodes, outside_dataset, parse_episodes
 from raydata.dataset import merge as merge_datasets
 from raydata.dataset import split as split_dataset
 
 
 def _report(manifest: dict[str, Any], out: str, as_json: bool, what: str) -> None:
+    external = sum(outside_dataset(out, e["path"]) is not None for e in manifest["shards"])
     if as_json:
-        print_json({"dataset": out, "shards": len(manifest["shards"]), "episodes": manifest["episodes"],
-                    "frames": manifest["frames"], "tasks": manifest["tasks"], "split": manifest.get("split")})
-    else:
-        console.print(f"{out}: {what}: {len(manifest['shards'])} shards, {manifest['episodes']} episodes, "
-                      f"{manifest['frames']} frames, {len(manifest['tasks'])} tasks")
+        print_json({"dataset": out, "shards": len(manifest["shards"]), "external_shards": external,
+                    "episodes": manifest["episodes"], "frames": manifest["frames"], "tasks": manifest["tasks"],
+                    "split": manifest.get("split")})
+        return
+    console.print(f"{out}: {what}: {len(manifest['shards'])} shards, {manifest['episodes']} episodes, "
+                  f"{manifest['frames']} frames, {len(manifest['tasks'])} tasks")
+    if external and not external_allowed():
+        console.print(f"{out}: {external} of its shards are read-only references outside it: read it with "
+                      f"`raydata --allow-external-shards ...` or {ALLOW_EXTERNAL_ENV}=1 (docs/format.md)")
 
 
 @click.command()
@@ -32,6 +37,7 @@ def merge(inputs: tuple[str, ...], out: str, as_json: bool, storage_options: dic
     Tasks are joined by name. Shards with other cameras, image or patch size, distortion model,
     action/state dimensions or world frame are refused by name, as is an episode in two inputs.
     """
+    writes_to(out)
     _report(merge_datasets(list(inputs), out, storage_options), out, as_json, "merged")
 
 

@@ -54,7 +54,10 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
               help="Comma-separated: default, variant.")
 @click.option("--rays", type=NAMES, default="observed", show_default=True,
               help="observed: rays from the cameras the images come from; training: the ray ablation (Variant images, "
-                   "rays of the training cameras). --compare takes observed,training (adds the ablation column).")
+                   "rays of the training cameras); wrist-shuffle: moving (eye-in-hand) cameras get the rays of a "
+                   "random training frame; training-pose: static cameras get the rays of a random training pose "
+                   "(cannot detect ray use where static poses never varied in training: reported). --compare takes "
+                   "several, e.g. observed,training,wrist-shuffle,training-pose (one column each).")
 @perturb_range_options
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seed of placements, perturbations and policy noise.")
@@ -90,6 +93,10 @@ def eval_cmd(runs: tuple[Path, ...], checkpoint: Path | None, expert: bool, comp
 
     for t in task:
         get_task(t, need_expert=False)  # fail fast, before a model or robosuite loads
+    if device is not None:
+        from raydata.train.device import resolve_device
+
+        resolve_device(device)  # --compare would otherwise fail in each rollout worker
     ranges = perturb_ranges(azimuth, elevation, distance)
     if compare:
         if checkpoint is not None:
@@ -106,7 +113,8 @@ def eval_cmd(runs: tuple[Path, ...], checkpoint: Path | None, expert: bool, comp
     if len(task) != 1:
         raise click.UsageError("--task takes one task without --compare")
     if len(rays) != 1:
-        raise click.UsageError("--rays takes one mode without --compare (observed or training)")
+        raise click.UsageError("--rays takes one mode without --compare (observed, training, wrist-shuffle or "
+                               "training-pose)")
     if seeds is not None:
         raise click.UsageError("--seeds goes with --compare; use --seed")
     if expert == (checkpoint is not None):
@@ -195,11 +203,20 @@ def _single(checkpoint: Path | None, expert: bool, select: str, task: str, episo
             console.print(f"{Path(cand['checkpoint']).name}: {cand_rates}")
         console.print(f"selected {Path(str(ckpt)).name} (highest Default success; ties: the later epoch)")
     for c, s in report["conditions"].items():
-        note = " [rays of the training cameras]" if rays == "training" else ""
+        note = {"training": " [rays of the training cameras]",
+                "wrist-shuffle": " [wrist rays of random training frames]",
+                "training-pose": " [static rays of a random training pose]"}.get(rays, "")
         console.print(f"{task} {c:>7}: {s['successes']}/{s['episodes']} = {s['success_rate']:.0%} "
                       f"(mean {s['mean_steps']:.0f} steps){note}")
     if report["drop"] is not None:
         console.print(f"drop default - variant: {100 * report['drop']:+.1f} points")
+    probe = report.get("ray_probe") or {}
+    if rays in ("training", "training-pose") and probe.get("static_constant"):
+        console.print("[yellow]static rays were constant over the training store (std 0): this ablation cannot "
+                      "detect ray use[/]", markup=True)
+    if rays == "wrist-shuffle" and probe and not probe.get("moving"):
+        console.print("[yellow]no camera moved within a training episode: the wrist shuffle changed nothing[/]",
+                      markup=True)
     if "figure" in report:
         console.print(f"figure: {report['figure']}")
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from raydata.cli.common import console, print_json, progress_bar
+from raydata.cli.common import console, print_json, progress_bar, writes_to
 
 
 @click.command()
@@ -32,6 +32,7 @@ def export(store: str, fmt_name: str, out: Path, fps: int | None, vcodec: str | 
     diffusion_policy ReplayBuffer, with per-frame K and poses (docs/interop.md)."""
     if fmt_name != "lerobot-v3" and (fps is not None or vcodec is not None):
         raise click.UsageError(f"--fps and --vcodec apply to --format lerobot-v3 only, not {fmt_name}")
+    writes_to(out)
     with progress_bar(transient=True) as bar:
         task = bar.add_task("frames", total=None)
 
@@ -80,6 +81,7 @@ def sheet(store: str, episode: int, frames: int, out: Path, as_json: bool) -> No
     from raydata.viz import contact_sheet
 
     check_new_output(out, directory=False)
+    writes_to(out)
     formats = Figure().canvas.get_supported_filetypes()
     if out.suffix.lower().lstrip(".") not in formats:
         raise click.BadParameter(f"{out}: name an image file ending in one of "
@@ -110,6 +112,7 @@ def view(store: str, episode: int, out: Path, as_json: bool) -> None:
     from raydata.interop.rerun_view import write_rrd
 
     check_new_output(out, directory=False)
+    writes_to(out)
     with progress_bar(transient=True) as bar:
         task = bar.add_task("frames", total=None)
         summary = write_rrd(store, out, episode, on_progress=lambda d, t: bar.update(task, completed=d, total=t))

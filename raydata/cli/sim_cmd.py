@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
+from typing import Any
 
 import click
+from rich.markup import escape
 
 from raydata.cli.common import (
     NAMES,
@@ -20,6 +23,31 @@ from raydata.cli.common import (
     progress_bar,
     storage_options_option,
 )
+from raydata.errors import plural
+from raydata.sim.options import MAX_BASE_JITTER_M, MAX_PLACEMENT_RANGE_M
+
+
+def _base_jitter(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, float] | None:
+    """``--base-jitter X,Y`` (metres) -> ``(X, Y)``; checked against the same bounds as ``SceneVariation``."""
+    if value is None:
+        return None
+    try:
+        parts = tuple(float(p) for p in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not X,Y in metres (e.g. 0.15,0.05)", ctx, param) from None
+    if len(parts) != 2 or not all(math.isfinite(p) and 0.0 <= p <= MAX_BASE_JITTER_M for p in parts):
+        raise click.BadParameter(f"{value!r}: give two half-ranges X,Y in [0, {MAX_BASE_JITTER_M:g}] m "
+                                 "(e.g. 0.15,0.05)", ctx, param)
+    return parts[0], parts[1]
+
+
+def scene_variation(base_jitter: tuple[float, float] | None, placement_range: float | None) -> Any:
+    """The :class:`SceneVariation` of ``--base-jitter --placement-range``; ``None`` when neither is given."""
+    from raydata.sim.options import SceneVariation
+
+    if base_jitter is None and placement_range is None:
+        return None
+    return SceneVariation(base_jitter_m=base_jitter or (0.0, 0.0), placement_range_m=placement_range)
 
 
 @click.group()
@@ -43,6 +71,11 @@ def sim() -> None:
 @click.option("--perturb", is_flag=True,
               help="Orbit the static cameras per episode within --azimuth, --elevation, --distance.")
 @perturb_range_options
+@click.option("--base-jitter", callback=_base_jitter, metavar="X,Y",
+              help="Offset the robot base per episode, uniform within +-X, +-Y metres (RoboCasa: 0.15,0.05); the "
+                   "static cameras move with it and poses are stored in the scene-fixed 'table' frame.")
+@click.option("--placement-range", type=click.FloatRange(0.0, MAX_PLACEMENT_RANGE_M, min_open=True), metavar="M",
+              help="Place the objects uniformly within +-M metres in x and y [default: the task's, Lift +-0.03].")
 @click.option("--patch-size", type=POSITIVE, default=16, show_default=True, help="Ray-map patch size.")
 @click.option("--max-attempts", type=POSITIVE,
               help="Give up after this many attempts, earlier runs' included [default: 3 x episodes].")
@@ -50,14 +83,17 @@ def sim() -> None:
 @image_codec_options(with_camera_codecs=False)
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size: str, seed: int, hdf5: Path | None,
-            perturb: bool, azimuth: float, elevation: float, distance: float, patch_size: int,
+            perturb: bool, azimuth: float, elevation: float, distance: float,
+            base_jitter: tuple[float, float] | None, placement_range: float | None, patch_size: int,
             max_attempts: int | None, storage_options: dict, image_codec: str, jpeg_quality: int,
-            as_json: bool) -> None:
+            avif_quality: int, as_json: bool) -> None:
     """Run TASK's scripted expert (Lift, Stack, PickPlaceCan) and keep the successful demos.
 
     Resumable: rerun the same command after a crash or kill, or with a larger --episodes, and it
-    collects only what is missing. Prints the expert's success rate over all attempts of this task
-    and seed (earlier runs included); exits 1 if the store holds fewer than --episodes of its demos.
+    collects only what is missing. --base-jitter and --placement-range vary the scene per episode
+    (RoboCasa-style); --perturb then orbits the moved cameras. Prints the expert's success rate
+    over all attempts of this task and seed (earlier runs included); exits 1 if the store holds
+    fewer than --episodes of its demos.
     """
     from raydata.sim.collect import Attempt
     from raydata.sim.collect import collect as run_collect
@@ -77,13 +113,15 @@ def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size:
             if a.success:
                 bar.advance(tid)
             else:
-                bar.console.print(f"[yellow]attempt {a.index} failed[/] after {a.steps} steps", highlight=False)
+                bar.console.print(f"[yellow]attempt {a.index} failed[/] after {a.steps} steps", markup=True,
+                                  highlight=False)
 
         summary = run_collect(
             task, episodes, out, cameras=cameras or DEFAULT_CAMERAS, size=parse_size(size) or (128, 128),
             seed=seed, hdf5=hdf5, perturb=perturb_ranges(azimuth, elevation, distance) if perturb else None,
             patch_size=patch_size, max_attempts=max_attempts, on_attempt=on_attempt, on_start=on_start,
             storage_options=storage_options, image_codec=image_codec, jpeg_quality=jpeg_quality,
+            avif_quality=avif_quality, scene=scene_variation(base_jitter, placement_range),
         )
     d = summary.to_dict()
     if as_json:
@@ -94,8 +132,8 @@ def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size:
                       f"{d['expert_success_rate']:.0%} "
                       f"over {d['attempts']} attempts (all runs)" + (f"; HDF5: {hdf5}" if hdf5 else ""))
         if d["hdf5_missing"]:
-            console.print(f"[yellow]{hdf5} lacks {d['hdf5_missing']} of the store's demos "
-                          "(collected without --hdf5, or the file was replaced)[/]")
+            console.print(f"[yellow]{escape(str(hdf5))} lacks {d['hdf5_missing']} of the store's demos "
+                          "(collected without --hdf5, or the file was replaced)[/]", markup=True)
     sys.exit(0 if summary.stored >= episodes else 1)
 
 
@@ -109,7 +147,7 @@ def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size:
 @image_codec_options(with_camera_codecs=False)
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def demo(out_dir: Path, episodes: int, size: str, seed: int, image_codec: str, jpeg_quality: int,
-         as_json: bool) -> None:
+         avif_quality: int, as_json: bool) -> None:
     """The whole pipeline, no data needed: scripted Lift demos (agentview, sideview, eye-in-hand) ->
     store with K, per-frame poses and rays -> validation -> summary and contact sheet PNG."""
     from raydata.sim.demo import run_demo
@@ -118,13 +156,13 @@ def demo(out_dir: Path, episodes: int, size: str, seed: int, image_codec: str, j
         tid = bar.add_task("Lift demos", total=episodes)
         result = run_demo(out_dir, episodes=episodes, size=parse_size(size) or (128, 128), seed=seed,
                           on_attempt=lambda a: bar.advance(tid) if a.success else None,
-                          image_codec=image_codec, jpeg_quality=jpeg_quality)
+                          image_codec=image_codec, jpeg_quality=jpeg_quality, avif_quality=avif_quality)
     s = result.summary
     if as_json:
         print_json({**s, "problems": result.problems, "contact_sheet": str(result.contact_sheet),
                     "seconds": result.seconds})
     else:
-        console.print(f"[bold]raydata demo[/] ({result.seconds:.1f} s)")
+        console.print(f"[bold]raydata demo[/] ({result.seconds:.1f} s)", markup=True)
         console.print(f"  expert: {s['episodes']}/{s['attempts']} Lift attempts succeeded "
                       f"({s['expert_success_rate']:.0%})")
         console.print(f"  store:  {result.store}: {s['store_episodes']} episodes, {s['store_frames']} frames, "
@@ -133,8 +171,8 @@ def demo(out_dir: Path, episodes: int, size: str, seed: int, image_codec: str, j
             console.print(f"          {cam}: {info['height']}x{info['width']}, {info['mount']}, rays "
                           f"{info['height'] // info['patch_size']}x{info['width'] // info['patch_size']}x6")
         console.print(f"  hdf5:   {result.hdf5} (robomimic layout; `raydata convert` re-renders it)")
-        console.print("  validate: " + ("[green]valid[/]" if not result.problems else f"[red]{len(result.problems)} "
-                                                                                      "problems[/]"))
+        console.print("  validate: " + ("[green]valid[/]" if not result.problems
+                                        else f"[red]{plural(len(result.problems), 'problem')}[/]"), markup=True)
         for p in result.problems:
             console.print(f"    {p}", highlight=False)
         console.print(f"  contact sheet: {result.contact_sheet}")

@@ -10,10 +10,19 @@ from typing import Any
 import click
 from rich import box
 from rich.table import Table
+from rich.text import Text
 
-from raydata.cli.common import NAMES, console, joined_names, print_json, progress_bar, storage_options_option
-from raydata.dataset import open_store, recompute_dataset_rays, validate_any
-from raydata.errors import StoreError
+from raydata.cli.common import (
+    NAMES,
+    console,
+    joined_names,
+    print_json,
+    progress_bar,
+    storage_options_option,
+    writes_to,
+)
+from raydata.dataset import is_dataset, open_store, recompute_dataset_rays, validate_any, writable_shards
+from raydata.errors import StoreError, plural
 from raydata.store import format as fmt
 from raydata.store.validate import QUICK_UNITS
 
@@ -50,11 +59,13 @@ def describe_store(url: str, storage_options: dict[str, Any] | None = None) -> d
         cams[cam] = {
             "height": c.get("height"), "width": c.get("width"), "patch_size": c.get("patch_size"),
             "distortion_model": c.get("distortion_model", "none"), "calibrated": bool(c.get("calibrated")),
+            "calibration_status": fmt.calibration_label(c),
             "has_intrinsics": c.get("has_intrinsics"), "has_extrinsics": c.get("has_extrinsics"),
             "rays": ray_shape, "mount": c.get("mount"),
             "frame_id": c.get("frame_id"), "calibration": c.get("calibration") or {},
             "rgb_bytes": safe(functools.partial(stored_bytes, fmt.camera_array(cam, "rgb"))),
             "image_codec": c.get("image_codec", "raw"), "jpeg_quality": c.get("jpeg_quality"),
+            "avif_quality": c.get("avif_quality"),
         }
         # per committed frame, and against the decoded pixels (H x W x 3 bytes)
         stored, n = cams[cam]["rgb_bytes"], r.num_frames
@@ -76,6 +87,7 @@ def describe_store(url: str, storage_options: dict[str, Any] | None = None) -> d
                            "max": int(lengths.max())} if r.num_episodes else None,
         "fps": r.fps,
         "world_frame": r.info.get("world_frame"),
+        "world_frame_fixed_to": _world_frame_fixed_to(r.info),
         "tasks": r.tasks,
         "action_dim": action.get("dim"),
         "action_names": action.get("names"),
@@ -87,6 +99,20 @@ def describe_store(url: str, storage_options: dict[str, Any] | None = None) -> d
         "source": r.info.get("source", {}),
         "damaged": damaged,
     }
+
+
+def _world_frame_fixed_to(info: dict[str, Any]) -> str | None:
+    """What the world frame (of every ``cam_from_world`` and ray) is fixed to, where the store says:
+    ``"scene"`` for simulator stores whose robot base moved per episode, ``"robot base"`` for other
+    simulator stores (robot0_base), else ``None`` (not recorded)."""
+    raw = info.get("source")
+    source: dict[str, Any] = raw if isinstance(raw, dict) else {}
+    scene = source.get("scene_variation")
+    if isinstance(scene, dict) and isinstance(scene.get("world_frame_fixed_to"), str):
+        return str(scene["world_frame_fixed_to"])
+    if source.get("simulator") == "robosuite" and info.get("world_frame") == "robot0_base":
+        return "robot base"
+    return None
 
 
 def _listing(label: str, items: list[Any], width: int) -> str:
@@ -106,13 +132,9 @@ def _listing(label: str, items: list[Any], width: int) -> str:
 _LENS = {"rational_polynomial": "rational", "equidistant": "fisheye"}  # short names for the table
 
 
-def _calibration(c: dict[str, Any]) -> str:
-    calib = c["calibration"]
-    if calib:
-        rms = calib.get("reprojection_rms_px")
-        how = str(calib.get("method", "calibrated"))
-        return how + (f" {rms:.2g}px" if isinstance(rms, (int, float)) else "")
-    return "calibrated" if c["calibrated"] else "[yellow]uncalibrated[/]"
+def _calibration(c: dict[str, Any]) -> Text:
+    label = c["calibration_status"]  # fmt.calibration_label: the one wording of info, --json, convert, sheet
+    return Text(label, style="yellow" if label.startswith("uncalibrated") else "")
 
 
 @click.command()
@@ -129,14 +151,19 @@ def info(store: str, as_json: bool, storage_options: dict[str, Any]) -> None:
     size = f"{d['bytes_stored'] / 1e6:.1f} MB stored" if d["bytes_stored"] is not None else "size unknown"
     fps = f"fps {d['fps']:g}" if isinstance(d["fps"], (int, float)) else "fps irregular (timestamps only)"
     world = f"world frame {d['world_frame']}" if d["world_frame"] else "world frame not set"
-    console.print(f"[bold]{d['store']}[/]" + (f" (dataset of {d['shards']} shards)" if d["shards"] else ""),
+    if d["world_frame_fixed_to"]:
+        world += f" (poses and rays; fixed to the {d['world_frame_fixed_to']})"
+    console.print(Text(d["store"], style="bold") + (f" (dataset of {plural(d['shards'], 'shard')})"
+                                                    if d["shards"] else ""), highlight=False)
+    console.print(f"{d['format']} · {plural(d['episodes'], 'episode')} · {plural(d['frames'], 'frame')} · {size}",
                   highlight=False)
-    console.print(f"{d['format']} · {d['episodes']} episodes · {d['frames']} frames · {size}", highlight=False)
     console.print(f"{fps} · {world}", highlight=False)
     if d["episode_length"]:
         el = d["episode_length"]
         console.print(f"episode length {el['min']} / {el['mean']:.1f} / {el['max']} frames (min / mean / max)")
-    console.print(_listing(f"tasks ({len(d['tasks'])})", d["tasks"], width), highlight=False, markup=False)
+    # An episode converted without --task has the empty task: say so rather than print nothing.
+    tasks = [task if task else "(empty: no --task given)" for task in d["tasks"]]
+    console.print(_listing(f"tasks ({len(tasks)})", tasks, width), highlight=False, markup=False)
     console.print(_listing(f"action ({d['action_dim']})", d["action_names"] or ["unnamed"], width),
                   highlight=False, markup=False)
     for key, dim in sorted(d["state"].items()):
@@ -149,12 +176,15 @@ def info(store: str, as_json: bool, storage_options: dict[str, Any]) -> None:
         per_frame = f"{c['rgb_bytes_per_frame'] / 1e3:.1f} kB" if c["rgb_bytes_per_frame"] is not None else "?"
         table.add_row(cam, f"{c['height']}x{c['width']}/{c['patch_size']}",
                       _LENS.get(c["distortion_model"], c["distortion_model"]), _calibration(c), str(c["mount"] or "-"),
-                      f"{c['image_codec']}{c['jpeg_quality'] or ''} {per_frame}")  # e.g. jpeg90 12.3 kB
-    table.columns[0].no_wrap = True
+                      f"{c['image_codec']}{c['jpeg_quality'] or c['avif_quality'] or ''} {per_frame}")  # jpeg90 12.3 kB
+    # Names and `jpeg90 4.0 kB` stay on one line each; the lens and mount columns give way first.
+    for column in (0, 3, 5):
+        table.columns[column].no_wrap = True
     console.print(table)
     if d["damaged"]:
         more = f" (and {len(d['damaged']) - 1} more)" if len(d["damaged"]) > 1 else ""
-        console.print(f"[bold red]damaged:[/] {d['damaged'][0]}{more}; run `raydata validate`", highlight=False)
+        console.print(Text("damaged:", style="bold red") + f" {d['damaged'][0]}{more}; run `raydata validate`",
+                      highlight=False)
 
 
 @click.command()
@@ -189,9 +219,9 @@ def validate(store: str, no_rays: bool, quick: bool, as_json: bool, storage_opti
         for p in problems:
             click.echo(str(p), err=p.severity == "error")
         if errors:
-            click.echo(f"{store}: {len(errors)} errors{scope}", err=True)
+            click.echo(f"{store}: {plural(len(errors), 'error')}{scope}", err=True)
         else:
-            click.echo(f"{store}: valid" + (f" ({len(problems)} warnings)" if problems else "") + scope)
+            click.echo(f"{store}: valid" + (f" ({plural(len(problems), 'warning')})" if problems else "") + scope)
     sys.exit(1 if errors else 0)
 
 
@@ -208,10 +238,21 @@ def rays(store: str, patch_size: int | None, cameras: list[str] | None, as_json:
     """Recompute ray maps of STORE from its stored K and poses.
 
     Every argument is checked before anything is written. A local store changes in one atomic swap:
-    killed at any moment, it holds the old rays or the new ones (see docs/format.md).
+    killed at any moment, it holds the old rays or the new ones (see docs/format.md). A dataset's
+    shards outside it, and its references to other stores (merge, filter), are refused, never written.
     """
+    if is_dataset(store, storage_options):
+        writable_shards(store, storage_options)  # before opening: the refusal, not the opt-in to read, is the answer
     reader = open_store(store, storage_options)
     names = cameras or [c for c, v in reader.cameras.items() if v["calibrated"]]
+    if not names:
+        # Exiting 0 here once looked like success while no ray was written.
+        lacks = ", ".join(f"{c} (" + ", ".join(w for w, has in (("no K", v.get("has_intrinsics")),
+                                                              ("no pose", v.get("has_extrinsics"))) if not has) + ")"
+                          for c, v in reader.cameras.items()) or "none"
+        raise StoreError(f"{store}: no camera has both K and a pose, so there are no rays to recompute (cameras: "
+                         f"{lacks}); calibrate one first: raydata calibrate ... --store {store} --camera CAM")
+    writes_to(store)
     with progress_bar() as bar:
         task = bar.add_task("rays", total=reader.num_frames * len(names))
         done = recompute_dataset_rays(store, names, patch_size, progress=lambda n: bar.advance(task, n),
@@ -220,7 +261,7 @@ def rays(store: str, patch_size: int | None, cameras: list[str] | None, as_json:
         print_json({"store": store, "frames_recomputed": done})
         return
     for cam, n in done.items():
-        console.print(f"{cam}: {n} frames of rays recomputed")
+        console.print(f"{cam}: {plural(n, 'frame')} of rays recomputed", highlight=False)
 
 
 COMMANDS = [info, validate, rays]

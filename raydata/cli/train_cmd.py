@@ -54,7 +54,8 @@ def train_group() -> None:
 @click.option("--cameras", type=NAMES, default=None, help="Comma-separated cameras [default: all].")
 @click.option("--anchor-camera", default=None, help="Cross-view loss anchor [default: the eye-in-hand camera].")
 @click.option("--cos-weight", type=float, default=None,
-              help="Cross-view cosine loss weight (0 disables) [default: 0.01 for rayvit/rayvit-cls, 0 for rgb].")
+              help="Cross-view cosine loss weight (0 disables) [default: paper preset 0.01, but 0 for rgb (the "
+                   "paper's recipe, not a matched comparison); tiny preset 0 for every encoder].")
 @click.option("--cos-layer", type=int, default=None, help="1-based block for the cosine loss [default: 10].")
 @click.option("--workers", type=int, default=None, help="DataLoader workers.")
 @click.option("--cache", default=None, metavar="auto|off|DIR",
@@ -143,11 +144,17 @@ def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | Non
     apply_overrides(cfg, set_items)
     cfg.validate()
 
+    from raydata.train.device import resolve_device
+
+    resolve_device(cfg.run.device)
     if dry_run:
         from raydata.dataset import open_store
         from raydata.train.loop import build_model
+        from raydata.train.preflight import check_store
 
-        model, meta = build_model(cfg, open_store(store, storage_options, split=cfg.data.split))
+        reader = open_store(store, storage_options, split=cfg.data.split)
+        check_store(cfg, reader)  # what training would refuse, a dry run refuses too
+        model, meta = build_model(cfg, reader)
         report = {"config": cfg.to_dict(), "parameters": model.param_counts(),
                   "cameras": meta["cameras"], "anchor_camera": meta["anchor"], "image_size": meta["image_size"],
                   "backbone_weights": meta["weights_info"]}
@@ -202,7 +209,7 @@ def embed_tasks_cmd(store: str, clip_weights: str | None, model_name: str, stora
     else:
         emb = placeholder_embeddings(tasks)
         provenance = {"model": "placeholder: sha256-seeded unit vectors", "placeholder": True}
-        console_err.print("[yellow]no --clip weights: writing PLACEHOLDER task embeddings (not CLIP)[/]")
+        console_err.print("[yellow]no --clip weights: writing PLACEHOLDER task embeddings (not CLIP)[/]", markup=True)
     write_task_embeddings(store, emb, provenance, storage_options)
     if as_json:
         print_json({"store": store, "tasks": tasks, "shape": list(emb.shape), **provenance})

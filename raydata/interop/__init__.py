@@ -4,6 +4,7 @@ Each format module imports its libraries (pyarrow and PyAV for LeRobot, rerun-sd
 through :func:`raydata.optional.require_package` when used, so a core install still loads the CLI.
 """
 
+import contextlib
 import os
 import shutil
 import socket
@@ -11,6 +12,7 @@ import tempfile
 from pathlib import Path
 
 from raydata.errors import RaydataError
+from raydata.process import pid_alive
 
 
 class InteropError(RaydataError):
@@ -37,14 +39,24 @@ def partial_path(out: Path, *, directory: bool) -> Path:
     return Path(name)
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError):
-        return True
-    return True
+def discard_partial(tmp: Path) -> None:
+    """Remove a failed export's temporary directory once zarr's in-flight writes have ended.
+
+    When one chunk write fails (a full disk), zarr raises at once while the batch's other writes
+    still run on its event loop; removing the folder before they end lets them create it again.
+    """
+    import asyncio
+
+    from zarr.core.sync import sync
+
+    async def settle() -> None:
+        others = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+        if others:
+            await asyncio.wait(others, timeout=30)
+
+    with contextlib.suppress(Exception):  # no zarr loop yet, or it is shutting down: nothing in flight
+        sync(settle())
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 def remove_stale_partials(out: Path) -> list[Path]:
@@ -64,7 +76,7 @@ def remove_stale_partials(out: Path) -> list[Path]:
             continue
         owner, _, _random = entry.name[len(prefix):].rpartition("-")
         pid, _, where = owner.partition("@")
-        if where != host or not pid.isdigit() or _pid_alive(int(pid)):
+        if where != host or not pid.isdigit() or pid_alive(int(pid)):
             continue
         if entry.is_dir() and not entry.is_symlink():
             shutil.rmtree(entry, ignore_errors=True)
@@ -74,4 +86,4 @@ def remove_stale_partials(out: Path) -> list[Path]:
     return removed
 
 
-__all__ = ["InteropError", "partial_path", "remove_stale_partials"]
+__all__ = ["InteropError", "discard_partial", "partial_path", "remove_stale_partials"]

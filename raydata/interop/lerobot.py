@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from raydata.dataset import open_store
+from raydata.dataset import open_store, parse_episodes
 from raydata.geometry import xyz_quat_from_transform
 from raydata.inputs import check_new_output
 from raydata.interop import InteropError, partial_path
@@ -55,7 +55,6 @@ IMAGE_PREFIX = "observation.images."
 INTRINSICS_PREFIX = "camera_intrinsics."
 EXTRINSICS_PREFIX = "camera_extrinsics."
 TIMESTAMP_NS = "raydata.timestamp_ns"  # the store's clock, so an import restores it exactly
-TIMESTAMP_TOLERANCE_S = 1e-4  # LeRobot's default tolerance_s between a frame's timestamp and its video frame
 READ_BLOCK = 64  # frames read from the store at a time (one shard)
 INTRINSICS_NAMES = ["fx", "fy", "cx", "cy"]
 EXTRINSICS_NAMES = ["x", "y", "z", "qx", "qy", "qz", "qw"]
@@ -74,18 +73,14 @@ def chunk_file(n: int) -> tuple[int, int]:
     return n // CHUNKS_SIZE, n % CHUNKS_SIZE
 
 
-def parse_episodes(spec: str | None, total: int) -> list[int]:
-    """``"0,2,5-7"`` -> ``[0, 2, 5, 6, 7]`` (sorted, once each); ``None`` -> all. Out of range is refused."""
+def select_episodes(spec: str | None, total: int) -> list[int]:
+    """The episodes an export takes: ``"0,2,5-7"`` -> ``[0, 2, 5, 6, 7]`` (sorted, once each), ``None``
+    -> all ``total``. Parsed by :func:`raydata.dataset.parse_episodes`, which refuses out-of-range ones."""
     if not spec:
         return list(range(total))
-    from raydata.dataset import parse_episodes as parse
-
-    out = parse(spec, total)
+    out = parse_episodes(spec, total)
     if not out:
         raise InteropError(f"--episodes {spec!r}: selects no episode")
-    bad = [e for e in out if not 0 <= e < total]
-    if bad:
-        raise InteropError(f"--episodes {spec!r}: episodes {bad} are out of range (the store has 0..{total - 1})")
     return sorted(dict.fromkeys(out))
 
 
@@ -419,7 +414,7 @@ def export_lerobot(url: str | os.PathLike[str], out: str | os.PathLike[str], *, 
     if not reader.cameras:
         raise InteropError(f"{reader.url}: the store has no cameras; a LeRobot video dataset needs at least one")
     rate = export_fps(reader, fps)
-    selected = episodes if isinstance(episodes, list) else parse_episodes(episodes, reader.num_episodes)
+    selected = episodes if isinstance(episodes, list) else select_episodes(episodes, reader.num_episodes)
     if not selected:
         raise InteropError(f"{reader.url}: no episodes selected")
     codec, note = vid.pick_encoder(vcodec)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,8 +35,8 @@ import numpy as np
 
 from raydata.dataset import open_store
 from raydata.inputs import check_new_output
-from raydata.interop import InteropError, partial_path
-from raydata.interop.lerobot import _check_target, parse_episodes
+from raydata.interop import InteropError, discard_partial, partial_path
+from raydata.interop.lerobot import _check_target, select_episodes
 from raydata.jsonutil import plain
 from raydata.store import StoreReader
 from raydata.store import format as fmt
@@ -70,7 +69,7 @@ def _prepare(url: str | os.PathLike[str], out: Path, episodes: str | None) -> tu
     reader = open_store(str(url))
     if reader.num_episodes == 0:
         raise InteropError(f"{reader.url}: the store has no committed episodes to export")
-    return reader, parse_episodes(episodes, reader.num_episodes)
+    return reader, select_episodes(episodes, reader.num_episodes)
 
 
 def export_robomimic(url: str | os.PathLike[str], out: str | os.PathLike[str], *, episodes: str | None = None,
@@ -129,8 +128,10 @@ def export_robomimic(url: str | os.PathLike[str], out: str | os.PathLike[str], *
             data.attrs["raydata"] = json.dumps(plain(reader.info))
             f.create_group("mask").create_dataset("train", data=np.array(names, dtype="S"))
         os.replace(tmp, out)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):  # HDF5 names its temporary file: the user named ``out``
+            raise OSError(exc.errno, exc.strerror, str(out)) from None
         raise
     return {"out": str(out), "format": "robomimic", "episodes": len(selected), "frames": total}
 
@@ -182,6 +183,6 @@ def export_diffusion_policy(url: str | os.PathLike[str], out: str | os.PathLike[
             out.rmdir()
         os.replace(tmp, out)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        discard_partial(tmp)
         raise
     return {"out": str(out), "format": "diffusion-policy", "episodes": len(selected), "frames": N}

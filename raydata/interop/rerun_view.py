@@ -26,6 +26,7 @@ converters resolve TF into each camera's cam_from_world), so no other frames are
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -59,19 +60,39 @@ def _entity(name: str) -> str:
 
 def write_rrd(url: str | os.PathLike[str], out: str | os.PathLike[str], episode: int = 0,
               on_progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Write ``episode`` of the store at ``url`` to the rerun recording ``out``; returns a summary."""
+    """Write ``episode`` of the store at ``url`` to the rerun recording ``out``; returns a summary.
+
+    The recording is written beside ``out`` and renamed onto it when complete; a failed write (a
+    full disk) removes it, so neither ``out`` nor a partial file is left.
+    """
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.partial")
+    try:
+        return _write_rrd(url, out, tmp, episode, on_progress)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)
+        code = re.search(r"\(os error (\d+)\)", str(exc)) if isinstance(exc, RuntimeError) else None
+        if code:  # rerun reports the system's refusal as a RuntimeError: give it back as the OSError it was
+            raise OSError(int(code.group(1)), os.strerror(int(code.group(1))), str(out)) from None
+        if isinstance(exc, RuntimeError) and "writer" in str(exc).lower():
+            # rerun's file-writer thread stops on a failed write and says only that it stopped
+            raise InteropError(f"{out}: cannot write the recording: rerun's file writer stopped ({exc}); the disk "
+                               "may be full or the file not writable, write elsewhere with -o") from None
+        raise
+
+
+def _write_rrd(url: str | os.PathLike[str], out: Path, tmp: Path, episode: int,
+               on_progress: Callable[[int, int], None] | None) -> dict[str, Any]:
     require_package("rerun", "viz", "writing rerun recordings")  # one line naming the extra if absent
     import rerun as rr
 
     reader = open_store(str(url))
     if not 0 <= episode < reader.num_episodes:
         raise InteropError(f"{reader.url}: no episode {episode} (the store has {reader.num_episodes})")
-    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     start, stop = reader.episode_range(episode)
     n = stop - start
     rec = rr.RecordingStream("raydata", recording_id=f"{Path(reader.url).name}#episode_{episode}")
-    tmp = out.with_name(f".{out.name}.partial")
     rec.save(str(tmp))
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     world_frame = str(reader.info.get("world_frame") or "world")

@@ -16,14 +16,15 @@ from raydata.errors import StoreInputError
 from raydata.imageops import size_problem
 from raydata.sim.env import DEFAULT_CAMERAS, SimEnv
 from raydata.sim.errors import SimError
-from raydata.sim.frames import ROBOT_BASE
+from raydata.sim.frames import frame_from_world, frame_name
 from raydata.sim.hdf5 import RobomimicWriter
 from raydata.sim.modelxml import CameraSpec
+from raydata.sim.options import SceneVariation
 from raydata.sim.perturb import PerturbRanges
 from raydata.sim.record import EpisodeRecorder
 from raydata.sim.tasks import get_task
 from raydata.store import Episode, StoreLayout, StoreWriter
-from raydata.store.codecs import check_image_codec
+from raydata.store.codecs import check_avif_quality, check_image_codec
 
 SUCCESS_HOLD_STEPS = 5  # an attempt ends once the task has stayed solved this many control steps
 
@@ -139,6 +140,26 @@ def run_attempt(sim: SimEnv, seed: int, index: int, max_steps: int | None = None
     return Rollout(rec, np.asarray(actions), np.asarray(rewards), solved >= SUCCESS_HOLD_STEPS, rig.seconds)
 
 
+def collection_config(cameras: list[str] | tuple[str, ...], size: tuple[int, int], patch_size: int,
+                      max_steps: int | None, perturb: PerturbRanges | None, extra_cameras: list[CameraSpec] | None,
+                      scene: SceneVariation | None) -> dict[str, Any]:
+    """The settings recorded per series in ``source.collections``; a resumed series must match them."""
+    config: dict[str, Any] = {"cameras": list(cameras), "size": list(size), "patch_size": patch_size,
+                              "max_steps": max_steps, "perturb": perturb.config() if perturb else None,
+                              "extra_cameras": [repr(c) for c in extra_cameras or []]}
+    if scene is not None:  # only then: series collected before scene variation existed resume unchanged
+        config["scene"] = {"base_jitter_m": list(scene.base_jitter_m), "placement_range_m": scene.placement_range_m}
+    return config
+
+
+def scene_record(sim: SimEnv, scene: SceneVariation) -> dict[str, Any]:
+    """``source.scene_variation``: the ranges, and which frame the store's poses and rays are in."""
+    frame = frame_name(sim.rig.frame)
+    return {"base_jitter_m": list(scene.base_jitter_m), "placement_range_m": scene.placement_range_m,
+            "world_frame": frame, "world_frame_fixed_to": "scene" if sim.moves_base else "robot base",
+            "world_from_frame": np.linalg.inv(frame_from_world(sim.model, sim.data, sim.rig.frame)).tolist()}
+
+
 def series_id(task_name: str, seed: int) -> str:
     """The prefix of the source ids of one collection series; attempt ``k`` is ``<series>:attempt<k>``."""
     return f"sim:{task_name}:seed{seed}"
@@ -163,6 +184,8 @@ def collect(
     storage_options: dict[str, Any] | None = None,
     image_codec: str = "jpeg",
     jpeg_quality: int = 90,
+    scene: SceneVariation | None = None,
+    avif_quality: int = 60,
 ) -> CollectSummary:
     """Collect successful demos of ``task_name`` until the store ``out`` holds ``episodes`` of them
     from this ``(task, seed)`` series (and mirror them in ``hdf5``). Resumable: rerunning resumes.
@@ -176,27 +199,40 @@ def collect(
     demos not committed to the store are dropped (see :mod:`raydata.sim.hdf5`). ``on_start`` is
     called with the number of the series' demos already stored, ``on_attempt`` after each attempt.
     ``storage_options`` reach the store's filesystem (endpoint and credentials of an ``s3://`` store).
-    ``image_codec`` / ``jpeg_quality`` pick the store codec of new camera arrays (the HDF5 mirror
+    ``image_codec`` / ``jpeg_quality`` / ``avif_quality`` pick the store codec of new camera arrays (the HDF5 mirror
     keeps exact rendered pixels whatever the codec); a resumed store keeps its own.
+    ``scene`` varies the scene per episode (robot base offset with the static cameras attached,
+    wider object placement); with a base offset the store's world frame is the scene-fixed
+    :func:`raydata.sim.frames.scene_frame` (``table``) and each episode's offset is recorded in
+    ``source.base_offsets[<source id>]``.
     """
-    layout = StoreLayout(rgb_codec=check_image_codec(image_codec, jpeg_quality)[0], jpeg_quality=jpeg_quality)
+    layout = StoreLayout(rgb_codec=check_image_codec(image_codec, jpeg_quality)[0], jpeg_quality=jpeg_quality,
+                         avif_quality=check_avif_quality(avif_quality))
     problem = size_problem(tuple(size) if isinstance(size, (tuple, list)) else size, patch_size)
     if problem:
         raise SimError(problem)
     task = get_task(task_name)
     series = series_id(task.name, seed)
-    config = {"cameras": list(cameras), "size": list(size), "patch_size": patch_size, "max_steps": max_steps,
-              "perturb": vars(perturb) if perturb else None,
-              "extra_cameras": [repr(c) for c in extra_cameras or []]}
-    sim = SimEnv(task, cameras, size, seed=seed, extra_cameras=extra_cameras, perturb=perturb)
+    config = collection_config(cameras, size, patch_size, max_steps, perturb, extra_cameras, scene)
+    sim = SimEnv(task, cameras, size, seed=seed, extra_cameras=extra_cameras, perturb=perturb, scene=scene)
     summary = CollectSummary(task=task.name, store=str(out), hdf5=str(hdf5) if hdf5 else None)
     h5: RobomimicWriter | None = None
     try:
         source = {"simulator": "robosuite", "task": task.name, "seed": seed,
                   "world_from_base": sim.world_from_base().tolist(), "perturbations": {}}
-        with StoreWriter(out, fps=sim.control_freq, world_frame=ROBOT_BASE, source=source,
+        world_frame = frame_name(sim.rig.frame)
+        if scene is not None:
+            source["scene_variation"] = scene_record(sim, scene)
+        with StoreWriter(out, fps=sim.control_freq, world_frame=world_frame, source=source,
                          storage_options=storage_options, layout=layout) as writer:
             info = writer.info["source"]
+            stored_frame = writer.info.get("world_frame")
+            if stored_frame not in (None, world_frame):
+                raise StoreInputError(f"{out}: the store's poses are in frame {stored_frame!r}, this run's would be in "
+                                      f"{world_frame!r} (a moving robot base needs a scene-fixed frame); use another "
+                                      "store")
+            if scene is not None:
+                info.setdefault("scene_variation", source["scene_variation"])
             stored_config = info.setdefault("collections", {}).setdefault(series, config)
             if json.loads(json.dumps(stored_config)) != json.loads(json.dumps(config)):
                 raise StoreInputError(f"{out}: series {series} was collected with {stored_config}, this run asks for "
@@ -226,6 +262,11 @@ def collect(
                         # Keyed by source id (meta/episode_source), not position: written with the
                         # episode's attrs, so a crash before its commit leaves no misaligned entry.
                         info.setdefault("perturbations", {})[source_id] = perturbation
+                    extra_report: dict[str, Any] = {}
+                    if sim.moves_base:
+                        offset = [float(v) for v in sim.last_base_offset[:2]]
+                        info.setdefault("base_offsets", {})[source_id] = offset
+                        extra_report["base_offset"] = offset
                     if h5 is not None:  # before the store commit: a kill in between leaves an extra
                         # HDF5 demo, which the next open drops, never a store demo missing from it
                         obs = {k2: np.stack(v) for k2, v in rec.state.items()}
@@ -236,7 +277,7 @@ def collect(
                         frames=rec.frames(actions, sim.control_freq),
                         cameras=rec.camera_infos(patch_size, {n: {"perturbation": p} for n, p in perturbation.items()}),
                         task=task.instruction,
-                        report={"attempt": k, "perturbation": perturbation},
+                        report={"attempt": k, "perturbation": perturbation, **extra_report},
                     ))  # its commit writes the attrs, attempt record included
                     summary.frames += len(actions)
                 else:

@@ -32,7 +32,7 @@ class DemoResult:
 
 def run_demo(out_dir: str | Path, episodes: int = 2, size: tuple[int, int] = (128, 128), seed: int = 0,
              on_attempt: Callable[[Attempt], None] | None = None, image_codec: str = "jpeg",
-             jpeg_quality: int = 90) -> DemoResult:
+             jpeg_quality: int = 90, avif_quality: int = 60) -> DemoResult:
     from raydata.viz import contact_sheet
 
     t0 = time.perf_counter()
@@ -48,7 +48,8 @@ def run_demo(out_dir: str | Path, episodes: int = 2, size: tuple[int, int] = (12
         shutil.rmtree(store)  # the demo always starts afresh (another --size would not resume)
     hdf5.unlink(missing_ok=True)
     collected = collect("Lift", episodes, store, cameras=DEFAULT_CAMERAS, size=size, seed=seed, hdf5=hdf5,
-                        on_attempt=on_attempt, image_codec=image_codec, jpeg_quality=jpeg_quality)
+                        on_attempt=on_attempt, image_codec=image_codec, jpeg_quality=jpeg_quality,
+                        avif_quality=avif_quality)
     problems = [str(p) for p in validate_store(store)]
     reader = StoreReader(store)
     summary = {

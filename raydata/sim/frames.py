@@ -16,6 +16,10 @@ from raydata.sim.errors import SimError
 
 ROBOT_BASE = "robot0_base"  # robosuite's body name of the first robot's base (1.0 to 1.5)
 MUJOCO_WORLD = "mujoco_world"  # the world_frame name of poses in MuJoCo's own world (no body)
+#: Scene-fixed frames of stores whose robot base moves per episode, by preference: robosuite's table
+#: (TableArena: Lift, Stack; its body sits at the table's centre with MuJoCo's world axes), else the
+#: first bin (BinsArena: PickPlace).
+SCENE_FRAMES = ("table", "bin1")
 
 
 def frame_body(world_frame: str) -> str | None:
@@ -39,3 +43,11 @@ def world_from_body(model: mujoco.MjModel, data: mujoco.MjData, name: str) -> np
 def frame_from_world(model: mujoco.MjModel, data: mujoco.MjData, frame: str | None) -> np.ndarray:
     """``frame_from_world`` for a body name; identity for ``None`` (MuJoCo's world)."""
     return np.eye(4) if frame is None else invert_transform(world_from_body(model, data, frame))
+
+
+def scene_frame(model: mujoco.MjModel) -> str:
+    """The scene-fixed body (:data:`SCENE_FRAMES`) that stores with a moving robot base use as world frame."""
+    for name in SCENE_FRAMES:
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) >= 0:
+            return name
+    raise SimError(f"model has none of the scene bodies {', '.join(SCENE_FRAMES)} to use as a scene-fixed world frame")

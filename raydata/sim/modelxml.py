@@ -103,6 +103,18 @@ def set_camera_poses(xml: str, cameras: list[CameraSpec]) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+def set_body_positions(xml: str, positions: dict[str, ArrayLike]) -> str:
+    """``xml`` with the named bodies moved to the given positions (relative to their parents, metres)."""
+    root = _parse(xml)
+    by_name = {b.get("name"): b for b in root.iter("body")}
+    for name, pos in positions.items():
+        elem = by_name.get(name)
+        if elem is None:
+            raise SimError(f"model XML has no body {name!r}")
+        elem.set("pos", _fmt(pos))
+    return ET.tostring(root, encoding="unicode")
+
+
 def add_cameras(xml: str, cameras: list[CameraSpec]) -> str:
     """``xml`` with new world-fixed cameras in ``<worldbody>`` (poses are world poses)."""
     root = _parse(xml)

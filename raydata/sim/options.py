@@ -23,12 +23,15 @@ class PerturbRanges:
     """Half-widths of the uniform ranges: degrees, degrees, fraction of the distance.
 
     The defaults (azimuth ±20°, elevation ±10°, distance ±10 %) are the CLI defaults of
-    ``--azimuth --elevation --distance`` everywhere.
+    ``--azimuth --elevation --distance`` everywhere. ``azimuth_min_deg`` > 0 makes the azimuth a
+    held-out ring: ``|azimuth|`` uniform in ``[azimuth_min_deg, azimuth_deg]``, either sign (e.g.
+    train within ±20°, test on 20-30°).
     """
 
     azimuth_deg: float = 20.0
     elevation_deg: float = 10.0
     distance_frac: float = 0.10
+    azimuth_min_deg: float = 0.0
 
     def __post_init__(self) -> None:
         # Checked here, not at use: a bad range would otherwise fail per episode deep inside a run.
@@ -36,6 +39,64 @@ class PerturbRanges:
                                  ("distance", self.distance_frac, 0.99)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and 0.0 <= value <= top):
                 raise SimError(f"perturbation {name} half-range must be a number in [0, {top:g}], got {value!r}")
+        lo = self.azimuth_min_deg
+        if not (isinstance(lo, (int, float)) and math.isfinite(lo) and 0.0 <= lo <= self.azimuth_deg):
+            raise SimError(f"perturbation azimuth ring inner edge must be a number in [0, azimuth "
+                           f"{self.azimuth_deg:g}], got {lo!r}")
+
+    def config(self) -> dict[str, float]:
+        """The ranges as recorded with a collection; the ring's inner edge only where set, so series
+        recorded before it existed compare equal."""
+        d = dict(vars(self))
+        if not d["azimuth_min_deg"]:
+            del d["azimuth_min_deg"]
+        return d
+
+
+#: Largest accepted ``SceneVariation`` half-ranges (metres): beyond them the Panda leaves its reach or the table.
+MAX_BASE_JITTER_M = 0.3
+MAX_PLACEMENT_RANGE_M = 0.3
+
+
+@dataclass(frozen=True)
+class SceneVariation:
+    """Per-episode scene geometry changes, RoboCasa-style (``raydata sim collect --base-jitter --placement-range``).
+
+    ``base_jitter_m``: half-widths (x, y, metres) of a uniform offset of the robot base, drawn per
+    episode; the static cameras move rigidly with the base (RoboCasa mounts them on its mobile base).
+    ``placement_range_m``: half-width (metres) of the objects' uniform x/y placement on the table
+    (``None``: the task's own, ±3 cm for Lift). With base jitter, poses are stored in a scene-fixed
+    frame (:func:`raydata.sim.frames.scene_frame`), so the static cameras' rays differ per episode.
+    """
+
+    base_jitter_m: tuple[float, float] = (0.0, 0.0)
+    placement_range_m: float | None = None
+
+    def __post_init__(self) -> None:
+        jitter = tuple(self.base_jitter_m)
+        if len(jitter) != 2 or not all(_in_range(v, MAX_BASE_JITTER_M) for v in jitter):
+            raise SimError(f"base jitter must be two half-ranges x,y in [0, {MAX_BASE_JITTER_M:g}] m, got "
+                           f"{self.base_jitter_m!r}")
+        object.__setattr__(self, "base_jitter_m", (float(jitter[0]), float(jitter[1])))
+        if self.placement_range_m is not None and not (_in_range(self.placement_range_m, MAX_PLACEMENT_RANGE_M)
+                                                       and self.placement_range_m > 0):
+            raise SimError(f"placement range must be a half-width in (0, {MAX_PLACEMENT_RANGE_M:g}] m, got "
+                           f"{self.placement_range_m!r}")
+
+    @property
+    def moves_base(self) -> bool:
+        """Whether the base (and with it the static cameras) moves between episodes."""
+        return any(v > 0 for v in self.base_jitter_m)
+
+    def draw_base_offset(self, rng: np.random.Generator) -> np.ndarray:
+        """One episode's base offset (x, y, 0), metres, uniform within the half-ranges."""
+        x, y = self.base_jitter_m
+        return np.array([rng.uniform(-x, x), rng.uniform(-y, y), 0.0])
+
+
+def _in_range(value: object, top: float) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) \
+        and 0.0 <= value <= top
 
 
 @dataclass(frozen=True)
@@ -56,8 +117,13 @@ class Perturbation:
 
 
 def sample_perturbation(rng: np.random.Generator, ranges: PerturbRanges = PerturbRanges()) -> Perturbation:
+    if ranges.azimuth_min_deg > 0:
+        magnitude = rng.uniform(ranges.azimuth_min_deg, ranges.azimuth_deg)
+        azimuth = float(magnitude if rng.uniform() < 0.5 else -magnitude)
+    else:  # the draw of every store collected before rings existed: keep it bit for bit
+        azimuth = float(rng.uniform(-ranges.azimuth_deg, ranges.azimuth_deg))
     return Perturbation(
-        azimuth_deg=float(rng.uniform(-ranges.azimuth_deg, ranges.azimuth_deg)),
+        azimuth_deg=azimuth,
         elevation_deg=float(rng.uniform(-ranges.elevation_deg, ranges.elevation_deg)),
         distance_scale=float(1.0 + rng.uniform(-ranges.distance_frac, ranges.distance_frac)),
     )

@@ -6,10 +6,12 @@ chunk's array-to-bytes codec is one of
 - ``raydata.jpeg`` (``configuration: {quality, subsampling}``): each chunk is a baseline JPEG file
   (libjpeg-turbo through ``simplejpeg``, a 0.4 MB wheel, so a core install has it);
 - ``raydata.png`` (``configuration: {level}``): each chunk is a PNG file (OpenCV, already core);
+- ``raydata.avif`` (``configuration: {quality, speed, subsampling}``): each chunk is an AVIF file, one
+  AV1 intra frame (libavif through ``imagecodecs``, a 26 MB wheel: the ``avif`` extra);
 - zarr's own ``bytes`` codec followed by Blosc lz4 (``raw``: the exact pixels, today's default for
   non-camera sources).
 
-Importing this module registers both codecs with zarr, and raydata's package metadata declares
+Importing this module registers the image codecs with zarr, and raydata's package metadata declares
 them as ``zarr.codecs`` entry points, so plain ``zarr.open`` reads the arrays wherever raydata is
 installed. docs/format.md shows how to read them without raydata.
 
@@ -23,16 +25,19 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import struct
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zarr
 from zarr.abc.codec import ArrayBytesCodec
+from zarr.codecs import BloscCodec, ZstdCodec
 from zarr.core.buffer import Buffer, NDBuffer, default_buffer_prototype
 from zarr.core.common import JSON, parse_named_configuration
 
 from raydata.errors import StoreError, StoreInputError
+from raydata.limits import MAX_CHUNK_BYTES_ENV, max_chunk_bytes
 
 if TYPE_CHECKING:
     from typing import Self
@@ -40,7 +45,7 @@ if TYPE_CHECKING:
     from zarr.core.array_spec import ArraySpec
 
 #: ``--image-codec`` choices: the store codec of camera ``rgb`` arrays.
-IMAGE_CODECS = ("jpeg", "png", "raw")
+IMAGE_CODECS = ("jpeg", "png", "avif", "raw")
 #: JPEG quality default: 256x256 corpus camera frames at q90 are 14x smaller than their pixels at
 #: 43 dB PSNR (docs/format.md); q85 saves 20 % more bytes for 1.4 dB.
 DEFAULT_JPEG_QUALITY = 90
@@ -51,13 +56,18 @@ _SUBSAMPLINGS = ("444", "422", "420")
 
 
 def check_image_codec(codec: str, quality: int | None = None, where: str = "") -> tuple[str, int]:
-    """``(codec, jpeg quality)`` validated, or one :class:`StoreInputError` line naming the problem."""
+    """``(codec, jpeg quality)`` validated, or one :class:`StoreInputError` line naming the problem.
+
+    Writers call it before any work: ``avif`` without its package raises :class:`MissingDependencyError` here.
+    """
     prefix = f"{where}: " if where else ""
     if codec not in IMAGE_CODECS:
         raise StoreInputError(f"{prefix}unknown image codec {codec!r}; expected one of {', '.join(IMAGE_CODECS)}")
     q = DEFAULT_JPEG_QUALITY if quality is None else quality
     if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or not 1 <= q <= 100:
         raise StoreInputError(f"{prefix}JPEG quality must be an integer in 1..100, got {quality!r}")
+    if codec == "avif":
+        require_avif()
     return codec, int(q)
 
 
@@ -86,6 +96,116 @@ def _frame_shape(shape: tuple[int, ...], name: str) -> tuple[int, int, int]:
     return shape[-3], shape[-2], shape[-1]
 
 
+# -- sizes declared before decoding (decompression bombs) -------------------------------------------
+
+def check_declared_frame(codec: str, height: int, width: int, channels: int, out_shape: tuple[int, ...]) -> None:
+    """Refuse, before any decoder runs, an image chunk whose header declares another frame than the array's.
+
+    Decoders allocate what a file's header declares: a 0.4 MB PNG declaring 20000x20000 pixels takes
+    1.2 GB before any comparison with the array's chunk shape could refuse it. Every image codec's
+    ``decode_into`` therefore parses its header first (cheap, no pixel decoded) and calls this with
+    the declared height, width and channels and ``out.shape`` (H, W, C); only then decodes.
+    A new codec (e.g. ``raydata.avif``: the ``ispe`` box's width/height and the ``pixi`` box's
+    channel count, or the decoder's own header/info call such as ``avif.Decoder`` parse without
+    ``next_image``) does the same; see :func:`_png_header` and :func:`_jpeg_header` for the pattern.
+
+    Raises:
+        ValueError: one line ``codec: chunk declares a WxHxC image, the array's chunks are wxhxc``
+            (the store readers and ``validate`` add the array and frame).
+    """
+    h, w, c = (int(v) for v in out_shape[-3:])
+    if (int(height), int(width)) != (h, w) or not 1 <= int(channels) <= 4:
+        raise ValueError(f"{codec}: chunk declares a {width}x{height}x{channels} image, the array's frames are "
+                         f"{w}x{h}x{c} (a decompression bomb or a chunk of another array)")
+
+
+def _head(data: bytes | memoryview | np.ndarray, n: int) -> bytes:
+    """The first ``n`` bytes of an encoded chunk (any of the buffer types the readers hand over)."""
+    if isinstance(data, np.ndarray):
+        return data.reshape(-1).view(np.uint8)[:n].tobytes()
+    return bytes(data[:n])
+
+
+def _png_header(data: bytes | memoryview | np.ndarray) -> tuple[int, int, int]:
+    """(height, width, channels) from a PNG's signature and IHDR chunk (which the format puts first)."""
+    head = _head(data, 26)
+    if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[8:16] != b"\x00\x00\x00\x0dIHDR":
+        raise ValueError(f"{PNG_CODEC}: chunk is not a PNG file (no PNG signature and IHDR header)")
+    width, height = struct.unpack(">II", head[16:24])
+    channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(head[25], 0)  # by colour type; 0: not a PNG colour type
+    return height, width, channels
+
+
+def _jpeg_header(data: bytes | memoryview | np.ndarray) -> tuple[int, int, int]:
+    """(height, width, channels) from a JPEG's frame header, without decoding a pixel."""
+    try:
+        height, width, colorspace, _ = _simplejpeg().decode_jpeg_header(data)
+    except ValueError as exc:
+        raise ValueError(f"{JPEG_CODEC}: chunk is not a JPEG file ({exc})") from None
+    return height, width, {"Gray": 1, "CMYK": 4, "YCCK": 4}.get(colorspace, 3)
+
+
+def check_blosc_header(data: bytes | memoryview | np.ndarray, most: int, exact: int | None = None) -> None:
+    """Refuse a Blosc chunk whose header (its bytes 4-7: ``nbytes``) declares more than ``most`` bytes,
+    or other than ``exact``; Blosc allocates that many before inflating."""
+    head = _head(data, 16)
+    if len(head) < 16:
+        raise ValueError("blosc: chunk is shorter than a Blosc header")
+    (nbytes,) = struct.unpack_from("<I", head, 4)
+    if nbytes > most or (exact is not None and nbytes != exact):
+        want = f"{exact:,}" if exact is not None else f"at most {most:,}"
+        raise ValueError(f"blosc: chunk declares {nbytes:,} bytes, its chunk holds {want} (a decompression bomb "
+                         f"or a chunk of another array; {MAX_CHUNK_BYTES_ENV} raises the limit)")
+
+
+def _chunk_nbytes(spec: ArraySpec) -> int | None:
+    """Bytes of one decoded chunk of ``spec``; None for variable-size items (strings)."""
+    try:
+        itemsize = int(np.dtype(spec.dtype.to_native_dtype()).itemsize)
+    except (TypeError, AttributeError):
+        return None
+    if itemsize == 0 or np.dtype(spec.dtype.to_native_dtype()).kind in "OUSTV":
+        return None
+    return int(np.prod(spec.shape, dtype=np.int64)) * itemsize
+
+
+def _bytes_bound(spec: ArraySpec) -> int:
+    """The most bytes a bytes-to-bytes codec of a chunk of ``spec`` may inflate to: the decoded chunk
+    (plus what an image encoder may add over raw pixels), and never more than the global limit."""
+    limit = max_chunk_bytes(StoreInputError)
+    n = _chunk_nbytes(spec)
+    return limit if n is None else min(limit, n + n // 16 + 4096)
+
+
+class BoundedBloscCodec(BloscCodec):
+    """zarr's ``blosc`` codec, which first checks the size the chunk's Blosc header declares against
+    the array's chunk shape (zarr and numcodecs allocate it unchecked)."""
+
+    async def _decode_single(self, chunk_bytes: Buffer, chunk_spec: ArraySpec) -> Buffer:
+        check_blosc_header(chunk_bytes.as_numpy_array(), _bytes_bound(chunk_spec))
+        return await super()._decode_single(chunk_bytes, chunk_spec)
+
+
+class BoundedZstdCodec(ZstdCodec):
+    """zarr's ``zstd`` codec, which first checks the content size the frame header declares against
+    the array's chunk shape; a frame that declares none would inflate without bound and is refused."""
+
+    async def _decode_single(self, chunk_bytes: Buffer, chunk_spec: ArraySpec) -> Buffer:
+        import zstandard  # numcodecs' zstd needs no import here; zstandard parses headers only
+
+        data = chunk_bytes.as_numpy_array()
+        try:
+            size = zstandard.frame_content_size(_head(data, 18))
+        except zstandard.ZstdError as exc:
+            raise ValueError(f"zstd: chunk is not a zstd frame ({exc})") from None
+        most = _bytes_bound(chunk_spec)
+        if size < 0 or size > most:
+            declared = "no size" if size < 0 else f"{size:,} bytes"
+            raise ValueError(f"zstd: chunk declares {declared}, its chunk holds at most {most:,} (a decompression "
+                             f"bomb or a chunk of another array; {MAX_CHUNK_BYTES_ENV} raises the limit)")
+        return await super()._decode_single(chunk_bytes, chunk_spec)
+
+
 class _ImageCodec(ArrayBytesCodec):
     """One uint8 frame per chunk <-> one image file."""
 
@@ -105,7 +225,11 @@ class _ImageCodec(ArrayBytesCodec):
         raise NotImplementedError  # variable size: sharding stores each chunk's length in its index
 
     def decode_into(self, data: bytes | memoryview | np.ndarray, out: np.ndarray) -> None:
-        """Decode one encoded frame into ``out`` (H, W, C) uint8, C-contiguous."""
+        """Decode one encoded frame into ``out`` (H, W, C) uint8, C-contiguous.
+
+        Implementations parse the header first and call :func:`check_declared_frame` before decoding
+        (the chunk is untrusted input: a header may declare any size).
+        """
         raise NotImplementedError
 
     def encode_frame(self, frame: np.ndarray) -> bytes:
@@ -154,6 +278,7 @@ class JpegCodec(_ImageCodec):
     def decode_into(self, data: bytes | memoryview | np.ndarray, out: np.ndarray) -> None:
         sj = _simplejpeg()
         buf = np.ascontiguousarray(data).data if isinstance(data, np.ndarray) else data
+        check_declared_frame(JPEG_CODEC, *_jpeg_header(buf), out.shape)
         got = sj.decode_jpeg(buf, colorspace="GRAY" if out.shape[-1] == 1 else "RGB", buffer=out)
         if got.shape[:2] != out.shape[:2]:
             raise ValueError(f"{JPEG_CODEC}: frame is {got.shape[1]}x{got.shape[0]}, the array's "
@@ -187,28 +312,184 @@ class PngCodec(_ImageCodec):
     def decode_into(self, data: bytes | memoryview | np.ndarray, out: np.ndarray) -> None:
         cv2 = _cv2()
         flag = cv2.IMREAD_GRAYSCALE if out.shape[-1] == 1 else cv2.IMREAD_COLOR_RGB
+        # The header first: OpenCV decodes whatever size it declares (and any format it recognises).
+        check_declared_frame(PNG_CODEC, *_png_header(data), out.shape)
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
         if img is None or img.shape[:2] != out.shape[:2]:
             raise ValueError(f"{PNG_CODEC}: chunk is not a {out.shape[1]}x{out.shape[0]} PNG frame")
         out[...] = img.reshape(out.shape)
 
 
+#: ``--avif-quality`` default (libavif's 0..100 scale): on 128x128 robosuite frames 1.0x a LeRobot
+#: AV1 video's bytes at a higher PSNR, every frame still one file (docs/format.md).
+DEFAULT_AVIF_QUALITY = 60
+#: libavif encoder speed (0 slowest .. 10 fastest), libavif's own default: speed 8 encodes ~2.4x
+#: faster but loses 0.8 dB at the same bytes on 128x128 frames (docs/format.md).
+DEFAULT_AVIF_SPEED = 6
+AVIF_CODEC = "raydata.avif"
+_AVIF_SUBSAMPLINGS = ("420", "444")
+
+
+def check_avif_quality(quality: int | None, where: str = "") -> int:
+    """AVIF quality (0..100) validated, or one :class:`StoreInputError` line naming the problem."""
+    q = DEFAULT_AVIF_QUALITY if quality is None else quality
+    if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or not 0 <= q <= 100:
+        prefix = f"{where}: " if where else ""
+        raise StoreInputError(f"{prefix}AVIF quality must be an integer in 0..100, got {quality!r}")
+    return int(q)
+
+
+def require_avif() -> Any:
+    """imagecodecs with its AVIF codec (libavif: aom encoder, dav1d decoder), or one line naming the extra.
+
+    Shorter than :func:`raydata.optional.require_package`'s line: a reader quotes it inside its own
+    line naming the array and frames, which keeps 120 characters of a cause.
+    """
+    from raydata.errors import MissingDependencyError
+
+    ic: Any
+    try:
+        import imagecodecs as ic
+    except ImportError:
+        ic = None
+    if ic is None or not ic.AVIF.available:
+        raise MissingDependencyError("an avif camera array needs imagecodecs (with AVIF): install the raydata[avif] "
+                                     "extra")
+    return ic
+
+
+def _isobmff_boxes(buf: memoryview, start: int, end: int) -> list[tuple[bytes, int, int]]:
+    """``(type, payload start, box end)`` of the boxes in ``buf[start:end]`` (ISO BMFF, AVIF's container)."""
+    boxes = []
+    pos = start
+    while pos + 8 <= end:
+        size, kind = struct.unpack_from(">I4s", buf, pos)
+        head = 8
+        if size == 1 and pos + 16 <= end:
+            (size,) = struct.unpack_from(">Q", buf, pos + 8)
+            head = 16
+        elif size == 0:
+            size = end - pos
+        if size < head or pos + size > end:
+            raise ValueError(f"{AVIF_CODEC}: chunk is not an AVIF file (box {kind!r} overruns the chunk)")
+        boxes.append((kind, pos + head, pos + size))
+        pos += size
+    return boxes
+
+
+def _avif_header(data: bytes | memoryview | np.ndarray) -> tuple[int, int, int]:
+    """(height, width, channels) an AVIF file declares (its ``ispe`` and ``pixi`` item properties),
+    without decoding a pixel. Of several ``ispe`` (an alpha plane, a grid) the largest is returned,
+    so any image larger than the array's frame is refused; an image sequence (``moov``) is refused."""
+    buf = np.ascontiguousarray(data).data.cast("B") if isinstance(data, np.ndarray) else memoryview(data).cast("B")
+    top = _isobmff_boxes(buf, 0, len(buf))
+    kinds = [k for k, _, _ in top]
+    if not top or kinds[0] != b"ftyp" or b"avif" not in bytes(buf[top[0][1]:top[0][2]]) or b"moov" in kinds:
+        raise ValueError(f"{AVIF_CODEC}: chunk is not a single-image AVIF file")
+    sizes: list[tuple[int, int]] = []
+    channels = 3
+    for kind, a, b in top:
+        if kind != b"meta":
+            continue
+        for k1, a1, b1 in _isobmff_boxes(buf, a + 4, b):  # meta is a full box: 4 bytes of version and flags
+            if k1 != b"iprp":
+                continue
+            for k2, a2, b2 in _isobmff_boxes(buf, a1, b1):
+                if k2 != b"ipco":
+                    continue
+                for k3, a3, b3 in _isobmff_boxes(buf, a2, b2):
+                    if k3 == b"ispe" and b3 - a3 >= 12:
+                        w, h = struct.unpack_from(">II", buf, a3 + 4)
+                        sizes.append((h, w))
+                    elif k3 == b"pixi" and b3 - a3 >= 5:
+                        channels = buf[a3 + 4]
+    if not sizes:
+        raise ValueError(f"{AVIF_CODEC}: chunk is not an AVIF file (no image size property)")
+    h, w = max(sizes, key=lambda hw: hw[0] * hw[1])
+    return h, w, channels
+
+
+@dataclass(frozen=True)
+class AvifCodec(_ImageCodec):
+    """``raydata.avif``: each chunk is one AVIF file, a single AV1 intra frame (YUV 4:2:0 or 4:4:4),
+    through imagecodecs' libavif (aom encoder, dav1d decoder).
+
+    Grey frames (C = 1) are stored as RGB with equal channels (a few bytes more than 4:0:0 would
+    take: the chroma planes are flat) because imagecodecs encodes 4:0:0 losslessly whatever the quality.
+    """
+
+    quality: int = DEFAULT_AVIF_QUALITY
+    speed: int = DEFAULT_AVIF_SPEED
+    subsampling: str = "420"
+    codec_name = AVIF_CODEC
+
+    def __init__(self, *, quality: int = DEFAULT_AVIF_QUALITY, speed: int = DEFAULT_AVIF_SPEED,
+                 subsampling: str = "420") -> None:
+        check_avif_quality(quality, AVIF_CODEC)
+        if isinstance(speed, bool) or not isinstance(speed, int) or not 0 <= speed <= 10:
+            raise ValueError(f"{AVIF_CODEC}: speed must be an integer in 0..10, got {speed!r}")
+        if subsampling not in _AVIF_SUBSAMPLINGS:
+            raise ValueError(f"{AVIF_CODEC}: subsampling must be one of {_AVIF_SUBSAMPLINGS}, got {subsampling!r}")
+        object.__setattr__(self, "quality", int(quality))
+        object.__setattr__(self, "speed", speed)
+        object.__setattr__(self, "subsampling", subsampling)
+
+    def to_dict(self) -> dict[str, JSON]:
+        return {"name": AVIF_CODEC,
+                "configuration": {"quality": self.quality, "speed": self.speed, "subsampling": self.subsampling}}
+
+    def encode_frame(self, frame: np.ndarray) -> bytes:
+        ic = require_avif()
+        rgb = np.repeat(frame, 3, axis=-1) if frame.shape[-1] == 1 else frame
+        pixel_format = ic.AVIF.PIXEL_FORMAT.YUV420 if self.subsampling == "420" else ic.AVIF.PIXEL_FORMAT.YUV444
+        # one thread: a frame this small gains nothing from more, and conversion runs one encoder per core
+        encoded: bytes = ic.avif_encode(rgb, level=self.quality, speed=self.speed, pixelformat=pixel_format,
+                                        numthreads=1)
+        return encoded
+
+    def decode_into(self, data: bytes | memoryview | np.ndarray, out: np.ndarray) -> None:
+        ic = require_avif()
+        h, w, c = _avif_header(data)
+        check_declared_frame(AVIF_CODEC, h, w, c, out.shape)
+        if c != 3:  # raydata writes RGB only (grey as equal channels): anything else is another writer's file
+            raise ValueError(f"{AVIF_CODEC}: chunk declares {c} channels, raydata's AVIF frames have 3")
+        rgb = out if out.shape[-1] == 3 else np.empty(out.shape[:-1] + (3,), np.uint8)
+        try:
+            ic.avif_decode(data, numthreads=1, out=rgb)
+        except (RuntimeError, ValueError) as exc:  # imagecodecs.AvifError is a RuntimeError
+            raise ValueError(f"{AVIF_CODEC}: chunk does not decode as a {w}x{h} RGB AVIF frame ({exc})") from None
+        if rgb is not out:
+            out[..., 0] = rgb[..., 1]  # green carries most of the luma; the channels are equal up to rounding
+
+
 def register_codecs() -> None:
-    """Register ``raydata.jpeg`` and ``raydata.png`` with zarr (also done on import of this module)."""
+    """Register ``raydata.jpeg``, ``raydata.png`` and ``raydata.avif`` with zarr (also done on import of
+    this module), and make zarr read ``blosc`` and ``zstd`` chunks through :class:`BoundedBloscCodec` and
+    :class:`BoundedZstdCodec` (the same formats; their declared sizes checked before inflating)."""
     zarr.registry.register_codec(JPEG_CODEC, JpegCodec)
     zarr.registry.register_codec(PNG_CODEC, PngCodec)
+    zarr.registry.register_codec(AVIF_CODEC, AvifCodec)
+    for name, cls in (("blosc", BoundedBloscCodec), ("zstd", BoundedZstdCodec)):
+        zarr.registry.register_codec(name, cls)
+        zarr.config.set({f"codecs.{name}": f"{cls.__module__}.{cls.__qualname__}"})
 
 
 register_codecs()
 
 
-def image_serializer(codec: str, quality: int | None = None) -> ArrayBytesCodec | None:
-    """The inner-chunk array-to-bytes codec of ``codec``; None for ``raw`` (zarr's ``bytes``)."""
+def image_serializer(codec: str, quality: int | None = None,
+                     avif_quality: int | None = None) -> ArrayBytesCodec | None:
+    """The inner-chunk array-to-bytes codec of ``codec``; None for ``raw`` (zarr's ``bytes``).
+
+    ``quality`` is JPEG's, ``avif_quality`` AVIF's (their scales differ).
+    """
     codec, q = check_image_codec(codec, quality)
     if codec == "jpeg":
         return JpegCodec(quality=q)
     if codec == "png":
         return PngCodec()
+    if codec == "avif":
+        return AvifCodec(quality=check_avif_quality(avif_quality))
     return None
 
 
@@ -230,17 +511,20 @@ def _inner_codecs(array: zarr.Array[Any]) -> tuple[Any, ...]:
 
 
 def array_codec(array: zarr.Array[Any]) -> dict[str, Any]:
-    """``{"image_codec": "jpeg"|"png"|"raw", "jpeg_quality": q (jpeg only)}`` from the array's metadata."""
+    """``{"image_codec": "jpeg"|"png"|"avif"|"raw", "jpeg_quality"|"avif_quality": q (jpeg / avif only)}``
+    from the array's metadata."""
     inner = _inner_codecs(array)
     first = next((c for c in inner if isinstance(c, ArrayBytesCodec)), None)
     if isinstance(first, JpegCodec):
         return {"image_codec": "jpeg", "jpeg_quality": first.quality}
     if isinstance(first, PngCodec):
         return {"image_codec": "png"}
+    if isinstance(first, AvifCodec):
+        return {"image_codec": "avif", "avif_quality": first.quality}
     return {"image_codec": "raw"}
 
 
-_CODEC_PACKAGES = {JPEG_CODEC: "simplejpeg", PNG_CODEC: "opencv-python-headless"}
+_CODEC_PACKAGES = {JPEG_CODEC: "simplejpeg", PNG_CODEC: "opencv-python-headless", AVIF_CODEC: "imagecodecs"}
 
 
 def unknown_codec_message(exc: BaseException) -> str | None:
@@ -306,7 +590,7 @@ class FrameBatchReader:
                 or not isinstance(index_codecs[1], Crc32cCodec)):
             return
         inner = tuple(sharding.codecs)
-        if not inner or not isinstance(inner[0], (JpegCodec, PngCodec, BytesCodec)):
+        if not inner or not isinstance(inner[0], (_ImageCodec, BytesCodec)):
             return
         if isinstance(inner[0], BytesCodec) and self.dtype.itemsize > 1 and inner[0].endian is not None \
                 and inner[0].endian.value != ("little" if self.dtype.byteorder in "<=|" else "big"):
@@ -410,7 +694,7 @@ class FrameBatchReader:
 
     # decoding -------------------------------------------------------------------------------
     def _decode(self, data: bytes | memoryview, out: np.ndarray) -> None:
-        image = isinstance(self._serializer, (JpegCodec, PngCodec))
+        image = isinstance(self._serializer, _ImageCodec)
         steps = self._bytes_codecs[::-1]  # undo the last-applied codec first
         for n, step in enumerate(steps):
             if step == "crc32c":
@@ -422,10 +706,12 @@ class FrameBatchReader:
                 from numcodecs import blosc
 
                 if n == len(steps) - 1 and not image:
+                    check_blosc_header(data, out.nbytes, exact=out.nbytes)
                     blosc.decompress(data, out)  # raw pixels straight into the batch slot
                     return
+                check_blosc_header(data, min(max_chunk_bytes(StoreInputError), out.nbytes + out.nbytes // 16 + 4096))
                 data = blosc.decompress(data)
-        if isinstance(self._serializer, (JpegCodec, PngCodec)):
+        if isinstance(self._serializer, _ImageCodec):
             self._serializer.decode_into(data, out)
         else:
             out[...] = np.frombuffer(data, dtype=self.dtype).reshape(out.shape)
@@ -461,7 +747,10 @@ class FrameBatchReader:
                 datas[k] = data
         for k, chunk in enumerate(datas):
             if chunk is not None:
-                self._decode(chunk, out[k])
+                try:
+                    self._decode(chunk, out[k])
+                except ValueError as exc:  # a header or decoder refusing the chunk: name the frame
+                    raise StoreError(f"{self.array.path}: frame {int(idx[k])}: chunk does not decode: {exc}") from None
         return out
 
     def _read_shard(self, shard: int, ranges: list[tuple[int, int]], keep: bool) -> list[bytes]:
@@ -513,12 +802,16 @@ class FrameBatchReader:
 
 
 __all__ = [
+    "DEFAULT_AVIF_QUALITY",
     "DEFAULT_JPEG_QUALITY",
     "IMAGE_CODECS",
+    "AvifCodec",
     "FrameBatchReader",
     "JpegCodec",
     "PngCodec",
     "array_codec",
+    "check_avif_quality",
+    "require_avif",
     "check_image_codec",
     "image_serializer",
     "register_codecs",

@@ -64,6 +64,9 @@ class Episode:
     ``world_frame`` names the frame its poses map from; all episodes of a store must agree.
     ``action_names`` / ``state_names`` name the dimensions of ``action`` and of each ``state`` key
     (joint names, ``x y z qx qy qz qw``); the store records them with the first episode that has them.
+    ``fps`` is the source's frame rate when its frames are on a uniform clock (a LeRobot dataset, a
+    simulator's control rate): the first episode of a store opened without ``fps`` records it, and an
+    episode at another rate makes the store's ``fps`` null (irregular).
     """
 
     source_id: str
@@ -74,31 +77,4 @@ class Episode:
     world_frame: str | None = None
     action_names: list[str] | None = None
     state_names: dict[str, list[str]] = field(default_factory=dict)
-
-
-def concatenate_frames(batches: list[Frames]) -> Frames:
-    """One batch from consecutive batches (camera K/pose broadcast per batch are expanded)."""
-    if not batches:
-        raise ValueError("no frame batches to concatenate")
-    first = batches[0]
-
-    def cat(get: Any) -> np.ndarray | None:
-        parts = [get(b) for b in batches]
-        if parts[0] is None:
-            return None
-        return np.concatenate([np.broadcast_to(p, (len(b),) + np.shape(p)[-2:]) if np.ndim(p) == 2 else p
-                               for p, b in zip(parts, batches, strict=True)])
-
-    return Frames(
-        timestamp=np.concatenate([b.timestamp for b in batches]),
-        action=np.concatenate([b.action for b in batches]),
-        state={k: np.concatenate([b.state[k] for b in batches]) for k in first.state},
-        cameras={
-            cam: CameraFrames(
-                rgb=np.concatenate([b.cameras[cam].rgb for b in batches]),
-                intrinsics=cat(lambda b, c=cam: b.cameras[c].intrinsics),
-                cam_from_world=cat(lambda b, c=cam: b.cameras[c].cam_from_world),
-            )
-            for cam in first.cameras
-        },
-    )
+    fps: float | None = None

@@ -9,6 +9,7 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from zarr.abc.codec import BytesBytesCodec
 from zarr.codecs import BloscCname, BloscCodec, Crc32cCodec, ZstdCodec
 
@@ -40,6 +41,29 @@ CONVENTIONS = {
 }
 
 
+#: Step compact rays are rounded to (a power of two, so the rounded values are exact float32): an
+#: error of at most half of it, 3.05e-5, against :func:`raydata.geometry.patch_rays`. Recorded in each
+#: rays array's own attributes (``attributes["raydata"]["quantum"]``); absent there: exact rays.
+RAY_QUANTUM = 2.0**-14
+RAY_ATTRS_KEY = "raydata"
+
+
+def quantize_rays(rays: np.ndarray, quantum: float | None) -> np.ndarray:
+    """``rays`` rounded to multiples of ``quantum`` (float32), or unchanged for ``None``/0 (exact rays)."""
+    if not quantum:
+        return rays
+    return (np.round(np.asarray(rays, dtype=np.float64) / quantum) * quantum).astype(np.float32)
+
+
+def ray_quantum(array: Any) -> float | None:
+    """The rounding step recorded in a rays array's attributes, or None (exact float32 rays)."""
+    try:
+        q = dict(array.attrs).get(RAY_ATTRS_KEY, {}).get("quantum")
+    except (AttributeError, TypeError):  # not a zarr array, or attributes that are not a mapping
+        return None
+    return float(q) if isinstance(q, (int, float)) and not isinstance(q, bool) and q > 0 else None
+
+
 def camera_array(camera: str, name: str) -> str:
     return f"{CAMERAS_GROUP}/{camera}/{name}"
 
@@ -67,6 +91,42 @@ def name_problem(name: object) -> str | None:
     return f"{name!r} is not a valid name (a letter or digit, then letters, digits, '_', '-', '.'; at most 128)"
 
 
+def uncalibrated_reason(has_intrinsics: bool, has_extrinsics: bool) -> str | None:
+    """``None`` for a calibrated camera (K and a pose: it has rays), else what it lacks, e.g.
+    ``"uncalibrated (no pose)"``. The one decision behind every "calibrated" a command prints.
+
+    >>> uncalibrated_reason(True, True), uncalibrated_reason(True, False), uncalibrated_reason(False, False)
+    (None, 'uncalibrated (no pose)', 'uncalibrated (no K, no pose)')
+    """
+    missing = [what for what, have in (("no K", has_intrinsics), ("no pose", has_extrinsics)) if not have]
+    return f"uncalibrated ({', '.join(missing)})" if missing else None
+
+
+def calibration_label(camera: dict[str, Any]) -> str:
+    """A stored camera's calibration in a few words: ``uncalibrated (no pose)``, else its method and
+    residual from the provenance (``apriltag 0.31px``), else ``calibrated``.
+
+    ``camera`` is the camera's entry of the store attrs (``has_intrinsics``, ``has_extrinsics``,
+    ``calibration``); a store without the ``has_*`` flags falls back to its ``calibrated`` flag.
+
+    >>> calibration_label({"has_intrinsics": True, "has_extrinsics": False, "calibration": {"intrinsics": "x"}})
+    'uncalibrated (no pose)'
+    >>> calibration_label({"has_intrinsics": True, "has_extrinsics": True,
+    ...                    "calibration": {"method": "apriltag", "reprojection_rms_px": 0.314}})
+    'apriltag 0.31px'
+    """
+    flag = bool(camera.get("calibrated"))
+    has_k, has_pose = camera.get("has_intrinsics"), camera.get("has_extrinsics")
+    reason = uncalibrated_reason(flag if has_k is None else bool(has_k), flag if has_pose is None else bool(has_pose))
+    if reason:
+        return reason
+    calib = camera.get("calibration")
+    calib = calib if isinstance(calib, dict) else {}
+    rms = calib.get("reprojection_rms_px")
+    rms_text = f" {rms:.2g}px" if isinstance(rms, (int, float)) and not isinstance(rms, bool) else ""
+    return str(calib.get("method", "calibrated")) + rms_text
+
+
 @dataclass(frozen=True)
 class StoreLayout:
     """Chunking and compression. Chosen so that one training sample reads one chunk per camera array.
@@ -83,10 +143,17 @@ class StoreLayout:
     #: pixels (Blosc); converters of camera recordings pass ``jpeg``. Rays never change codec.
     rgb_codec: str = "raw"
     jpeg_quality: int = 90
+    #: Quality of ``avif`` camera arrays (libavif's 0..100; its scale is not JPEG's).
+    avif_quality: int = 60
     #: Per-camera overrides of ``rgb_codec``: ``(("wrist", "png"), ...)``.
     camera_codecs: tuple[tuple[str, str], ...] = ()
     blosc_cname: str = "lz4"
     blosc_clevel: int = 5
+    #: Rays in inner chunks of a whole shard, rounded to multiples of :data:`RAY_QUANTUM`, Blosc zstd
+    #: with byte shuffle: a static camera's repeated maps then cost next to nothing and a moving one's
+    #: ~4x less (docs/format.md). False: the layout of stores written before (one frame per inner
+    #: chunk, exact float32, Blosc lz4 without shuffle), which readers still read.
+    compact_rays: bool = True
     #: A crc32c after every chunk's codecs, so `raydata validate` tells a flipped bit from data.
     checksum: bool = True
 
@@ -119,10 +186,20 @@ class StoreLayout:
         parts = path.split("/")
         serializer = None
         if path.startswith(CAMERAS_GROUP + "/") and parts[-1] == "rgb":
-            serializer = image_serializer(self.codec_of(parts[-2]), self.jpeg_quality)
+            serializer = image_serializer(self.codec_of(parts[-2]), self.jpeg_quality, self.avif_quality)
         if serializer is None:
             return {"serializer": "auto", "compressors": self.with_checksum(self.image_compressor())}
         return {"serializer": serializer, "compressors": self.with_checksum()}
+
+    def ray_frames_per_chunk(self) -> int:
+        return self.frames_per_shard if self.compact_rays else 1
+
+    def ray_codecs(self) -> dict[str, Any]:
+        """``serializer`` and ``compressors`` of the inner chunks of ``rays`` arrays."""
+        if not self.compact_rays:
+            return {"serializer": "auto", "compressors": self.with_checksum(self.image_compressor())}
+        return {"serializer": "auto",
+                "compressors": self.with_checksum(BloscCodec(cname="zstd", clevel=9, shuffle="shuffle"))}
 
     def float_compressor(self) -> BloscCodec:
         return BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")

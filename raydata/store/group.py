@@ -16,6 +16,7 @@ from typing import Any, Literal
 import zarr
 
 from raydata.errors import StoreError
+from raydata.urls import is_local, scheme
 
 #: URL schemes served by s3fs.
 S3_SCHEMES = ("s3", "s3a")
@@ -23,14 +24,6 @@ S3_SCHEMES = ("s3", "s3a")
 # (url's bucket, options) already checked by this process: a DataLoader worker opening a reader
 # per batch must not pay a round trip each time.
 _checked: set[str] = set()
-
-
-def is_local(url: str) -> bool:
-    return "://" not in url or url.startswith("file://")
-
-
-def scheme(url: str) -> str:
-    return url.split("://", 1)[0].lower() if "://" in url else "file"
 
 
 def parse_storage_options(pairs: Iterable[str]) -> dict[str, Any]:
@@ -102,6 +95,7 @@ def check_reachable(url: str, storage_options: dict[str, Any] | None = None) -> 
     s3fs = _s3fs()
     import botocore.exceptions as bx
 
+    check_s3_options(url, s3fs, storage_options or {})
     opts = dict(storage_options or {})
     config = dict(opts.pop("config_kwargs", None) or {})
     config.setdefault("connect_timeout", 5)
@@ -131,7 +125,35 @@ def check_reachable(url: str, storage_options: dict[str, Any] | None = None) -> 
                          "check --storage-option endpoint_url=... or AWS_ENDPOINT_URL") from None
     except bx.BotoCoreError as exc:
         raise StoreError(f"{url}: object store error at {endpoint}: {exc}") from None
+    except (TypeError, ValueError, AttributeError, KeyError) as exc:  # an option botocore takes apart only now
+        raise StoreError(f"{url}: bad storage options {sorted(storage_options or {})}: "
+                         f"{type(exc).__name__}: {str(exc)[:160]}") from None
     _checked.add(key)
+
+
+#: Options s3fs passes on to fsspec's instance cache and to aiobotocore's session, not named in its signature.
+_S3_PASSED_ON = ("use_listings_cache", "listings_expiry_time", "max_paths", "skip_instance_cache", "batch_size",
+                 "session_vars", "event_hooks", "include_builtin_handlers", "profile")
+#: Options whose value s3fs unpacks as a mapping.
+_S3_MAPPINGS = ("client_kwargs", "config_kwargs", "s3_additional_kwargs")
+
+
+def check_s3_options(url: str, s3fs: Any, options: dict[str, Any]) -> None:
+    """Refuse, in one line, a ``--storage-option`` s3fs does not take (it would reach aiobotocore's
+    session as a keyword and fail there as a TypeError) or a mapping option given a plain value."""
+    import inspect
+
+    named = [p for p in inspect.signature(s3fs.S3FileSystem.__init__).parameters
+             if p not in ("self", "kwargs", "args")]
+    known = set(named) | set(_S3_PASSED_ON)
+    unknown = sorted(k for k in options if k not in known)
+    if unknown:
+        raise StoreError(f"{url}: unknown storage option {unknown[0]!r} for s3://; s3fs takes "
+                         f"{', '.join(sorted(set(named) - {'asynchronous', 'loop', 'session'}))}")
+    for name in _S3_MAPPINGS:
+        if name in options and not isinstance(options[name], (dict, type(None))):
+            raise StoreError(f"{url}: storage option {name}={options[name]!r} must be a JSON object, e.g. "
+                             f"{name}='{{\"region_name\": \"eu-west-1\"}}'")
 
 
 def _prepare(url: str, storage_options: dict[str, Any] | None) -> bool:

@@ -60,7 +60,67 @@ def open_node(group: zarr.Group, path: str) -> zarr.Array[Any] | zarr.Group:
             raise
         raise ValueError(f"unreadable zarr.json ({describe_error(exc)})") from None
     except Exception as exc:  # zarr raises JSONDecodeError, ValueError, TypeError... for bad metadata
-        raise ValueError(f"unreadable zarr.json ({describe_error(exc)})") from None
+        why = codec_problem(group, path) or describe_error(exc)
+        raise ValueError(f"unreadable zarr.json ({why})") from None
+
+
+def codec_problem(group: zarr.Group, path: str) -> str | None:
+    """Which entry of the ``codecs`` list in ``path``'s ``zarr.json`` zarr cannot build, named (zarr's
+    own error for a codec name that is not a string is a bare TypeError); None when the codecs parse."""
+    key = f"{group.store_path.path}/{path}/zarr.json" if group.store_path.path else f"{path}/zarr.json"
+    try:
+        raw = sync(group.store.get(key, prototype=default_buffer_prototype()))
+        codecs = json.loads(raw.to_bytes())["codecs"] if raw is not None else None
+    except Exception:  # unreadable or not JSON: zarr's own error says so
+        return None
+    return _codec_list_problem(codecs, "codec")
+
+
+def _codec_list_problem(codecs: Any, label: str) -> str | None:
+    from zarr.errors import UnknownCodecError
+    from zarr.registry import get_codec_class
+
+    from raydata.store.codecs import unknown_codec_message
+
+    if not isinstance(codecs, list):
+        return None
+    for n, entry in enumerate(codecs):
+        where = f"{label} {n + 1} of {len(codecs)}"
+        name = entry.get("name") if isinstance(entry, dict) else entry
+        if not isinstance(name, str):
+            return f"{where} has the name {json.dumps(name)[:40]}, not a codec name string"
+        try:
+            cls = get_codec_class(name)
+        except KeyError:
+            return f"{where}: {unknown_codec_message(UnknownCodecError(f'codec: {name}'))}"
+        config = entry.get("configuration") if isinstance(entry, dict) else None
+        if isinstance(config, dict):  # a sharding codec's inner and index codecs are codecs lists too
+            for inner in ("codecs", "index_codecs"):
+                problem = _codec_list_problem(config.get(inner), f"{where} ({name!r}), inner {inner[:-1]}")
+                if problem:
+                    return problem
+        try:
+            cls.from_dict(entry) if isinstance(entry, dict) else cls()
+        except Exception as exc:
+            return f"{where} ({name!r}): bad configuration ({describe_error(exc)})"
+    return None
+    if not isinstance(codecs, list):
+        return None
+    for n, entry in enumerate(codecs):
+        name = entry.get("name") if isinstance(entry, dict) else entry
+        if not isinstance(name, str):
+            return f"codec {n + 1} of {len(codecs)} has the name {json.dumps(name)[:40]}, not a codec name string"
+        try:
+            cls = get_codec_class(name)
+        except KeyError:
+            from zarr.errors import UnknownCodecError
+
+            return f"codec {n + 1} of {len(codecs)}: {unknown_codec_message(UnknownCodecError(f'codec: {name}'))}"
+        try:
+            cls.from_dict(entry) if isinstance(entry, dict) else cls()
+        except Exception as exc:
+            return f"codec {n + 1} of {len(codecs)} ({name!r}): bad configuration ({describe_error(exc)})"
+    return None
 
 
 def describe_error(exc: BaseException) -> str:

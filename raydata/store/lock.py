@@ -22,30 +22,20 @@ import contextlib
 import errno
 import fcntl
 import os
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from raydata.errors import StoreError
-from raydata.store.group import is_local
+from raydata.store.objectlock import ObjectLock
+from raydata.store.writerlock import LOCK_SUFFIX, WriterLock, lock_name
+from raydata.urls import is_local, local_path
 
-LOCK_SUFFIX = ".raydata-lock"
-
-
-def local_path(url: str | os.PathLike[str]) -> Path:
-    """The filesystem path of a local store URL (``file://`` stripped), as typed."""
-    return Path(str(url).removeprefix("file://"))
+__all__ = ["LOCK_SUFFIX", "StoreLock", "WriterLock", "acquire_store_lock", "lock_path", "resolved_store_path"]
 
 
 def resolved_store_path(url: str | os.PathLike[str]) -> Path:
     """Where a local store really is: symlinks of the store and of every parent resolved, absolute."""
     return Path(os.path.realpath(local_path(url)))
-
-
-def lock_name(store_name: str) -> str:
-    """The name of the lock beside a store called ``store_name`` (a file here, an object in objectlock)."""
-    return f".{store_name}{LOCK_SUFFIX}"
 
 
 def lock_path(url: str | os.PathLike[str]) -> Path:
@@ -88,6 +78,7 @@ class StoreLock:
             os.close(fd)  # the holder we waited behind removed this file: take the lock afresh
 
     def release(self) -> None:
+        """Remove the lock file and close it (the flock goes with the descriptor); a second call does nothing."""
         if self._fd is None:
             return
         # Unlink while still holding the lock (see the module docstring for why this order is safe).
@@ -98,10 +89,17 @@ class StoreLock:
 
     @property
     def held(self) -> bool:
+        """Whether this lock has not been released (a flock cannot be lost while its descriptor is open)."""
         return self._fd is not None
 
+    def check(self) -> None:
+        """Raise :class:`StoreError` if this lock was released: a writer must not commit without it."""
+        if self._fd is None:
+            raise StoreError(f"{self.url}: the writer lock {self.path} was released; this writer stopped before "
+                             "committing")
 
-def acquire_store_lock(url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> StoreLock | None:
+
+def acquire_store_lock(url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None) -> WriterLock:
     """Take the one-writer lock of the store at ``url``; raises :class:`StoreError` if another writer holds it.
 
     Stores that are not local get an object-store lease (:class:`~raydata.store.objectlock.ObjectLock`,
@@ -110,19 +108,6 @@ def acquire_store_lock(url: str | os.PathLike[str], storage_options: dict[str, A
     """
     url = str(url)
     if not is_local(url):
-        from raydata.store.objectlock import ObjectLock
-
-        return ObjectLock(url, storage_options)  # type: ignore[return-value]
+        return ObjectLock(url, storage_options)
     return StoreLock.acquire(url)
 
-
-@contextmanager
-def store_lock(url: str | os.PathLike[str],
-               storage_options: dict[str, Any] | None = None) -> Iterator[StoreLock | None]:
-    """:func:`acquire_store_lock` for the duration of a ``with`` block."""
-    lock = acquire_store_lock(url, storage_options)
-    try:
-        yield lock
-    finally:
-        if lock is not None:
-            lock.release()

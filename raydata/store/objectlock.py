@@ -30,8 +30,10 @@ import uuid
 from typing import Any
 
 from raydata.errors import StoreError
-from raydata.store.group import S3_SCHEMES, check_reachable, scheme
-from raydata.store.lock import lock_name
+from raydata.process import pid_alive
+from raydata.store.group import S3_SCHEMES, check_reachable
+from raydata.store.writerlock import lock_name
+from raydata.urls import filesystem, scheme
 
 #: Seconds a lease lives without renewal (``RAYDATA_LOCK_TTL`` overrides). A writer killed on another
 #: machine blocks its store this long.
@@ -71,16 +73,6 @@ def _boot_id() -> str:
         return ""
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _precondition_failed(exc: BaseException) -> bool:
     """s3fs turns HTTP 412 into FileExistsError (If-None-Match) or OSError(EINVAL) (If-Match)."""
     return isinstance(exc, FileExistsError) or (isinstance(exc, OSError) and exc.errno == errno.EINVAL)
@@ -96,18 +88,13 @@ class ObjectLock:
 
     def __init__(self, url: str, storage_options: dict[str, Any] | None = None, ttl: float | None = None,
                  renew: bool = True) -> None:
-        import fsspec
-
         self.url = url
         self.ttl = float(ttl if ttl is not None else default_ttl())
         if not 0 < self.ttl < float("inf"):
             raise StoreError(f"{url}: the write lease must last a positive, finite number of seconds, got {self.ttl}")
         check_reachable(url, storage_options)
         self._s3 = scheme(url) in S3_SCHEMES
-        try:
-            self.fs, store_path = fsspec.core.url_to_fs(url, **(storage_options or {}))
-        except (ImportError, ValueError, TypeError) as exc:
-            raise StoreError(f"{url}: {exc}") from None
+        self.fs, store_path = filesystem(url, storage_options)
         self.path = lock_path(self.fs, store_path, url)
         self.lock_url = self.fs.unstrip_protocol(self.path)
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:12]}"
@@ -197,7 +184,7 @@ class ObjectLock:
             return True
         same_machine = body.get("host") == socket.gethostname() and body.get("boot_id") == _boot_id() and _boot_id()
         pid = body.get("pid")
-        return bool(same_machine) and isinstance(pid, int) and pid != os.getpid() and not _pid_alive(pid)
+        return bool(same_machine) and isinstance(pid, int) and pid != os.getpid() and not pid_alive(pid)
 
     # -- acquiring, renewing, releasing --------------------------------------------------------
     def _acquire(self) -> None:

@@ -17,8 +17,8 @@ from typing import Any
 
 from raydata.errors import StoreError
 from raydata.store import format as fmt
-from raydata.store.group import is_local
-from raydata.store.lock import local_path, resolved_store_path
+from raydata.store.lock import resolved_store_path
+from raydata.urls import filesystem, is_local, local_path
 
 ABSENT, EMPTY, STORE = "absent", "empty", "store"
 
@@ -54,7 +54,7 @@ def check_target(url: str, storage_options: dict[str, Any] | None = None) -> str
         raise StoreError("the output store path is empty; name a new directory such as out.zarr")
     if not is_local(url):
         return _check_remote(url, storage_options)
-    path = local_path(url)
+    path = Path(local_path(url))
     real = resolved_store_path(url)
     if real.parent == real:
         raise StoreError(f"{url}: a filesystem root cannot be a store; name a new directory such as out.zarr")
@@ -90,21 +90,11 @@ def check_target(url: str, storage_options: dict[str, Any] | None = None) -> str
                      "store; refusing to write among its files (name a new or empty directory)")
 
 
-def _fs(url: str, storage_options: dict[str, Any] | None) -> tuple[Any, str]:
-    import fsspec
-
-    try:
-        fs_path: tuple[Any, str] = fsspec.core.url_to_fs(url, **(storage_options or {}))
-        return fs_path
-    except (ImportError, ValueError, TypeError) as exc:
-        raise StoreError(f"{url}: {exc}") from None
-
-
 def _check_remote(url: str, storage_options: dict[str, Any] | None) -> str:
     from raydata.store.group import check_reachable
 
     check_reachable(url, storage_options)
-    fs, path = _fs(url, storage_options)
+    fs, path = filesystem(url, storage_options)
     meta = path.rstrip("/") + "/zarr.json"
     if fs.exists(meta):
         if (fs.size(meta) or 0) > MAX_ROOT_METADATA:
@@ -137,7 +127,7 @@ def make_parents(url: str) -> list[Path]:
 def remove_created(url: str, state: str, storage_options: dict[str, Any] | None = None) -> None:
     """Undo a store creation: the store (ABSENT before) or its contents (an EMPTY directory before)."""
     if not is_local(url):
-        fs, path = _fs(url, storage_options)
+        fs, path = filesystem(url, storage_options)
         if fs.exists(path):
             fs.rm(path, recursive=True)
         return

@@ -40,11 +40,13 @@ from raydata.geometry import (
     validate_intrinsics,
     validate_transform,
 )
+from raydata.store import binding
 from raydata.store import format as fmt
-from raydata.store.group import array_at, is_local, open_group
+from raydata.store.group import array_at, open_group
 from raydata.store.lock import resolved_store_path
 from raydata.store.target import previous_path
 from raydata.store.writer import StoreWriter
+from raydata.urls import is_local
 
 RAY_BLOCK_FRAMES = 4096
 
@@ -114,7 +116,7 @@ def _swapped(writer: StoreWriter) -> Iterator[None]:
         return
     live_root, live_info = writer.root, copy.deepcopy(writer.info)
     try:
-        writer.root = open_group(str(shadow), "r+")
+        writer.root = binding.bind(open_group(str(shadow), "r+"), writer.info)
         yield
     except BaseException:
         writer.root, writer.info = live_root, live_info
@@ -126,7 +128,7 @@ def _swapped(writer: StoreWriter) -> Iterator[None]:
         os.rename(real, old)
         os.rename(shadow, real)  # a kill before this line: recover_interrupted_swap puts `old` back
         os.rename(old, shadow)
-    writer.root = open_group(writer.url, "r+", writer.storage_options)
+    writer.root = binding.bind(open_group(writer.url, "r+", writer.storage_options), writer.info)
     shutil.rmtree(shadow, ignore_errors=True)  # the previous version now
 
 
@@ -145,6 +147,9 @@ def recompute_rays(
     storage_options: dict[str, Any] | None = None,
 ) -> dict[str, int]:
     """Rewrite ``rays`` of calibrated cameras from their stored K and poses; returns frames per camera.
+
+    The new arrays have the writer's current layout (compact rays, docs/format.md), so this also
+    converts a store written with one exact frame per chunk.
 
     With ``patch_size`` the ray arrays are rebuilt at the new resolution and the attrs updated.
     ``cameras`` defaults to every calibrated camera; naming an unknown or uncalibrated one is an
@@ -191,8 +196,9 @@ def _fill_rays(writer: StoreWriter, cam: str, patch_size: int, distortion: Disto
     with zarr.config.set({"array.write_empty_chunks": True}):
         for start in range(0, n, RAY_BLOCK_FRAMES):
             stop = min(n, start + RAY_BLOCK_FRAMES)
-            rays[start:stop] = patch_rays(np.asarray(K_all[start:stop]), np.asarray(T_all[start:stop]), c["height"],
-                                          c["width"], patch_size, distortion)
+            rays[start:stop] = fmt.quantize_rays(
+                patch_rays(np.asarray(K_all[start:stop]), np.asarray(T_all[start:stop]), c["height"], c["width"],
+                           patch_size, distortion), fmt.ray_quantum(rays))
             if progress is not None:
                 progress(stop - start)
 

@@ -20,8 +20,8 @@ import zarr
 
 from raydata.errors import StoreError
 from raydata.geometry import Distortion, GeometryError, intrinsics_faults, patch_rays, transform_faults
+from raydata.store import binding, integrity
 from raydata.store import format as fmt
-from raydata.store import integrity
 from raydata.store.reader import StoreReader
 
 RAY_TOLERANCE = 1e-4
@@ -120,6 +120,7 @@ class _Validator:
             return
         yield from self.check_lengths()
         yield from self.scan_storage()
+        yield from self.check_binding()
         yield from self.check_meta()
         yield from self.check_timestamps()
         for cam in self.r.cameras:
@@ -237,6 +238,13 @@ class _Validator:
                           f"{len(unchecked)} of {len(self.arrays)} arrays have no chunk checksums (written before "
                           f"raydata stored crc32c), so a flipped bit may read as valid data: {', '.join(unchecked[:3])}"
                           + (", ..." if len(unchecked) > 3 else ""))
+
+    def check_binding(self) -> Iterator[Problem]:
+        """Every committed chunk under data/ holds the bytes its writer recorded for that array and position."""
+        assert self.keys is not None
+        for f in binding.check(self.r.root, self.r.info, self.arrays, self.keys, self.r.num_frames,
+                               units=self.sampled, scans=self.scans, max_lines=MAX_LINES_PER_ARRAY):
+            yield Problem(f.severity, self.locate_range(f.path, *f.span) if f.span else f.path, f.message)
 
     def _report_scan(self, scan: integrity.ArrayScan) -> Iterator[Problem]:
         path = scan.path

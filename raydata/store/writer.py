@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+import math
 import os
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -21,11 +22,12 @@ import zarr
 from raydata import __version__
 from raydata.errors import StoreError, StoreInputError
 from raydata.geometry import Distortion, GeometryError, patch_rays, validate_intrinsics, validate_transform
+from raydata.store import binding
 from raydata.store import format as fmt
 from raydata.store.codecs import array_codec
 from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
 from raydata.store.group import array_at, create_group, open_group, walk_arrays
-from raydata.store.lock import StoreLock, acquire_store_lock
+from raydata.store.lock import acquire_store_lock
 from raydata.store.stats import RunningStats, merge_optional
 from raydata.store.target import (
     STORE,
@@ -36,10 +38,11 @@ from raydata.store.target import (
     remove_dirs,
     swap_interrupted,
 )
+from raydata.store.writerlock import WriterLock
 from raydata.store.zarr_compat import append_then_grow, grow_and_write
 
 #: Keys of ``attrs["raydata"]`` that committing an episode may change.
-_COMMIT_KEYS = ("tasks", "cameras", "action", "state", "stats", "world_frame")
+_COMMIT_KEYS = ("tasks", "cameras", "action", "state", "stats", "world_frame", "fps")
 
 
 class StoreWriter:
@@ -72,7 +75,7 @@ class StoreWriter:
         self.url = str(url)
         self.layout = layout or fmt.StoreLayout()
         self.storage_options = storage_options
-        self._lock: StoreLock | None = None
+        self._lock: WriterLock | None = None
         self._created: str | None = None  # target.ABSENT / EMPTY when this writer made the store
         self._keep = False  # a caller recorded provenance: keep the store even with no episode
         self._closed = False
@@ -116,11 +119,14 @@ class StoreWriter:
                 "source": source or {},
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "writer": f"raydata {__version__}",
+                "binding": binding.new_binding(),
             }
             self._created = state
             # The group and its attrs in one write: a kill right after still leaves a raydata store.
             self.root = create_group(self.url, {fmt.ATTRS_KEY: info}, self.storage_options)
         self.info = info
+        # Records every chunk written from here on (stores created before bindings stay unbound).
+        self.root = binding.bind(self.root, info)
         self._ensure_meta_arrays()
         self._ends = np.asarray(array_at(self.root, fmt.EPISODE_ENDS)[:], dtype=np.int64)
         self._sources = set(self.committed_sources())
@@ -209,7 +215,9 @@ class StoreWriter:
             # Nothing under data/ is committed yet; arrays of a dead first episode would otherwise
             # outlive it (with zero frames) and bind the next first episode to their fields.
             del self.root["data"]
-        for array in self._data_arrays():
+        arrays = self._data_arrays()
+        binding.rerecord_tails(self.root, arrays, n)  # before the truncation hides the interrupted write
+        for array in arrays:
             if array.shape[0] < n:
                 raise StoreError(
                     f"{self.url}: {array.path} has {array.shape[0]} frames but committed episodes end at {n}; "
@@ -230,12 +238,14 @@ class StoreWriter:
         task: str = "",
         cameras: dict[str, CameraInfo] | None = None,
         world_frame: str | None = None,
+        fps: float | None = None,
     ) -> Iterator[EpisodeWriter]:
         """Stream an episode in batches of frames; it is committed when the block exits cleanly.
 
         On an exception the frames written so far are dropped and the store is as before.
         ``world_frame`` (the frame poses map from) is recorded by the first episode that names it;
         an episode naming another frame is refused, since its rays would not be comparable.
+        ``fps`` (the source's uniform frame rate, if it has one) is recorded as in :class:`Episode`.
         """
         if self.has_source(source_id):
             raise StoreInputError(f"{self.url}: source {source_id!r} is already in the store")
@@ -249,6 +259,7 @@ class StoreWriter:
             if problem := fmt.name_problem(cam):
                 raise StoreInputError(f"{self.url}: episode {self.num_episodes} ({source_id}), camera name: {problem}")
         ep = EpisodeWriter(self, source_id, task, dict(cameras or {}), world_frame)
+        ep.fps = fps
         # What a commit changes in the attrs. ``source`` is the caller's (it may record the failure) and
         # ``info`` stays the same dict, since callers hold references into it.
         committed = copy.deepcopy({key: self.info.get(key) for key in _COMMIT_KEYS})
@@ -265,7 +276,7 @@ class StoreWriter:
     def append_episode(self, episode: Episode) -> int:
         """Write one whole episode; returns its index."""
         batches = [episode.frames] if isinstance(episode.frames, Frames) else episode.frames
-        with self.episode(episode.source_id, episode.task, episode.cameras, episode.world_frame) as ep:
+        with self.episode(episode.source_id, episode.task, episode.cameras, episode.world_frame, episode.fps) as ep:
             for batch in batches:
                 ep.append(batch)
             # Names already in the store stay (the first episode that has them defines them).
@@ -284,11 +295,12 @@ class StoreWriter:
         self._write_info()
 
     def _write_info(self) -> None:
+        binding.flush(self.root)  # the chunks' records first: they must cover whatever a commit publishes
         self.root.attrs[fmt.ATTRS_KEY] = self.info
 
     def ensure_array(self, path: str, tail: tuple[int, ...], dtype: Any, kind: str) -> zarr.Array[Any]:
         """The per-frame array ``path`` with frames of shape ``tail``, created at the committed length
-        if missing. ``kind`` is ``"image"`` (one frame per chunk, sharded: rgb, rays) or ``"lowdim"``
+        if missing. ``kind`` is ``"image"`` (sharded: rgb one frame per chunk, rays one shard per chunk) or ``"lowdim"``
         (one large chunk: timestamps, actions, state, K, poses). Raises :class:`StoreInputError` if the
         array exists with another frame shape."""
         if path in self.root:
@@ -296,16 +308,25 @@ class StoreWriter:
             if array.shape[1:] != tail:
                 raise StoreInputError(f"{self.url}: {path} holds frames of shape {array.shape[1:]}, got {tail}")
             return array
-        if kind == "image":
+        attributes: dict[str, Any] = {}
+        if kind == "image" and path.endswith("/rays"):
+            # Many frames per inner chunk: a static camera's repeated map then compresses to nothing.
+            chunks = (self.layout.ray_frames_per_chunk(),) + tail
+            shards = (self.layout.frames_per_shard,) + tail
+            codecs = self.layout.ray_codecs()
+            if self.layout.compact_rays:
+                attributes = {fmt.RAY_ATTRS_KEY: {"quantum": fmt.RAY_QUANTUM}}
+        elif kind == "image":
             chunks = (1,) + tail
             shards = (self.layout.frames_per_shard,) + tail
-            codecs = self.layout.frame_codecs(path)  # a camera's image codec (rgb) or exact bytes (rays)
+            codecs = self.layout.frame_codecs(path)  # a camera's image codec
         else:
             chunks = (self.layout.lowdim_chunk_frames,) + tail
             shards = None
             codecs = {"compressors": self.layout.with_checksum(self.layout.float_compressor())}
         return self.root.create_array(
-            path, shape=(self.num_frames,) + tail, chunks=chunks, shards=shards, dtype=dtype, fill_value=0, **codecs,
+            path, shape=(self.num_frames,) + tail, chunks=chunks, shards=shards, dtype=dtype, fill_value=0,
+            attributes=attributes or None, **codecs,
         )
 
 
@@ -317,6 +338,7 @@ class EpisodeWriter:
     ) -> None:
         self.writer = writer
         self.world_frame = world_frame
+        self.fps: float | None = None  # the source's uniform frame rate, if it has one (StoreWriter.episode)
         self.source_id = source_id
         self.task = task
         self.cameras = cameras
@@ -420,8 +442,11 @@ class EpisodeWriter:
             out.append((fmt.state_array(key), self._finite_2d(value, f"state/{key}", T), "lowdim"))
         known_cams = set(w.info["cameras"]) if w.num_episodes else None
         if known_cams is not None and known_cams != set(frames.cameras):
+            # A folder mixing camera rigs fails here once per recording: say what to do about it.
             raise StoreInputError(self._where("cameras") + f": {sorted(frames.cameras)} differ from the store's "
-                                                           f"{sorted(known_cams)}")
+                                                           f"{sorted(known_cams)}; a store holds one camera rig: "
+                                                           "convert each rig into its own store, or keep the cameras "
+                                                           "they share with --cameras")
         for cam, data in frames.cameras.items():
             out.extend(self._camera_arrays(cam, data, T))
         return out
@@ -487,8 +512,16 @@ class EpisodeWriter:
         if K is not None and pose is not None:
             # Rays come from the K as stored (float32), so a reader recomputing them agrees exactly.
             rays = patch_rays(K.astype(np.float32), pose, info.height, info.width, info.patch_size, info.distortion)
-            out.append((fmt.camera_array(cam, "rays"), rays, "image"))
+            out.append((fmt.camera_array(cam, "rays"), self._stored_rays(cam, rays), "image"))
         return out
+
+    def _stored_rays(self, cam: str, rays: np.ndarray) -> np.ndarray:
+        """``rays`` as the camera's rays array stores them: rounded to its quantum (compact rays) or exact."""
+        path = fmt.camera_array(cam, "rays")
+        w = self.writer
+        quantum = fmt.ray_quantum(array_at(w.root, path)) if path in w.root else (
+            fmt.RAY_QUANTUM if w.layout.compact_rays else None)
+        return fmt.quantize_rays(rays, quantum)
 
     def _checked(self, cam: str, field: str, value: np.ndarray | None, shape: tuple[int, ...], check: Any,
                  stored_dtype: Any = np.float64) -> np.ndarray | None:
@@ -520,6 +553,12 @@ class EpisodeWriter:
             self._describe_first_episode(info)
         if self.world_frame and not info.get("world_frame"):
             info["world_frame"] = self.world_frame
+        if self.fps:
+            # The first episode tells a store opened without fps its rate; a store holding two rates has none.
+            if w.num_episodes == 0 and info.get("fps") is None:
+                info["fps"] = float(self.fps)
+            elif info.get("fps") is not None and not math.isclose(float(info["fps"]), float(self.fps), rel_tol=1e-9):
+                info["fps"] = None
         stats = w._committed_stats(self._stats)
         for key, s in self._stats.items():
             stats[key] = merge_optional(stats.get(key), s)
@@ -534,7 +573,7 @@ class EpisodeWriter:
                 array = array_at(w.root, path)
                 array.resize((e + 1,))
                 array[e] = value
-            if w._lock is not None and hasattr(w._lock, "check"):
+            if w._lock is not None:
                 w._lock.check()  # an object-store lease lost while writing: another writer may own the store now
             append_then_grow(array_at(w.root, fmt.EPISODE_ENDS), e, new_end)  # the commit point
         w._ends = np.append(w._ends, new_end)

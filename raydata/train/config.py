@@ -50,7 +50,11 @@ class EncoderConfig:
 
     def resolved_cos_weight(self) -> float:
         """``cos_weight``, or its default: 0.01 for the ray encoders, 0 for ``rgb`` (the paper's RGB row
-        trains without the cross-view loss; with it the paper reports 41.9/27.8 instead of 42.5/24.0)."""
+        trains without the cross-view loss; with it the paper reports 41.9/27.8 instead of 42.5/24.0).
+
+        The default is the paper's per-encoder recipe, so it is *not* a matched comparison: to compare
+        encoders, give every run the same ``cos_weight`` and ``cos_layer``. The ``tiny`` preset sets 0
+        for every encoder."""
         if self.cos_weight is not None:
             return float(self.cos_weight)
         return 0.0 if self.name == "rgb" else 0.01
@@ -279,7 +283,10 @@ def preset(name: str) -> TrainConfig:
             preset="tiny",
             encoder=EncoderConfig(
                 backbone_kwargs={"embed_dim": 64, "depth": 2, "num_heads": 2},
-                ray_heads=2, cos_layer=1, allow_random_init=True,
+                # No cosine loss for any encoder: on tiny random-init encoders it dominates learning
+                # (rgb + 0.01 at the last block: nMSE 0.0014 -> 0.65 on a two-view synthetic task),
+                # so the paper's unmatched default (ray encoders only) would skew every comparison.
+                ray_heads=2, cos_layer=1, cos_weight=0.0, allow_random_init=True,
             ),
             policy=PolicyConfig(embed_dim=64, num_blocks=2, num_heads=2, allow_placeholder_language=True),
             data=DataConfig(num_workers=0),

@@ -34,12 +34,13 @@ from torch.utils.data import Dataset, Sampler, get_worker_info
 
 from raydata.dataset import streamed_frames
 from raydata.errors import StoreError
-from raydata.geometry import Distortion, patch_rays
+from raydata.geometry import Distortion, pooled_camera_directions, rays_from_camera_directions
 from raydata.store import StoreReader
 from raydata.store import format as fmt
 from raydata.store.codecs import FrameBatchReader, IndexedFrames
 from raydata.store.group import array_at, open_group
 from raydata.train.language import placeholder_embeddings
+from raydata.urls import is_url, local_path
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +55,7 @@ class DecodedCache:
     """
 
     def __init__(self, reader: StoreReader, cache_dir: str | os.PathLike[str], block_frames: int = 256) -> None:
-        url = reader.url if "://" in reader.url else os.path.abspath(reader.url)
+        url = reader.url if is_url(reader.url) else os.path.abspath(local_path(reader.url))
         # attrs change when geometry is edited (set_camera_geometry / recompute_rays), ends when episodes land
         attrs = json.dumps(reader.info, sort_keys=True, default=str)
         digest = hashlib.sha256(url.encode() + attrs.encode() + reader.episode_ends.tobytes())
@@ -134,45 +135,111 @@ class StreamedFrames(IndexedFrames):
     def read_into(self, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
         if len(idx) and not 0 <= int(np.min(idx)) <= int(np.max(idx)) < self.shape[0]:
             raise IndexError(f"{self.url}: {self.path}: frames outside the committed 0..{self.shape[0]}")
-        return self._reader().read_into(idx, out)
+        try:
+            return self._reader().read_into(idx, out)
+        except Exception as exc:  # any decoder's or the file system's error, on a damaged chunk or shard
+            raise self._unreadable(idx, exc) from None
+
+    def _unreadable(self, idx: np.ndarray, exc: BaseException) -> StoreError:
+        """The error naming the first frame of ``idx`` that does not read (the batch's error names none)."""
+        import errno
+
+        from raydata.store.integrity import describe_error
+
+        frames = self._reader()
+        where = f"frames {int(np.min(idx))}..{int(np.max(idx))}"
+        for i in sorted(set(np.asarray(idx).tolist())):
+            try:
+                frames.read(np.array([i]))
+            except Exception as one:
+                exc, where = one, f"frame {i}"
+                break
+        if isinstance(exc, StoreError) and self.path in str(exc):  # the reader named array and frame itself
+            return StoreError(f"{self.url}: {exc}" + ("" if "raydata validate" in str(exc) else
+                                                      "; run `raydata validate`"))
+        why = describe_error(exc)
+        if isinstance(exc, OSError) and exc.errno == errno.EINVAL:  # a read below offset 0: the file is too short
+            why = "its shard file is shorter than its own index (empty or truncated)"
+        return StoreError(f"{self.url}: {self.path}: {where} unreadable ({why}); run `raydata validate`")
 
 
 
 class GeometryRays:
     """Patch rays of one camera at ``patch_size``, pooled from the store's K and poses (held in RAM:
-    ~100 bytes a frame) batch by batch, with the writer's code (:func:`raydata.geometry.patch_rays`).
+    ~100 bytes a frame) batch by batch, with the writer's code (:func:`raydata.geometry.patch_rays`:
+    the pooled camera-frame directions of each distinct K, rotated by each pose), so they equal the
+    rays a writer stores at this patch size; with ``quantum``, rounded like compact stored rays.
 
     Stands in for the stored ``rays`` when they were pooled at another patch size than the
-    backbone's (``rays`` at patch 8, ViT-S/16). Picklable, like :class:`StreamedFrames`.
+    backbone's (``rays`` at patch 8, ViT-S/16), and for compact stored rays (:func:`streamed_rays`).
+    A camera whose pose rarely changes (a static one: one pose per episode) has its few distinct
+    maps pooled once. Picklable, like :class:`StreamedFrames`.
     """
 
-    def __init__(self, reader: StoreReader, camera: str, patch_size: int) -> None:
+    def __init__(self, reader: StoreReader, camera: str, patch_size: int, quantum: float | None = None) -> None:
         c = reader.cameras[camera]
+        self.quantum = quantum
         self.height, self.width, self.patch_size = int(c["height"]), int(c["width"]), int(patch_size)
         if self.height % self.patch_size or self.width % self.patch_size:
             raise StoreError(f"{reader.url}: camera {camera} is {self.width}x{self.height}, not divisible by the "
                              f"backbone's patch size {self.patch_size}")
-        # float32 K, as the writer pools them, so the rays equal a store written at this patch size
-        self.K = np.ascontiguousarray(reader.lowdim(fmt.camera_array(camera, "intrinsics")), dtype=np.float32)
-        self.T = np.ascontiguousarray(reader.lowdim(fmt.camera_array(camera, "cam_from_world")))
-        self.distortion = Distortion.from_dict(c.get("distortion"))
         n = reader.num_frames
-        self.K, self.T = self.K[:n], self.T[:n]
+        # float32 K, as the writer pools them, so the rays equal a store written at this patch size
+        K = np.asarray(reader.lowdim(fmt.camera_array(camera, "intrinsics"))[:n], dtype=np.float32)
+        self.T = np.ascontiguousarray(reader.lowdim(fmt.camera_array(camera, "cam_from_world"))[:n], dtype=np.float64)
+        self.distortion = Distortion.from_dict(c.get("distortion"))
         self.shape = (n, self.height // self.patch_size, self.width // self.patch_size, 6)
         self.dtype = np.dtype(np.float32)
+        # The stored K and poses were validated when written: per batch only the pooling is left.
+        unique_k, k_of = np.unique(K.astype(np.float64).reshape(n, 9), axis=0, return_inverse=True)
+        self._k_of = k_of.ravel()
+        self._grids = [pooled_camera_directions(k.reshape(3, 3), self.height, self.width, self.patch_size,
+                                                self.distortion) for k in unique_k]
+        self._table: np.ndarray | None = None
+        self._row: np.ndarray | None = None
+        changes = np.ones(n, dtype=bool)
+        changes[1:] = (self.T[1:] != self.T[:-1]).any(axis=(1, 2)) | (self._k_of[1:] != self._k_of[:-1])
+        if n and int(changes.sum()) * 8 <= n:
+            self._row = np.cumsum(changes) - 1
+            self._table = self._pool(np.flatnonzero(changes))
+
+    def _pool(self, frames: np.ndarray) -> np.ndarray:
+        out = np.empty((len(frames),) + self.shape[1:], np.float32)
+        k_of = self._k_of[frames]
+        for j in np.unique(k_of):
+            sel = k_of == j
+            out[sel] = rays_from_camera_directions(self._grids[int(j)], self.T[frames[sel]])
+        return fmt.quantize_rays(out, self.quantum)
 
     def __len__(self) -> int:
         return self.shape[0]
 
     def read_into(self, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
-        out[...] = patch_rays(self.K[idx], self.T[idx], self.height, self.width, self.patch_size, self.distortion)
+        out[...] = self[idx]
         return out
 
     def __getitem__(self, idx: Any) -> np.ndarray:
-        return patch_rays(self.K[idx], self.T[idx], self.height, self.width, self.patch_size, self.distortion)
+        one = np.ndim(idx) == 0 and not isinstance(idx, slice)
+        frames = np.arange(self.shape[0])[idx] if isinstance(idx, slice) else np.atleast_1d(np.asarray(idx, np.int64))
+        if self._table is not None and self._row is not None:
+            rays = self._table[self._row[frames]]
+        else:
+            rays = self._pool(frames)
+        return rays[0] if one else rays
 
 
-CACHE_MODES = ("auto", "off")
+def streamed_rays(reader: StoreReader, path: str) -> StreamedFrames | GeometryRays:
+    """The stored rays ``path`` of one store for the streaming loader, equal to them bit for bit.
+
+    Rays stored one frame per inner chunk are read per frame. Compact rays hold a whole shard per
+    chunk, which would be decoded for every sampled frame; pooling them from the K and poses in RAM
+    with the writer's code and rounding (:func:`raydata.store.format.quantize_rays`) costs less.
+    """
+    array = reader.array(path)
+    if tuple(array.chunks)[0] == 1:
+        return StreamedFrames(reader, path)
+    camera = path.split("/")[-2]
+    return GeometryRays(reader, camera, int(reader.cameras[camera]["patch_size"]), fmt.ray_quantum(array))
 
 
 def decoded_bytes(reader: StoreReader, cameras: list[str], with_rays: bool) -> int:
@@ -290,6 +357,8 @@ def load_arrays(reader: StoreReader, cameras: list[str], horizon: int, with_rays
     def rays(cam: str) -> Any:
         stored = int(reader.cameras[cam]["patch_size"])
         if patch_size is None or stored == patch_size:
+            if stream:
+                return streamed_frames(reader, fmt.camera_array(cam, "rays"), streamed_rays)
             return get(fmt.camera_array(cam, "rays"))
         source = GeometryRays(reader, cam, patch_size)
         if stream:

@@ -44,9 +44,11 @@ from raydata.train.data import (
     pick_cameras,
     resolve_cache,
 )
+from raydata.train.device import resolve_device
 from raydata.train.diffusion import sample_training_sigmas
 from raydata.train.errors import TrainingError as TrainingError
 from raydata.train.policy import RayViTPolicy
+from raydata.train.preflight import check_store
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +195,7 @@ def train(cfg: TrainConfig, resume: bool = False,
     every optimiser step (the CLI draws a bar with it; the library never imports the CLI)."""
     cfg.validate()
     # -- devices and processes ---------------------------------------------------------------------
-    device = torch.device(cfg.run.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = resolve_device(cfg.run.device)
     ddp = setup_distributed(device)
     if device.type == "cuda":
         device = torch.device("cuda", ddp.local_rank)
@@ -207,6 +209,7 @@ def train(cfg: TrainConfig, resume: bool = False,
 
     # -- data --------------------------------------------------------------------------------------
     reader = open_store(cfg.data.store, cfg.data.storage_options or None, split=cfg.data.split)  # a store or a dataset
+    check_store(cfg, reader)  # seconds of model set-up come next: a store that cannot train fails first
     model, meta = build_model(cfg, reader)
     o, p = cfg.optim, cfg.policy
     micro_global = o.batch_size // o.grad_accum               # frames per micro-step, all ranks

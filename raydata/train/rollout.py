@@ -16,8 +16,8 @@ import torch
 
 from raydata.errors import RaydataError
 from raydata.geometry import Distortion, patch_rays
-from raydata.train.checkpoint import load_checkpoint
-from raydata.train.config import TrainConfig
+from raydata.train.checkpoint import CheckpointError, load_checkpoint, policy_fields
+from raydata.train.device import resolve_device
 from raydata.train.policy import RayViTPolicy
 
 
@@ -40,13 +40,19 @@ class Policy:
 
     @classmethod
     def load(cls, checkpoint: str | Path, device: torch.device | str | None = None, ema: bool = True) -> Policy:
+        target = resolve_device(device)  # a wrong --device fails before the checkpoint is read
         ckpt = load_checkpoint(checkpoint)
-        cfg = TrainConfig.from_dict(ckpt["config"])
+        weights = "ema" if ema else "model"
+        cfg, meta = policy_fields(ckpt, checkpoint, weights)
         cfg.encoder.weights = None  # the checkpoint holds the trained backbone
-        meta = ckpt["meta"]
         model = RayViTPolicy(cfg, tuple(meta["image_size"]), meta["cameras"], meta["action_dim"], meta["anchor"])
-        model.load_state_dict(ckpt["ema" if ema else "model"])
-        return cls(model, meta, device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        try:
+            model.load_state_dict(ckpt[weights])
+        except RuntimeError as exc:  # torch lists every missing / unexpected key over many lines
+            first = str(exc).strip().splitlines()
+            raise CheckpointError(f"{checkpoint}: {weights} weights do not fit the model its config describes: "
+                                  f"{' '.join(first[1:2] or first)[:200]}") from None
+        return cls(model, meta, target)
 
     def language(self, task: str | np.ndarray) -> np.ndarray:
         if isinstance(task, str):

@@ -1,0 +1,88 @@
+"""Compact rays (a shard per chunk, rounded to RAY_QUANTUM, zstd + shuffle) and the layout before them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from raydata.geometry import Distortion, patch_rays
+from raydata.store import StoreReader
+from raydata.store import format as fmt
+from raydata.store.format import StoreLayout
+from raydata.store.update import recompute_rays
+from raydata.store.validate import validate_store
+from raydata.train.data import GeometryRays, StreamedFrames, streamed_rays
+from raydata.train.synthetic import HAND_CAMERA, make_store
+
+# Episodes of 50 frames: shards (64 frames) straddle episode ends, and the last one is partial.
+EPISODES, FRAMES = 3, 50
+
+
+def expected_rays(reader: StoreReader, cam: str) -> np.ndarray:
+    c = reader.cameras[cam]
+    return patch_rays(reader.lowdim(fmt.camera_array(cam, "intrinsics")),
+                      reader.lowdim(fmt.camera_array(cam, "cam_from_world")), c["height"], c["width"],
+                      c["patch_size"], Distortion.from_dict(c.get("distortion")))
+
+
+def ray_bytes_per_frame(reader: StoreReader, cam: str) -> float:
+    return reader.array(fmt.camera_array(cam, "rays")).nbytes_stored() / reader.num_frames
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    root = tmp_path_factory.mktemp("rays")
+    return {
+        "compact": make_store(root / "compact.zarr", episodes=EPISODES, frames=FRAMES, size=64),
+        "old": make_store(root / "old.zarr", episodes=EPISODES, frames=FRAMES, size=64,
+                          layout=StoreLayout(compact_rays=False)),
+    }
+
+
+def test_compact_rays_are_small_within_quantum_and_validate(stores: dict[str, str]) -> None:
+    compact, old = StoreReader(stores["compact"]), StoreReader(stores["old"])
+    for cam in compact.cameras:
+        array = compact.array(fmt.camera_array(cam, "rays"))
+        assert array.chunks[0] == 64 and fmt.ray_quantum(array) == fmt.RAY_QUANTUM
+        exact = expected_rays(compact, cam)
+        got = compact.rays(cam, 0, compact.num_frames)
+        assert got.dtype == np.float32 and got.shape == exact.shape
+        assert np.abs(got.astype(np.float64) - exact).max() <= fmt.RAY_QUANTUM / 2 + 1e-7
+        assert np.array_equal(got, fmt.quantize_rays(exact, fmt.RAY_QUANTUM))
+        # The old layout stores the exact float32 values.
+        assert np.array_equal(old.rays(cam, 0, old.num_frames), exact.astype(np.float32))
+        assert fmt.ray_quantum(old.array(fmt.camera_array(cam, "rays"))) is None
+    raw = int(np.prod(compact.array(fmt.camera_array("agentview", "rays")).shape[1:])) * 4
+    # A static camera's repeated map costs next to nothing; the moving one's less than in the old layout.
+    assert ray_bytes_per_frame(compact, "agentview") < raw / 10
+    assert ray_bytes_per_frame(compact, HAND_CAMERA) < 0.75 * ray_bytes_per_frame(old, HAND_CAMERA)
+    assert ray_bytes_per_frame(old, "agentview") > raw / 2
+    assert validate_store(stores["compact"]) == []
+    assert validate_store(stores["compact"], quick=True) == []
+    assert validate_store(stores["old"]) == []
+
+
+def test_streaming_rays_equal_stored_rays_in_both_layouts(stores: dict[str, str]) -> None:
+    idx = np.array([0, 49, 50, 63, 64, 149, 7, 7])
+    for name, kind in (("compact", GeometryRays), ("old", StreamedFrames)):
+        reader = StoreReader(stores[name])
+        for cam in reader.cameras:
+            source = streamed_rays(reader, fmt.camera_array(cam, "rays"))
+            assert isinstance(source, kind)
+            assert np.array_equal(source[idx], reader.rays(cam, 0, reader.num_frames)[idx])
+
+
+def test_recompute_converts_old_layout(tmp_path: Path) -> None:
+    url = make_store(tmp_path / "old.zarr", episodes=2, frames=FRAMES, size=64, layout=StoreLayout(compact_rays=False))
+    before = StoreReader(url)
+    old_rays = {cam: before.rays(cam, 0, before.num_frames) for cam in before.cameras}
+    assert before.array(fmt.camera_array(HAND_CAMERA, "rays")).chunks[0] == 1
+    recompute_rays(url)
+    after = StoreReader(url)
+    for cam, rays in old_rays.items():
+        array = after.array(fmt.camera_array(cam, "rays"))
+        assert array.chunks[0] == 64 and fmt.ray_quantum(array) == fmt.RAY_QUANTUM
+        assert np.array_equal(after.rays(cam, 0, after.num_frames), fmt.quantize_rays(rays, fmt.RAY_QUANTUM))
+    assert validate_store(url) == []
