@@ -49,7 +49,10 @@ def make_dataset(root: Path, shards: int, tiny: Path) -> Path:
     entries = []
     for i in range(shards):
         name, source = f"shards/s{i:06d}.zarr", f"{root.name}-src{i}"
-        shutil.copytree(tiny, root / name)
+        # Hard links (fast on a small machine), but a real copy of the array each shard rewrites.
+        shutil.copytree(tiny, root / name, copy_function=os.link)
+        shutil.rmtree(root / name / fmt.EPISODE_SOURCE)
+        shutil.copytree(tiny / fmt.EPISODE_SOURCE, root / name / fmt.EPISODE_SOURCE)
         # Each copy its own episode source: merge refuses an episode in two shards.
         zarr.open_array(str(root / name / fmt.EPISODE_SOURCE), mode="r+")[0] = source
         marker = type("Marker", (), {"episode_ends": reader.episode_ends, "episode_sources": [source]})()
@@ -90,9 +93,19 @@ def main() -> None:
 
         from raydata.cli import main as cli
 
-        timed("info", args.shards, lambda: CliRunner().invoke(cli, ["info", str(a), "--json"]))
+        def info() -> Any:
+            result = CliRunner().invoke(cli, ["info", str(a), "--json"], catch_exceptions=False)
+            if result.exit_code != 0:  # a failed command would time only its error
+                raise SystemExit(f"info failed ({result.exit_code}): {result.output.strip()}")
+            return result
+        timed("info", args.shards, info)
     if "validate" in args.ops:
-        timed("validate_quick", args.shards, lambda: validate_dataset(str(a), quick=True))
+        def validate() -> Any:
+            errors = [p for p in validate_dataset(str(a), quick=True) if p.severity == "error"]
+            if errors:
+                raise SystemExit(f"validate found {len(errors)} errors, e.g. {errors[0]}")
+            return errors
+        timed("validate_quick", args.shards, validate)
     if "batch" in args.ops:
         from raydata.train.data import StoreDataset, load_arrays
 
@@ -102,6 +115,8 @@ def main() -> None:
                                  np.ones(4, np.float32), stream=True)
             return StoreDataset(arrays)[np.sort(np.random.default_rng(0).choice(r.num_frames, 32, replace=False))]
         timed("first_batch", args.shards, first_batch)
+        opened = len(getattr(reader, "_open", ()))
+        print(json.dumps({"op": "shards_open_after_first_batch", "shards": args.shards, "open": opened}))
     if "merge" in args.ops:
         b = make_dataset(work / "b", args.shards, tiny)
         timed("merge", 2 * args.shards, lambda: merge([str(a), str(b)], str(work / "merged")))

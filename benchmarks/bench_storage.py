@@ -125,7 +125,9 @@ def lerobot_rows(name: str, raw_url: str, tmp: Path, pixels: dict[str, np.ndarra
     from raydata.interop.lerobot import export_lerobot
 
     out = tmp / f"{name.replace(':', '-')}-lerobot"
-    summary = export_lerobot(raw_url, out)
+    fps = StoreReader(raw_url).fps
+    # a recording without a frame rate (a few frames of a bag) is exported at 30 fps: bytes depend little on it
+    summary = export_lerobot(raw_url, out, fps=int(round(fps)) if fps else 30)
     rows = []
     for cam, ref in sorted(pixels.items()):
         files = sorted((out / "videos").glob(f"*{cam}/**/*.mp4"))
@@ -146,6 +148,7 @@ def lerobot_rows(name: str, raw_url: str, tmp: Path, pixels: dict[str, np.ndarra
 
 def measure(name: str, raw_url: str, tmp: Path, qualities: list[int], avif_qualities: list[int] | None = None,
             source: dict[str, list[int]] | None = None, lerobot: bool = True) -> list[dict]:
+    from raydata.interop import InteropError
     from raydata.optional import MissingDependencyError
     from raydata.store.codecs import require_avif
 
@@ -210,8 +213,10 @@ def measure(name: str, raw_url: str, tmp: Path, qualities: list[int], avif_quali
     if lerobot:
         try:
             cams = lerobot_rows(name, raw_url, tmp, pixels)
-        except (ImportError, MissingDependencyError) as exc:
-            print(json.dumps({"bench": "storage", "dataset": name, "codec": "lerobot", "skipped": str(exc)}))
+        except (ImportError, MissingDependencyError, InteropError, ZeroDivisionError) as exc:
+            # ZeroDivisionError: the exporter fails on a store with a 0-wide action (a bag without commands)
+            print(json.dumps({"bench": "storage", "dataset": name, "codec": "lerobot",
+                              "skipped": f"{type(exc).__name__}: {exc}"}))
             return rows
         # the PSNR of all cameras together: from each camera's mean squared error
         sq = sum(pixels[c["camera"]].size * 255.0**2 / 10 ** (c["psnr_db"] / 10) for c in cams)

@@ -232,9 +232,11 @@ def main() -> None:
                          asdict(eval_ranges(protocol, a.ring)),
                          a.workers, "last", list(RAY_PROBES), size.max_steps, a.device, on_done=on_done)
         timings[f"eval {protocol}"] = time.perf_counter() - t0
+        # cells are {"mean", "se", ...}; ray_probe (what the static ablation can detect) is not a rate
+        means = {r: {k: v["mean"] for k, v in report["table"][r]["Lift"].items() if isinstance(v, dict) and "mean" in v}
+                 for r in report["runs"]}
         jsonl(phase="eval", protocol=protocol, episodes=size.episodes, seconds=round(timings[f"eval {protocol}"], 1),
-              table={r: {k: v["mean"] for k, v in report["table"][r]["Lift"].items() if isinstance(v, dict)}
-                     for r in report["runs"]})
+              table=means)
         tables[protocol] = Path(report["markdown"]).read_text()
     total = time.perf_counter() - t_start
     jsonl(phase="total", size=a.size, seconds=round(total, 1))

@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import posixpath
+from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -106,28 +107,41 @@ def _url_parts(url: str) -> tuple[str, str]:
     return scheme, posixpath.normpath("/" + rest.lstrip("/"))
 
 
-def _resolved(root: str, path: str) -> str:
+def _realpath(path: str, parents: dict[str, str] | None = None) -> str:
+    """``os.path.realpath`` of a normalised absolute ``path``; with ``parents`` (one dict per pass over
+    a manifest) its folder's resolution is reused by the entries sharing it, so resolving 10,000 shards
+    under ``shards/`` costs one ``lstat`` each, not one per path component."""
+    folder, name = os.path.split(path)
+    if parents is None or not os.path.isabs(path) or name in ("", ".", ".."):
+        return os.path.realpath(path)
+    if folder not in parents:
+        parents[folder] = os.path.realpath(folder)
+    joined = os.path.join(parents[folder], name)
+    return os.path.realpath(joined) if os.path.islink(joined) else joined
+
+
+def _resolved(root: str, path: str, parents: dict[str, str] | None = None) -> str:
     """Where manifest entry ``path`` really is: symlinks of the shard and its parents resolved locally,
     the key normalised on an object store (the identity of a shard, for duplicates and containment)."""
     target = shard_url(root, path)
     if _is_url(target):
         scheme, rest = _url_parts(target)
         return f"{scheme}://{rest.lstrip('/')}"
-    return os.path.realpath(_local(target))
+    return _realpath(os.path.abspath(_local(target)), parents)
 
 
-def outside_dataset(root: str, path: str) -> str | None:
+def outside_dataset(root: str, path: str, parents: dict[str, str] | None = None) -> str | None:
     """Where manifest entry ``path`` of the dataset at ``root`` resolves, if that is not strictly inside
     the dataset folder or prefix (``../``, an absolute path or URL elsewhere, a symlink pointing out, the
-    dataset folder itself); ``None`` for a shard inside it."""
-    target = _resolved(root, path)
+    dataset folder itself); ``None`` for a shard inside it. ``parents``: see :func:`_realpath`."""
+    target = _resolved(root, path, parents)
     if _is_url(root) != _is_url(target):
         return target
     if _is_url(root):
         (scheme, base), (tscheme, rest) = _url_parts(root), _url_parts(target)
         inside = scheme == tscheme and rest.startswith(base.rstrip("/") + "/")
     else:
-        base = os.path.realpath(_local(root))
+        base = _realpath(os.path.abspath(_local(root)), parents)
         inside = target != base and os.path.commonpath([base, target]) == base
     return None if inside else target
 
@@ -137,10 +151,11 @@ def _outside_reason(target: str) -> str:
             f"{ALLOW_EXTERNAL_ENV}=1")
 
 
-def check_readable(root: str, path: str, allow_external: bool | None = None) -> None:
+def check_readable(root: str, path: str, allow_external: bool | None = None,
+                   parents: dict[str, str] | None = None) -> None:
     """Refuse, in one line, to read shard ``path`` of the dataset at ``root`` if it lies outside the
-    dataset and reading outside was not asked for (:func:`external_allowed`)."""
-    target = outside_dataset(root, path)
+    dataset and reading outside was not asked for (:func:`external_allowed`; ``parents``: :func:`_realpath`)."""
+    target = outside_dataset(root, path, parents)
     if target is not None and not external_allowed(allow_external):
         raise DatasetError(f"{manifest_url(root)}: shard {path!r} {_outside_reason(target)}")
 
@@ -171,6 +186,34 @@ def _is_count(value: Any) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and bool(value >= 0)
 
 
+def _check_episode_fields(entry: dict[str, Any], field: str, bad: Any) -> None:
+    """The optional per-episode fields a reader builds its index from without opening the shard:
+    ``lengths`` (frames per episode, summing to ``frames``), ``episode_tasks`` (indices into the
+    entry's ``tasks``), ``episode_sources``; one per recorded episode. ``bytes``: stored sizes."""
+    n = int(entry["episodes"])
+    lengths = entry.get("lengths")
+    if lengths is not None:
+        if not isinstance(lengths, list) or len(lengths) != n or not all(map(_is_count, lengths)):
+            raise bad(f"{field}.lengths", f"must be a list of {n} non-negative frame counts (one per episode)")
+        if entry.get("frames") is not None and sum(lengths) != entry["frames"]:
+            raise bad(f"{field}.lengths", f"sum to {sum(lengths)} frames, the entry records {entry['frames']}")
+    tasks = entry.get("episode_tasks")
+    if tasks is not None:
+        names = entry.get("tasks")
+        count = len(names) if isinstance(names, list) else 0
+        if not isinstance(tasks, list) or len(tasks) != n or not all(_is_count(t) and t < count for t in tasks):
+            raise bad(f"{field}.episode_tasks", f"must be a list of {n} indices into the entry's {count} tasks")
+    sources = entry.get("episode_sources")
+    if sources is not None and not (isinstance(sources, list) and len(sources) == n
+                                    and all(isinstance(x, str) for x in sources)):
+        raise bad(f"{field}.episode_sources", f"must be a list of {n} strings (one per episode)")
+    stored = entry.get("bytes")
+    if stored is not None and not (isinstance(stored, dict) and _is_count(stored.get("total"))
+                                   and isinstance(stored.get("arrays", {}), dict)
+                                   and all(map(_is_count, stored.get("arrays", {}).values()))):
+        raise bad(f"{field}.bytes", "must be an object {total: bytes, arrays: {path: bytes}}")
+
+
 def check_manifest(manifest: Any, root: str, allow_empty: bool = False) -> dict[str, Any]:
     """``manifest`` (parsed ``dataset.json`` of the dataset at ``root``) if its schema holds, else a
     :class:`DatasetError` of one line naming ``dataset.json`` and the field: known format and version,
@@ -195,6 +238,7 @@ def check_manifest(manifest: Any, root: str, allow_empty: bool = False) -> dict[
     if "split" in manifest and not isinstance(manifest["split"], dict):
         raise bad("split", "must be an object")
     seen: dict[str, int] = {}
+    parents: dict[str, str] = {}
     for i, entry in enumerate(shards):
         field = f"shards[{i}]"
         if not isinstance(entry, dict):
@@ -207,6 +251,7 @@ def check_manifest(manifest: Any, root: str, allow_empty: bool = False) -> dict[
             raise bad(f"{field}.episodes", f"must be a non-negative integer, got {n!r}")
         if entry.get("frames") is not None and not _is_count(entry["frames"]):
             raise bad(f"{field}.frames", f"must be a non-negative integer, got {entry['frames']!r}")
+        _check_episode_fields(entry, field, bad)
         for key in ("select", "val"):
             chosen = entry.get(key)
             if chosen is None:  # absent (or null): every episode / no validation episode
@@ -231,7 +276,7 @@ def check_manifest(manifest: Any, root: str, allow_empty: bool = False) -> dict[
             if entry.get(key) is not None and not (isinstance(entry[key], list)
                                                    and all(isinstance(x, str) for x in entry[key])):
                 raise bad(f"{field}.{key}", "must be a list of strings")
-        identity = _resolved(root, path)
+        identity = _resolved(root, path, parents)
         if identity in seen:
             raise bad(f"{field}.path", f"{path!r} is the same store as shards[{seen[identity]}] "
                                        f"({shards[seen[identity]]['path']!r}); a shard is listed once")
@@ -326,10 +371,34 @@ def store_digest(reader: StoreReader, episodes: int) -> str:
     return "sha256:" + h.hexdigest()[:32]
 
 
+def episode_fields(reader: StoreReader, episodes: int, sources: Sequence[str] | None = None) -> dict[str, Any]:
+    """What a :class:`DatasetReader` indexes a shard by without opening it, for the store's first
+    ``episodes`` episodes: their lengths and task indices, their source ids where they are not the
+    entry's ``sources`` (a conversion lists the sources it was assigned, some may have failed)."""
+    ends = reader.episode_ends[:episodes]
+    held = reader.episode_sources[:episodes]
+    fields: dict[str, Any] = {
+        "lengths": np.diff(ends, prepend=0).astype(int).tolist(),
+        "episode_tasks": reader.episode_task_index[:episodes].astype(int).tolist(),
+    }
+    if sources is not None and list(sources) != held:
+        fields["episode_sources"] = held
+    return fields
+
+
+def stored_bytes(reader: StoreReader) -> dict[str, Any]:
+    """A manifest entry's ``bytes`` (what ``info`` shows): the store's stored bytes, in all and per
+    camera image array."""
+    rgb = [fmt.camera_array(cam, "rgb") for cam in reader.cameras]
+    return {"total": reader.nbytes_stored(),
+            "arrays": {path: int(reader.array(path).nbytes_stored()) for path in rgb if reader.has_array(path)}}
+
+
 def shard_entry(reader: StoreReader, path: str, sources: Sequence[str] | None = None) -> dict[str, Any]:
     """The manifest entry of a committed store at ``path`` (relative to the dataset): episode and
-    frame counts, the content marker, geometry summary, tasks and stats; ``sources`` are the source
-    ids it was assigned (a conversion's resume key; defaults to those it holds)."""
+    frame counts, the content marker, geometry summary, tasks, stats, bytes stored and the
+    per-episode fields of :func:`episode_fields`; ``sources`` are the source ids it was assigned (a conversion's resume
+    key; defaults to those it holds)."""
     n = reader.num_episodes
     keys = ["action"] + [f"state/{k}" for k in reader.state_keys]
     return {
@@ -342,6 +411,8 @@ def shard_entry(reader: StoreReader, path: str, sources: Sequence[str] | None = 
         "fps": reader.fps,
         "geometry": geometry_summary(reader.info),
         "stats": {key: reader.stats(key).to_dict() for key in keys} if n else {},
+        **episode_fields(reader, n, sources),
+        "bytes": stored_bytes(reader),
     }
 
 
@@ -377,6 +448,16 @@ def build_manifest(entries: list[dict[str, Any]], **extra: Any) -> dict[str, Any
     }
 
 
+def recorded_sources(entry: dict[str, Any]) -> list[str] | None:
+    """The source ids of the episodes of a manifest entry, where the entry records them (entries
+    written with ``lengths`` do: in ``episode_sources``, else ``sources`` are exactly those held)."""
+    if entry.get("episode_sources") is not None:
+        return list(entry["episode_sources"])
+    if entry.get("lengths") is not None and entry.get("sources") is not None:
+        return list(entry["sources"])
+    return None
+
+
 def _selected(entry: dict[str, Any]) -> list[int]:
     select = entry.get("select")
     return list(range(entry["episodes"])) if select is None else [int(e) for e in select]
@@ -385,13 +466,18 @@ def _selected(entry: dict[str, Any]) -> list[int]:
 # -- reading ------------------------------------------------------------------------------------------
 
 
+#: Shards a :class:`DatasetReader` (and each streamed array over it) keeps open at once, least
+#: recently read closed first: an open shard holds zarr handles and its cached low-dimensional arrays.
+MAX_OPEN_SHARDS = 1024
+
+
 class _ConcatArray:
     """One per-frame array over all shards, as ``StoreReader.array`` returns a zarr array: shape,
     dtype, ``nbytes_stored()`` and first-axis indexing (ints, slices, integer arrays)."""
 
     def __init__(self, reader: DatasetReader, path: str) -> None:
         self.reader, self.path = reader, path
-        first = reader.shards[0][1].array(path)
+        first = reader.shard(reader.first_shard).array(path)
         self.shape = (reader.num_frames,) + tuple(first.shape[1:])
         self.dtype = first.dtype
         self.chunks = first.chunks
@@ -414,12 +500,24 @@ class _ConcatArray:
         return self.reader.gather(self.path, np.asarray(key, dtype=np.int64))
 
     def nbytes_stored(self) -> int:
-        return int(sum(r.array(self.path).nbytes_stored() for _, r in self.reader.shards))
+        """Summed from the manifest's recorded sizes; shards without one are opened and listed."""
+        total = 0
+        for s, entry in enumerate(self.reader.entries):
+            recorded = (entry.get("bytes") or {}).get("arrays", {}).get(self.path)
+            total += int(recorded) if recorded is not None else self.reader.shard(s).array(self.path).nbytes_stored()
+        return total
 
 
 class DatasetReader(StoreReader):
     """A dataset read as one store: episodes of the shards (their selected episodes, in manifest
     order) concatenated. ``split="train"|"val"`` keeps only that side of the recorded split.
+
+    Opening reads the manifest only: the frame and episode index, tasks, stats and sizes come from
+    its per-shard entries (``lengths``, ``episode_tasks``, ... of :func:`shard_entry`), and a shard is
+    opened when its frames or arrays are first read (:meth:`shard`; the first shard at once, for the
+    cameras' attrs), then checked against its entry: a shard whose episodes or geometry differ from
+    what the manifest records is one :class:`DatasetError` line. Entries of older manifests without
+    ``lengths`` are opened at once, as before.
 
     A shard outside the dataset (``../``, an absolute path, a symlink out: a ``merge`` or ``filter``
     references its inputs so) is refused unless ``allow_external`` (default: :data:`ALLOW_EXTERNAL_ENV`).
@@ -437,39 +535,91 @@ class DatasetReader(StoreReader):
         if split is not None and "split" not in self.manifest:
             raise DatasetError(f"{self.url}: no split recorded (run `raydata split {self.url} --val 0.1`)")
         self.split = split
-        self.shards: list[tuple[dict[str, Any], StoreReader]] = []
-        reference: tuple[dict[str, Any], str] | None = None
-        entries = self.manifest["shards"]
-        for entry in entries:
-            check_readable(self.url, entry["path"], allow_external)
-
-        def opened(entry: dict[str, Any]) -> StoreReader | StoreError:
-            try:
-                return StoreReader(shard_url(self.url, entry["path"]), storage_options)
-            except StoreError as exc:
-                return exc
-
-        # Opening a shard is a few small reads: on an object store, latency-bound, so many at once.
-        with ThreadPoolExecutor(max_workers=min(16, max(1, len(entries)))) as pool:
-            readers = list(pool.map(opened, entries))
-        for entry, reader in zip(entries, readers, strict=True):
-            if isinstance(reader, StoreError):
-                raise DatasetError(f"{self.url}: shard {entry['path']} listed in {MANIFEST} cannot be opened: {reader}")
-            if reader.num_episodes < entry["episodes"]:
-                raise DatasetError(f"{self.url}: shard {entry['path']} has {reader.num_episodes} committed episodes, "
-                                   f"the manifest records {entry['episodes']}")
-            summary = geometry_summary(reader.info)
-            if reference is None and entry["episodes"]:
-                reference = (summary, entry["path"])
-            elif reference is not None and entry["episodes"]:
-                check_compatible(reference[0], summary, f"{self.url}: shard {entry['path']}", f"shard {reference[1]}")
-            self.shards.append((entry, reader))
-        if not any(e["episodes"] for e, _ in self.shards):
+        self.entries: list[dict[str, Any]] = self.manifest["shards"]
+        parents: dict[str, str] = {}
+        for entry in self.entries:
+            check_readable(self.url, entry["path"], allow_external, parents)
+        self.shard_urls = [shard_url(self.url, e["path"]) for e in self.entries]
+        self._open: OrderedDict[int, StoreReader] = OrderedDict()
+        nonempty = [s for s, e in enumerate(self.entries) if e["episodes"]]
+        if not nonempty:
             raise DatasetError(f"{self.url}: the dataset has no episodes")
-        self._build_index()
+        self.first_shard = nonempty[0]
+        # Older manifests record no episode lengths: those shards are opened now, many at once (on an
+        # object store opening is a few latency-bound small reads).
+        eager = [s for s in range(len(self.entries)) if self.entries[s].get("lengths") is None]
+        with ThreadPoolExecutor(max_workers=min(16, max(1, len(eager)))) as pool:
+            opened = list(pool.map(self._opened, eager))
+        self._reference: tuple[dict[str, Any], str] | None = None
+        first = self.entries[self.first_shard]
+        if first.get("geometry") is None:  # older manifests: the first shard's own geometry
+            first_reader = opened[eager.index(self.first_shard)] if self.first_shard in eager else None
+            self._reference = (geometry_summary((first_reader or self._opened(self.first_shard)).info), first["path"])
+        else:
+            self._reference = (first["geometry"], first["path"])
+        for s in nonempty:
+            if self.entries[s].get("geometry") is not None:  # recorded: compared without opening
+                check_compatible(self._reference[0], self.entries[s]["geometry"],
+                                 f"{self.url}: shard {self.entries[s]['path']}", f"shard {self._reference[1]}")
+        ends: dict[int, np.ndarray] = {}
+        for s, reader in zip(eager, opened, strict=True):
+            self._keep(s, self._verified(s, reader))
+            ends[s] = reader.episode_ends[: self.entries[s]["episodes"]]
+        self._build_index(ends)
         self._lowdim: dict[str, np.ndarray] = {}
         self.info = self._merged_info()
         self.root = None  # type: ignore[assignment]  # no single zarr group: use array() / read()
+
+    def __getstate__(self) -> dict[str, Any]:
+        # DataLoader workers open the shards they read themselves (zarr handles do not cross processes).
+        return {**self.__dict__, "_open": OrderedDict(), "_lowdim": {}}
+
+    # -- shards ------------------------------------------------------------------------------------
+    def _opened(self, s: int) -> StoreReader:
+        entry = self.entries[s]
+        try:
+            return StoreReader(self.shard_urls[s], self.storage_options)
+        except StoreError as exc:
+            raise DatasetError(f"{self.url}: shard {entry['path']} listed in {MANIFEST} cannot be opened: "
+                               f"{exc}") from None
+
+    def _verified(self, s: int, reader: StoreReader) -> StoreReader:
+        """``reader`` of shard ``s`` if it holds what the manifest entry records, else one line."""
+        entry = self.entries[s]
+        n, where = entry["episodes"], f"{self.url}: shard {entry['path']}"
+        if reader.num_episodes < n:
+            raise DatasetError(f"{where} has {reader.num_episodes} committed episodes, the manifest records {n}")
+        recorded = entry.get("lengths")
+        if recorded is not None:
+            actual = np.diff(reader.episode_ends[:n], prepend=0)
+            if not np.array_equal(actual, recorded):
+                e = int(np.flatnonzero(actual != np.asarray(recorded))[0])
+                raise DatasetError(f"{where}: episode {e} has {int(actual[e])} frames, {MANIFEST} records "
+                                   f"{recorded[e]} (the shard changed after it was recorded; run `raydata validate`)")
+        if n and self._reference is not None:
+            check_compatible(self._reference[0], geometry_summary(reader.info), where, f"shard {self._reference[1]}")
+        return reader
+
+    def _keep(self, s: int, reader: StoreReader) -> StoreReader:
+        self._open[s] = reader
+        self._open.move_to_end(s)
+        while len(self._open) > MAX_OPEN_SHARDS:
+            self._open.popitem(last=False)
+        return reader
+
+    def shard(self, s: int) -> StoreReader:
+        """The reader of shard ``s`` (manifest order), opened on first use and checked against its
+        entry (:class:`DatasetError`: missing, fewer episodes, other lengths or geometry)."""
+        reader = self._open.get(s)
+        if reader is not None:
+            self._open.move_to_end(s)
+            return reader
+        return self._keep(s, self._verified(s, self._opened(s)))
+
+    @property
+    def shards(self) -> list[tuple[dict[str, Any], StoreReader]]:
+        """(manifest entry, reader) of every shard: opens them all (see :meth:`shard` for one)."""
+        return [(entry, self.shard(s)) for s, entry in enumerate(self.entries)]
 
     def _episodes_of(self, entry: dict[str, Any]) -> list[int]:
         chosen = _selected(entry)  # in range and distinct: check_manifest
@@ -478,14 +628,14 @@ class DatasetReader(StoreReader):
         val = set(int(e) for e in entry.get("val", []))
         return [e for e in chosen if (e in val) == (self.split == "val")]
 
-    def _build_index(self) -> None:
+    def _build_index(self, opened_ends: dict[int, np.ndarray]) -> None:
         # One row per stored episode kept: shard, local episode, local frame range; runs of
         # consecutive episodes of a shard are merged into segments, so a read is one call per shard.
-        rows = []
-        for s, (entry, reader) in enumerate(self.shards):
-            for e in self._episodes_of(entry):
-                a, b = reader.episode_range(e)
-                rows.append((s, e, a, b))
+        rows: list[tuple[int, int, int, int]] = []
+        for s, entry in enumerate(self.entries):
+            ends = opened_ends[s] if s in opened_ends else np.cumsum(np.asarray(entry["lengths"], dtype=np.int64))
+            starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
+            rows.extend((s, e, int(starts[e]), int(ends[e])) for e in self._episodes_of(entry))
         if not rows:
             raise DatasetError(f"{self.url}: the {self.split} split has no episodes" if self.split
                                else f"{self.url}: the dataset has no episodes (every selection is empty)")
@@ -502,15 +652,19 @@ class DatasetReader(StoreReader):
         self._segments = segments
         self._segment_starts = np.asarray([seg[3] for seg in segments], dtype=np.int64)
 
+    def _shard_tasks(self, s: int) -> list[str]:
+        tasks = self.entries[s].get("tasks")
+        return list(tasks) if tasks is not None else self.shard(s).tasks
+
     def _merged_info(self) -> dict[str, Any]:
-        first = next(r for e, r in self.shards if e["episodes"])
+        first = self.shard(self.first_shard)
         info = {k: v for k, v in first.info.items() if k not in ("stats", "tasks", "source")}
         tasks: list[str] = []
-        for _, reader in self.shards:
-            tasks.extend(t for t in reader.tasks if t not in tasks)
+        for s in range(len(self.entries)):
+            tasks.extend(t for t in self._shard_tasks(s) if t not in tasks)
         info["tasks"] = tasks
         info["stats"] = {}
-        info["source"] = {"dataset": self.url, "shards": [e["path"] for e, _ in self.shards]}
+        info["source"] = {"dataset": self.url, "shards": [e["path"] for e in self.entries]}
         if self.split:
             info["source"]["split"] = self.split
         return info
@@ -518,31 +672,47 @@ class DatasetReader(StoreReader):
     # -- structure ---------------------------------------------------------------------------------
     @property
     def num_shards(self) -> int:
-        return len(self.shards)
+        return len(self.entries)
 
     def episode_location(self, episode: int) -> tuple[str, int]:
         """(shard URL, the shard's own episode index) of dataset episode ``episode``."""
         s, e, _, _ = self._episode_rows[episode]
-        return self.shards[s][1].url, e
+        return self.shard_urls[s], e
 
     def has_array(self, path: str) -> bool:
-        return all(r.has_array(path) for _, r in self.shards)
+        """Whether the first shard has ``path`` (the others share its layout: a shard without it is
+        one line when read)."""
+        return self.shard(self.first_shard).has_array(path)
 
     def array(self, path: str) -> _ConcatArray:  # type: ignore[override]
         if not self.has_array(path):
-            missing = [e["path"] for e, r in self.shards if not r.has_array(path)]
-            raise StoreError(f"{self.url}: array {path} is missing in shard(s) {missing}")
+            raise StoreError(f"{self.url}: array {path} is missing in shard {self.entries[self.first_shard]['path']}")
         return _ConcatArray(self, path)
 
     @functools.cached_property
     def episode_task_index(self) -> np.ndarray:
-        remap = [np.asarray([self.info["tasks"].index(t) for t in r.tasks], dtype=np.int64) for _, r in self.shards]
-        return np.asarray([remap[s][self.shards[s][1].episode_task_index[e]] for s, e, _, _ in self._episode_rows],
-                          dtype=np.int64)
+        index = {t: i for i, t in enumerate(self.info["tasks"])}
+        remap: dict[int, np.ndarray] = {}
+        per_shard: dict[int, np.ndarray] = {}
+        out = np.empty(len(self._episode_rows), dtype=np.int64)
+        for row, (s, e, _, _) in enumerate(self._episode_rows):
+            if s not in remap:
+                entry = self.entries[s]
+                remap[s] = np.asarray([index[t] for t in self._shard_tasks(s)], dtype=np.int64)
+                recorded = entry.get("episode_tasks")
+                per_shard[s] = (np.asarray(recorded, dtype=np.int64) if recorded is not None and entry.get("tasks")
+                                is not None else self.shard(s).episode_task_index)
+            out[row] = remap[s][per_shard[s][e]]
+        return out
 
     @functools.cached_property
     def episode_sources(self) -> list[str]:
-        return [self.shards[s][1].episode_sources[e] for s, e, _, _ in self._episode_rows]
+        def sources(s: int) -> list[str]:
+            recorded = recorded_sources(self.entries[s])
+            return recorded if recorded is not None else self.shard(s).episode_sources
+
+        cache: dict[int, list[str]] = {}
+        return [(cache[s] if s in cache else cache.setdefault(s, sources(s)))[e] for s, e, _, _ in self._episode_rows]
 
     # -- frames ------------------------------------------------------------------------------------
     def _pieces(self, start: int, stop: int) -> list[tuple[StoreReader, int, int]]:
@@ -552,7 +722,7 @@ class DatasetReader(StoreReader):
             s, a, b, g = self._segments[i]
             lo, hi = a + (start - g), min(b, a + (stop - g))
             if hi > lo:
-                out.append((self.shards[s][1], lo, hi))
+                out.append((self.shard(s), lo, hi))
                 start = g + (hi - a)
             i += 1
         return out
@@ -562,7 +732,7 @@ class DatasetReader(StoreReader):
             raise IndexError(f"{self.url}: frames [{start}, {stop}) outside the committed 0..{self.num_frames}")
         pieces = [reader.read(path, lo, hi) for reader, lo, hi in self._pieces(start, stop)]
         if not pieces:
-            first = self.shards[0][1].array(path)
+            first = self.shard(self.first_shard).array(path)
             return np.empty((0,) + tuple(first.shape[1:]), first.dtype)
         return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
 
@@ -590,16 +760,30 @@ class DatasetReader(StoreReader):
         return values
 
     # -- statistics, tasks ---------------------------------------------------------------------------
+    def _entry_stats(self, s: int, key: str) -> RunningStats | None:
+        """Stats of shard ``s``'s recorded episodes: from its entry, else from the shard (``None``
+        when the shard holds more episodes than recorded: its stats would cover too much)."""
+        entry = self.entries[s]
+        recorded = (entry.get("stats") or {}).get(key)
+        if recorded is not None:
+            try:
+                return RunningStats.from_dict(recorded)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise DatasetError(f"{manifest_url(self.url)}: shards[{s}].stats.{key}: malformed ({exc})") from None
+        reader = self.shard(s)
+        return reader.stats(key) if entry["episodes"] == reader.num_episodes else None
+
     def stats(self, key: str = "action") -> RunningStats:
-        """Merged exactly from the shards' stats when whole shards are read; else from the frames."""
-        if self.split is None and all(e.get("select") is None for e, _ in self.shards):
+        """Merged exactly from the shards' recorded stats when whole shards are read; else from the frames."""
+        if self.split is None and all(e.get("select") is None for e in self.entries):
             merged: RunningStats | None = None
-            for entry, reader in self.shards:
-                if entry["episodes"] != reader.num_episodes:
-                    break  # the shard holds more than the manifest: its stats cover too much
-                if entry["episodes"]:
-                    s = reader.stats(key)
-                    merged = s if merged is None else merged.merge(s)
+            for s, entry in enumerate(self.entries):
+                if not entry["episodes"]:
+                    continue
+                part = self._entry_stats(s, key)
+                if part is None:
+                    break
+                merged = part if merged is None else merged.merge(part)
             else:
                 if merged is not None:
                     return merged
@@ -607,18 +791,27 @@ class DatasetReader(StoreReader):
         return RunningStats.of(self.lowdim(path))
 
     def task_embeddings(self) -> np.ndarray | None:
+        """Rows of the dataset's tasks from the shards' tables, opening shards (in manifest order)
+        only until every task has a row; ``None`` if a task has none."""
         rows: dict[str, np.ndarray] = {}
-        for _, reader in self.shards:
+        for s in range(len(self.entries)):
+            if all(t in rows for t in self.tasks):
+                break
+            if all(t in rows for t in self._shard_tasks(s)):
+                continue
+            reader = self.shard(s)
             table = reader.task_embeddings()
             if table is None:
                 return None
-            rows.update({t: table[i] for i, t in enumerate(reader.tasks) if i < len(table)})
+            rows.update({t: table[i] for i, t in enumerate(reader.tasks) if i < len(table) and t not in rows})
         if any(t not in rows for t in self.tasks):
             return None
         return np.stack([rows[t] for t in self.tasks])
 
     def nbytes_stored(self) -> int:
-        return int(sum(r.nbytes_stored() for _, r in self.shards))
+        """Summed from the manifest's recorded sizes; shards without one are opened and listed."""
+        return int(sum(int(e["bytes"]["total"]) if e.get("bytes") else self.shard(s).nbytes_stored()
+                       for s, e in enumerate(self.entries)))
 
 
 def open_store(url: str | os.PathLike[str], storage_options: dict[str, Any] | None = None,
@@ -679,6 +872,8 @@ def validate_dataset(url: str, storage_options: dict[str, Any] | None = None, ch
         if entry.get("digest") and store_digest(reader, n) != entry["digest"]:
             problems.append(Problem("error", where, "episode ends or sources differ from the manifest's digest "
                                                     "(the shard was rewritten after it was recorded)"))
+        for message in _recorded_mismatches(entry, reader):
+            problems.append(Problem("error", where, message))
         if n:
             summary = geometry_summary(reader.info)
             if reference is None:
@@ -696,6 +891,20 @@ def validate_dataset(url: str, storage_options: dict[str, Any] | None = None, ch
                                                 f"episode {e} ({source}) is also in shard {seen_sources[source]}"))
                     seen_sources[source] = entry["path"]
     return problems
+
+
+def _recorded_mismatches(entry: dict[str, Any], reader: StoreReader) -> list[str]:
+    """Where the per-episode fields a lazy reader indexes by (:func:`episode_fields`) disagree with
+    the shard: each a line naming the first episode that differs."""
+    n, out = entry["episodes"], []
+    fresh = episode_fields(reader, n, entry.get("sources"))
+    for key, what in (("lengths", "frames"), ("episode_tasks", "task index")):
+        recorded = entry.get(key)
+        if recorded is not None and recorded != fresh[key]:
+            e = next(i for i, (a, b) in enumerate(zip(recorded, fresh[key], strict=True)) if a != b)
+            out.append(f"episode {e} has {what} {fresh[key][e]}, {MANIFEST} records {recorded[e]} ({key}; readers "
+                       "index the shard by it: the shard changed after it was recorded)")
+    return out
 
 
 def validate_any(url: str, storage_options: dict[str, Any] | None = None, check_rays: bool = True,
@@ -724,7 +933,11 @@ def refresh_manifest(url: str, storage_options: dict[str, Any] | None = None) ->
         fresh["digest"] = store_digest(reader, entry["episodes"])
         if entry["episodes"] != reader.num_episodes:
             fresh["stats"] = entry.get("stats", {})
-        entries.append({**entry, **{k: fresh[k] for k in ("digest", "geometry", "stats", "tasks", "fps")}})
+        fields = episode_fields(reader, entry["episodes"], entry.get("sources"))
+        kept = {k: v for k, v in entry.items() if k != "episode_sources"}
+        entries.append({**kept, **{k: fresh[k] for k in ("digest", "geometry", "stats", "tasks", "fps", "bytes")},
+                        **fields,
+                        "frames": int(sum(fields["lengths"]))})
     extra = {k: v for k, v in manifest.items() if k in ("split",)}
     manifest = build_manifest(entries, **extra)
     write_manifest(url, manifest, storage_options)
@@ -776,14 +989,18 @@ def _check_entries(out: str, entries: list[tuple[str, dict[str, Any]]], storage_
     reference: tuple[dict[str, Any], str] | None = None
     seen: dict[str, str] = {}
     for name, entry in entries:
-        reader = StoreReader(shard_url(out, entry["path"]), storage_options)
-        summary = geometry_summary(reader.info)
+        # From the entry where it records them (readers check each shard against it when opened).
+        sources = recorded_sources(entry)
+        reader = (StoreReader(shard_url(out, entry["path"]), storage_options)
+                  if sources is None or entry.get("geometry") is None else None)
+        summary = entry["geometry"] if reader is None else geometry_summary(reader.info)
         if reference is None:
             reference = (summary, name)
         else:
             check_compatible(reference[0], summary, name, reference[1])
+        held = sources if sources is not None else reader.episode_sources  # type: ignore[union-attr]
         for e in _selected(entry):
-            source = reader.episode_sources[e]
+            source = held[e]
             if source in seen:
                 raise DatasetError(f"episode {source} is in both {seen[source]} and {name}")
             seen[source] = name
@@ -881,7 +1098,7 @@ def filter_episodes(url: str, out: str, episodes: Sequence[int] | None = None, t
     # Episodes are matched to shards by position (shard index), never by comparing URLs: the input
     # and the output may be named absolute and relative, or through symlinks.
     if isinstance(reader, DatasetReader):
-        stores = [(entry, shard.url) for entry, shard in reader.shards]
+        stores = list(zip(reader.entries, reader.shard_urls, strict=True))
         rows = [reader._episode_rows[int(e)][:2] for e in np.flatnonzero(keep)]
     else:
         stores = [(shard_entry(reader, url), url)]
@@ -933,10 +1150,10 @@ def split(url: str, val: float, seed: int = 0, storage_options: dict[str, Any] |
     for e in chosen:
         where, local = reader.episode_location(int(e))
         per_shard.setdefault(where, []).append(local)
-    for entry, shard in reader.shards:
+    for entry, shard in zip(reader.entries, reader.shard_urls, strict=True):
         entry.pop("val", None)
-        if shard.url in per_shard:
-            entry["val"] = sorted(per_shard[shard.url])
+        if shard in per_shard:
+            entry["val"] = sorted(per_shard[shard])
     manifest["split"] = {"val_fraction": val, "seed": seed, "train_episodes": n - n_val, "val_episodes": n_val}
     write_manifest(url, manifest, storage_options)
     return manifest
@@ -952,13 +1169,23 @@ class SegmentedFrames(IndexedFrames):
     Picklable when the per-shard readers are (DataLoader workers reopen their shards)."""
 
     def __init__(self, reader: DatasetReader, path: str, make: Any) -> None:
-        used = sorted({seg[0] for seg in reader._segments})
-        self.parts = {s: make(reader.shards[s][1], path) for s in used}
-        first = self.parts[used[0]]
+        self.reader, self.path, self.make = reader, path, make
+        # Made on first read of each shard (LRU, as the reader's shards): a batch opens only its shards.
+        self.parts: OrderedDict[int, Any] = OrderedDict()
+        first = self._part(int(reader._segments[0][0]))
         self.shape = (reader.num_frames,) + tuple(first.shape[1:])
         self.dtype = np.dtype(first.dtype)
         seg = np.asarray(reader._segments, dtype=np.int64).reshape(-1, 4)
         self._shard, self._local, self._global = seg[:, 0], seg[:, 1], seg[:, 3]
+
+    def _part(self, s: int) -> Any:
+        part = self.parts.get(s)
+        if part is None:
+            part = self.parts[s] = self.make(self.reader.shard(s), self.path)
+            while len(self.parts) > MAX_OPEN_SHARDS:
+                self.parts.popitem(last=False)
+        self.parts.move_to_end(s)
+        return part
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -973,10 +1200,10 @@ class SegmentedFrames(IndexedFrames):
         for s in np.unique(shard):
             rows = np.flatnonzero(shard == s)
             if len(rows) == len(idx):
-                self.parts[int(s)].read_into(local, out)
+                self._part(int(s)).read_into(local, out)
                 return out
             part = np.empty((len(rows),) + self.shape[1:], self.dtype)
-            self.parts[int(s)].read_into(local[rows], part)
+            self._part(int(s)).read_into(local[rows], part)
             out[rows] = part
         return out
 

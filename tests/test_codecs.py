@@ -85,7 +85,8 @@ def test_batch_reader_matches_zarr_in_any_order(stores: dict[str, str]) -> None:
         for name in ("rgb", "rays"):
             array = r.array(fmt.camera_array(CAMS[1], name))
             fast = FrameBatchReader(array)
-            assert fast.fast
+            # compact rays keep a whole shard per inner chunk: the reader falls back to zarr, same values
+            assert fast.fast == (name == "rgb")
             np.testing.assert_array_equal(fast.read(idx), array[:][idx])
 
 
@@ -143,7 +144,7 @@ def test_mixed_codecs_per_camera(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("codec, quality, message", [
-    ("webp", 90, "unknown image codec 'webp'; expected one of jpeg, png, raw"),
+    ("webp", 90, "unknown image codec 'webp'; expected one of jpeg, png, avif, raw"),
     ("jpeg", 0, "JPEG quality must be an integer in 1..100, got 0"),
     ("jpeg", 101, "JPEG quality must be an integer in 1..100, got 101"),
 ])

@@ -35,6 +35,7 @@ from raydata.dataset import (
 )
 from raydata.errors import ConversionError
 from raydata.store import StoreReader, validate_store
+from raydata.store import format as fmt
 
 OPTIONS = ConvertOptions(size=DF.SIZE)
 
@@ -234,8 +235,9 @@ def test_validate_names_a_missing_shard_in_one_line(sharded: str, tmp_path: Path
     assert result.exit_code == 1
     lines = [line for line in result.output.splitlines() if line.startswith(("error", "warning"))]
     assert lines == [f"error: dataset.json: shard {gone}: missing (listed in the manifest, not on storage)"]
+    reader = open_store(str(copy))  # opened from the manifest: the missing shard is found when read
     with pytest.raises(DatasetError, match=f"shard {gone} listed in dataset.json cannot be opened"):
-        open_store(str(copy))
+        reader.read(fmt.ACTION, 0, reader.num_frames)
     (copy / "dataset.json").write_text('{"format": "raydata-dataset", "version": 1, "shards": [{"path": 3')
     torn = CliRunner().invoke(main, ["validate", str(copy)])
     assert torn.exit_code == 1

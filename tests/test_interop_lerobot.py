@@ -386,3 +386,22 @@ def test_image_features_inside_parquet_import(exported: tuple[Path, Path], tmp_p
     pq.write_table(data.append_column("observation.images.wrist", images), data_path)
     summary = convert(plan_sources([copy], ConvertOptions()), str(tmp_path / "x.zarr"), ConvertOptions()).to_dict()
     assert all("has no embedded image bytes" in s["error"] for s in summary["sources"])
+
+
+def test_store_without_actions_exports_and_round_trips(tmp_path: Path) -> None:
+    """A recording with no action topic (a 0-wide action column, as ROS bags without commands give) exports:
+    the list column's offsets come from the row count (this was a ZeroDivisionError)."""
+    import dataclasses
+
+    from interop_fixtures import sim_like_episode
+
+    from raydata.store import StoreWriter
+
+    ep = sim_like_episode(0, T=6)
+    ep = dataclasses.replace(ep, frames=dataclasses.replace(ep.frames, action=np.zeros((6, 0), np.float32)))
+    store = tmp_path / "noaction.zarr"
+    with StoreWriter(str(store), fps=20, world_frame="robot0_base") as writer:
+        writer.append_episode(ep)
+    export_lerobot(store, tmp_path / "ds")
+    back = import_store(tmp_path / "ds", tmp_path / "back.zarr")
+    assert back.load_episode(0).frames.action.shape == (6, 0)

@@ -306,8 +306,9 @@ class LeRobotExporter:
         for k, v in cols.items():
             if v.ndim == 2:
                 flat = pa.array(v.reshape(-1))
-                arrays.append(pa.ListArray.from_arrays(pa.array(np.arange(0, v.size + 1, v.shape[1], dtype=np.int32)),
-                                                       flat))
+                # offsets from the row count, not arange(step=width): a 0-wide column (no action) is valid
+                offsets = np.arange(v.shape[0] + 1, dtype=np.int32) * v.shape[1]
+                arrays.append(pa.ListArray.from_arrays(pa.array(offsets), flat))
             else:
                 arrays.append(pa.array(v))
             names.append(k)

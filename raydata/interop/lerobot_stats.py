@@ -62,7 +62,8 @@ def vector_stats(values: np.ndarray) -> dict[str, np.ndarray]:
         edges = np.linspace(out["min"][d] - 1e-10, out["max"][d] + 1e-10, BINS + 1)
         hist, _ = np.histogram(x[:, d], bins=edges)
         per_dim.append([_quantile(hist, edges, q * len(x)) for q in QUANTILES])
-    qs = np.asarray(per_dim).T
+    # (Q, D); reshape keeps the Q rows when D = 0 (a recording without actions)
+    qs = np.asarray(per_dim, dtype=x.dtype).reshape(x.shape[1], len(QUANTILES)).T
     for key, q in zip(QUANTILE_KEYS, qs, strict=True):
         out[key] = q
     return out

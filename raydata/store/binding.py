@@ -82,12 +82,13 @@ def record_key(array_path: str, position: int) -> str:
 class _Recorder:
     """Records of the chunks one writer wrote, until :meth:`flush` writes them beside the chunks."""
 
-    def __init__(self, store: Store, store_id: str, root_path: str) -> None:
+    def __init__(self, store: Store, store_id: str, root_path: str, fresh: bool) -> None:
         self.store = store  # the wrapped store: records are written past the recording
         self.store_id = store_id
         self.prefix = f"{root_path}/" if root_path else ""
         self.pending: dict[tuple[str, int], dict[str, str]] = {}  # (array, block) -> chunk -> digest
         self.loaded: dict[tuple[str, int], dict[str, str]] = {}  # record files as last read or written
+        self.fresh = fresh  # a store this writer created: no record file to read yet (saves a round trip each)
 
     def add(self, key: str, data: Any) -> None:
         if not key.startswith(self.prefix):
@@ -118,7 +119,7 @@ class _Recorder:
         async def one(array: str, block: int, records: dict[str, str]) -> None:
             key = f"{self.prefix}{array}/{DIR}/{block}.json"
             known = self.loaded.get((array, block))
-            if known is None:
+            if known is None and not self.fresh:
                 raw = await self.store.get(key, prototype=proto)
                 known = _parse_records(raw.to_bytes()) if raw is not None else {}
             merged = {**(known or {}), **records}
@@ -176,15 +177,16 @@ class _RecordingStore(WrapperStore[Store]):
         self.recorder.forget(prefix)
 
 
-def bind(root: zarr.Group, info: dict[str, Any]) -> zarr.Group:
+def bind(root: zarr.Group, info: dict[str, Any], *, created: bool = False) -> zarr.Group:
     """``root`` reopened on a store that records every chunk written below it, for a store whose
     ``info`` (``attrs["raydata"]``) has a binding; ``root`` itself for a store without one (written
-    before bindings: it stays unbound, since its earlier chunks were never recorded)."""
+    before bindings: it stays unbound, since its earlier chunks were never recorded). ``created``:
+    the caller just created the store, so it has no records yet."""
     store_id = _store_id(info)
     if store_id is None or isinstance(root.store, _RecordingStore):
         return root
     path = root.store_path.path
-    store = _RecordingStore(root.store, _Recorder(root.store, store_id, path))
+    store = _RecordingStore(root.store, _Recorder(root.store, store_id, path, created))
     return zarr.open_group(store=store, path=path, mode="r+", zarr_format=3)
 
 

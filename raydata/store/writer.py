@@ -126,7 +126,7 @@ class StoreWriter:
             self.root = create_group(self.url, {fmt.ATTRS_KEY: info}, self.storage_options)
         self.info = info
         # Records every chunk written from here on (stores created before bindings stay unbound).
-        self.root = binding.bind(self.root, info)
+        self.root = binding.bind(self.root, info, created=self._created is not None)
         self._ensure_meta_arrays()
         self._ends = np.asarray(array_at(self.root, fmt.EPISODE_ENDS)[:], dtype=np.int64)
         self._sources = set(self.committed_sources())
@@ -135,6 +135,9 @@ class StoreWriter:
             # A first commit killed after its attrs write left a schema no episode backs; the next
             # first episode defines it afresh.
             info.update(cameras={}, action={}, state={}, stats={})
+            if "binding" not in info:  # nothing committed, so nothing unrecorded: bound from here on
+                info["binding"] = binding.new_binding()
+                self.root = binding.bind(self.root, info, created=True)
 
     def _ensure_meta_arrays(self) -> None:
         """Create the meta arrays a store needs; after a kill during creation, the missing ones."""

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler, get_worker_info
 
-from raydata.dataset import streamed_frames
+from raydata.dataset import DatasetReader, streamed_frames
 from raydata.errors import StoreError
 from raydata.geometry import Distortion, pooled_camera_directions, rays_from_camera_directions
 from raydata.store import StoreReader
@@ -242,6 +242,41 @@ def streamed_rays(reader: StoreReader, path: str) -> StreamedFrames | GeometryRa
     return GeometryRays(reader, camera, int(reader.cameras[camera]["patch_size"]), fmt.ray_quantum(array))
 
 
+class LowdimFrames(IndexedFrames):
+    """One store's low-dimensional per-frame array (actions, state), read whole on first use: the
+    per-shard part of a dataset's :class:`~raydata.dataset.SegmentedFrames`. Picklable."""
+
+    def __init__(self, reader: StoreReader, path: str) -> None:
+        self.values = reader.lowdim(path)
+        self.shape, self.dtype = tuple(self.values.shape), np.dtype(self.values.dtype)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def read_into(self, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+        out[...] = self.values[idx]
+        return out
+
+
+class NormalizedActions:
+    """Z-scored actions gathered per batch (``actions[windows]``, any integer index array) from a
+    dataset's shards as they are read, in place of the whole (N, A) array a store's loader holds."""
+
+    def __init__(self, source: IndexedFrames, mean: np.ndarray, std: np.ndarray) -> None:
+        self.source, self.mean, self.std = source, mean, std
+        self.shape, self.dtype = source.shape, np.dtype(np.float32)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, idx: Any) -> np.ndarray:
+        idx = np.asarray(idx, dtype=np.int64)
+        frames, inverse = np.unique(idx, return_inverse=True)
+        # The same arithmetic, per frame, as the in-RAM array: equal values whichever is used.
+        values = ((self.source[frames] - self.mean) / self.std).astype(np.float32)
+        return values[inverse.reshape(idx.shape)]
+
+
 def decoded_bytes(reader: StoreReader, cameras: list[str], with_rays: bool) -> int:
     """Bytes a decoded cache of these cameras' frames (and rays) takes on disk."""
     names = ["rgb"] + (["rays"] if with_rays else [])
@@ -288,7 +323,7 @@ class StoreArrays:
 
     rgb: list[Any]                    # per camera (N, H, W, 3) uint8: memmaps, in-RAM arrays or StreamedFrames
     rays: list[Any] | None            # per camera (N, h, w, 6) float32, or None for the rgb encoder
-    actions: np.ndarray               # (N, A) float32, z-scored
+    actions: Any                      # (N, A) float32, z-scored: an array or NormalizedActions
     windows: np.ndarray               # (N, horizon) int64 frame indices, clamped to the episode end
     task: np.ndarray                  # (N,) int64 task index
     lang: np.ndarray                  # (T, D) float32 task embeddings
@@ -373,11 +408,15 @@ def load_arrays(reader: StoreReader, cameras: list[str], horizon: int, with_rays
             log.info("%s: rays of %s were pooled at patch size %s, the backbone's is %d: pooling them from the "
                      "stored K and poses", reader.url, ", ".join(other), sorted(set(other.values())), patch_size)
     frames = np.arange(reader.num_frames)
-    actions = (reader.lowdim(fmt.ACTION) - action_mean) / action_std
+    actions: Any
+    if stream and isinstance(reader, DatasetReader):  # per batch, from the shards it reads
+        actions = NormalizedActions(streamed_frames(reader, fmt.ACTION, LowdimFrames), action_mean, action_std)
+    else:
+        actions = ((reader.lowdim(fmt.ACTION) - action_mean) / action_std).astype(np.float32)
     return StoreArrays(
         rgb=[get(fmt.camera_array(c, "rgb")) for c in cameras],
         rays=[rays(c) for c in cameras] if with_rays else None,
-        actions=actions.astype(np.float32),
+        actions=actions,
         windows=reader.window_indices(frames, horizon),
         task=reader.episode_task_index[reader.episode_of_frame(frames)],
         lang=task_embedding_table(reader, lang_dim),
