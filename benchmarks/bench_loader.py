@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from raydata.store import StoreLayout, StoreReader
 from raydata.store import format as fmt
@@ -64,8 +64,10 @@ class ZarrPerSample(Dataset):
 
 
 class CpuTimed(Dataset):
-    """A batched dataset whose items also carry the CPU seconds their ``__getitem__`` took, in
-    whichever process ran it (the main one, or a worker)."""
+    """A batched dataset whose items also carry, from whichever process ran ``__getitem__`` (the
+    main one, or a worker): its id (-1: main), the CPU seconds the call took, and the process's
+    whole CPU time so far, which also counts what a worker spends outside the call (its queue's
+    feeder thread pickling and sending the previous batch, freeing its shared memory)."""
 
     def __init__(self, inner: Dataset) -> None:
         self.inner = inner
@@ -76,25 +78,38 @@ class CpuTimed(Dataset):
     def __getitem__(self, index: list[int]) -> dict[str, torch.Tensor]:
         c = time.process_time()
         batch = self.inner[index]
-        batch["cpu_s"] = torch.tensor(time.process_time() - c, dtype=torch.float64)
+        info = get_worker_info()
+        batch["cpu_s"] = torch.tensor([info.id if info else -1, time.process_time() - c, time.process_time()],
+                                      dtype=torch.float64)
         return batch
 
 
 def rate(loader: DataLoader, batches: int, batch: int) -> tuple[float, float]:
-    """Samples per wall second, and per CPU second of the process that loaded them (a worker, or
-    the main process): on a machine whose cores other jobs share, CPU time is what the loader
-    itself costs. Datasets not wrapped in :class:`CpuTimed` are timed from this process."""
+    """Samples per wall second, and per CPU second of the processes that loaded them: on a machine
+    whose cores other jobs share, CPU time is what the loader itself costs. For :class:`CpuTimed`
+    datasets, a worker's CPU is its whole process's between its first and last timed batch (so what
+    it spends sending batches counts too), over the batches in between; in the main process, the
+    ``__getitem__`` calls'. Other datasets are timed from this process."""
     it = iter(loader)
-    for _ in range(3):  # warm-up: worker start, page cache
+    for _ in range(3 * max(1, loader.num_workers)):  # warm-up: every worker started, page cache
         next(it)
-    t, c, worker_cpu = time.perf_counter(), time.process_time(), 0.0
+    t, c = time.perf_counter(), time.process_time()
+    marks: dict[int, list[float]] = {}
+    own_cpu = 0.0
     for _ in range(batches):
         item = next(it)
         if isinstance(item, dict) and "cpu_s" in item:
-            worker_cpu += float(item["cpu_s"])
+            worker, call_cpu, total = (float(x) for x in item["cpu_s"])
+            marks.setdefault(int(worker), []).append(total)
+            own_cpu += call_cpu if worker < 0 else 0.0
     wall = time.perf_counter() - t
-    cpu = worker_cpu if worker_cpu else time.process_time() - c
-    return batches * batch / wall, batches * batch / max(cpu, 1e-9)
+    if not marks:
+        return batches * batch / wall, batches * batch / max(time.process_time() - c, 1e-9)
+    if -1 in marks:
+        return batches * batch / wall, batches * batch / max(own_cpu, 1e-9)
+    counted = sum(len(m) - 1 for m in marks.values())  # the batches made between each worker's marks
+    worker_cpu = sum(m[-1] - m[0] for m in marks.values())
+    return batches * batch / wall, counted * batch / max(worker_cpu, 1e-9)
 
 
 def jpeg_chunks(reader: StoreReader, camera: str, frames: np.ndarray) -> tuple[list[bytes], JpegCodec, tuple[int, ...]]:
@@ -149,6 +164,7 @@ def main() -> None:
             streamed = load_arrays(reader, cams, 10, True, 512, None, zeros, ones, stream=True)
             streamed_rgb = load_arrays(reader, cams, 10, False, 512, None, zeros, ones, stream=True)
             cached = load_arrays(reader, cams, 10, True, 512, Path(tmp) / "cache", zeros, ones)
+            in_process: dict[str, float] = {}  # samples per CPU second with 0 workers, this run
             for workers in args.workers:
                 def loader(ds: Dataset, w: int = workers, n: int = reader.num_frames) -> DataLoader:
                     return DataLoader(ds, batch_size=None, num_workers=w, persistent_workers=False,
@@ -169,6 +185,10 @@ def main() -> None:
                     cpu = {} if name == "zarr_per_sample" else {  # per CPU second of the loading process
                         "samples_per_cpu_s": round(per_cpu, 1),
                         "ratio_per_cpu_s_vs_decode_limit": round(per_cpu / limit_run[1], 3)}
+                    if workers == 0:
+                        in_process[name] = per_cpu
+                    elif name in in_process and name != "decode_limit":
+                        cpu["ratio_per_cpu_s_vs_in_process"] = round(per_cpu / in_process[name], 3)
                     print(json.dumps({
                         "bench": "loader", "impl": name, "store": "synthetic" if not args.store else args.store,
                         "size": size, "cameras": len(cams), "chunk": 10, "batch": args.batch, "workers": workers,

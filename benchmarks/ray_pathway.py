@@ -25,7 +25,10 @@ of ``--samples`` diffusion draws, an estimate of the policy's posterior mean):
   (sin a / a) p'`` for azimuths uniform in ``+-a``: an nMSE of ``1 - (sin a / a)^2`` = 0.316 at
   a = 60 deg, in expectation. It is evaluated on the very same samples (reading ``p'`` exactly:
   a perfect image reader), and checked against a least-squares fit from ``p'`` to ``p`` on the
-  training frames (``bound_fitted``).
+  training frames (``bound_fitted``). Off the training range that predictor is not the best
+  pose-blind one (azimuths 60-75 deg shrink ``E[R(az)]`` to about 0.38): ``bound`` is the lower of
+  it and ``E[R(az)] p'`` with the set's own azimuths (``bound_set``), so no pose-blind predictor,
+  trained in range or not, scores below it.
 
 Pass: ray models <= 0.2x the bound (in range and held out), wrong rays >= 0.8x the bound, rgb >=
 0.9x the bound (in range). ``--json`` prints one JSON line per arm and a summary line.
@@ -63,8 +66,8 @@ class Size:
 
     episodes: int = 400            # training episodes (one azimuth each)
     frames: int = 8                # frames per episode (one ball position each)
-    image: int = 64                # square image side; the tiny backbone's patch is 16
-    steps: int = 1500              # optimiser steps of every arm
+    image: int = 32                # square image side; the tiny backbone's patch is 16 (a 2x2 grid)
+    steps: int = 2000              # optimiser steps of every arm
     batch: int = 32
     lr: float = 1e-3
     eval_episodes: int = 64        # per evaluation set
@@ -78,7 +81,9 @@ class Size:
 SIZES = {
     "full": Size(),
     # The test suite's: same task, a fraction of the data and steps (tests/test_ray_pathway.py).
-    "quick": Size(episodes=120, frames=8, image=32, steps=250, batch=32, eval_episodes=32, eval_frames=4),
+    # Measured (tiny preset, 32 px): the diffusion loss sits on a plateau for ~500 steps before the
+    # observation pathway kicks in; rayvit in-range nMSE 0.75 at 250 steps, 0.09 at 1000, 0.019 at 1500.
+    "quick": Size(episodes=120, frames=8, image=32, steps=1200, batch=32, eval_episodes=32, eval_frames=4),
 }
 
 # Scene: a camera at fixed elevation and distance orbiting the origin; balls uniform on a disc.
@@ -213,6 +218,13 @@ def nmse(pred: np.ndarray, target: np.ndarray) -> float:
     return float(np.mean(np.mean((pred - target) ** 2, axis=0) / target.var(axis=0)))
 
 
+def nmse_se(pred: np.ndarray, target: np.ndarray) -> float:
+    """Standard error of :func:`nmse` over the samples (frames of one episode share a camera, so
+    it is a slight underestimate)."""
+    per_sample = np.mean((pred - target) ** 2 / target.var(axis=0), axis=1)
+    return float(per_sample.std(ddof=1) / math.sqrt(len(per_sample)))
+
+
 def camera_frame_xy(split: Split) -> np.ndarray:
     """``p' = R(-az) p``: what a perfect image reader recovers without the pose."""
     a = np.radians(split.azimuths)
@@ -220,17 +232,24 @@ def camera_frame_xy(split: Split) -> np.ndarray:
     return np.stack([np.cos(a) * x + np.sin(a) * y, -np.sin(a) * x + np.cos(a) * y], axis=1)
 
 
-def pose_blind(train: Split, sets: dict[str, Split], max_azimuth: float) -> dict[str, dict[str, float]]:
-    """The analytic pose-blind optimum ``(sin a / a) p'`` and a least-squares fit of ``p'`` -> ``p`` on
-    the training frames, each scored on every evaluation set."""
+def pose_blind(train: Split, sets: dict[str, Split], max_azimuth: float) -> dict[str, dict[str, Any]]:
+    """The pose-blind predictors of the module docstring (``bound``, ``bound_training_range``,
+    ``bound_set``, ``bound_fitted``), each scored on every evaluation set."""
     a = math.radians(max_azimuth)
     c = math.sin(a) / a
     X = camera_frame_xy(train)
     W, *_ = np.linalg.lstsq(X, train.actions, rcond=None)
-    return {name: {"bound": nmse(c * camera_frame_xy(s), s.actions),
-                   "bound_fitted": nmse(camera_frame_xy(s) @ W, s.actions),
-                   "bound_expected": 1 - c * c if name == "in_range" else None}
-            for name, s in sets.items()}
+    out: dict[str, dict[str, Any]] = {}
+    for name, s in sets.items():
+        az = np.radians(s.azimuths)
+        mc, ms = float(np.mean(np.cos(az))), float(np.mean(np.sin(az)))
+        M = np.array([[mc, -ms], [ms, mc]])  # E[R(az)] over this set's azimuths
+        trained_range = nmse(c * camera_frame_xy(s), s.actions)
+        own = nmse(camera_frame_xy(s) @ M.T, s.actions)
+        out[name] = {"bound": min(trained_range, own), "bound_training_range": trained_range, "bound_set": own,
+                     "bound_fitted": nmse(camera_frame_xy(s) @ W, s.actions),
+                     "bound_expected": 1 - c * c if name == "in_range" else None}
+    return out
 
 
 def evaluate_arm(run: Path, encoder: str, sets: dict[str, Split], size: Size) -> dict[str, float]:
@@ -240,7 +259,8 @@ def evaluate_arm(run: Path, encoder: str, sets: dict[str, Split], size: Size) ->
     policy = Policy.load(run / "checkpoints" / "last.pt", device="cpu")
     scores: dict[str, float] = {}
     for name, s in sets.items():
-        scores[name] = nmse(predict(policy, s, s.poses, size.samples, size.seed), s.actions)
+        pred = predict(policy, s, s.poses, size.samples, size.seed)
+        scores[name], scores[f"{name}_se"] = nmse(pred, s.actions), nmse_se(pred, s.actions)
         if encoder in RAY_ENCODERS:
             wrong = np.broadcast_to(camera_pose(0.0), s.poses.shape)
             scores[f"{name}_wrong_rays"] = nmse(predict(policy, s, wrong, size.samples, size.seed), s.actions)
@@ -330,8 +350,8 @@ def main() -> None:
         for name, b in report["bounds"].items():
             print(f"{name}: pose-blind bound {b['bound']:.3f} (fitted {b['bound_fitted']:.3f})")
         for enc, row in report["arms"].items():
-            cells = ", ".join(f"{k} {v:.3f}" for k, v in row.items() if k in ("in_range", "held_out")
-                              or k.endswith("wrong_rays"))
+            cells = ", ".join(f"{k} {v:.3f}" + (f" +- {row[k + '_se']:.3f}" if k + "_se" in row else "")
+                              for k, v in row.items() if k in ("in_range", "held_out") or k.endswith("wrong_rays"))
             print(f"{enc:>10}: {cells}")
         for name, c in report["checks"].items():
             bar = f"<= {c['max']}" if "max" in c else f">= {c['min']}"

@@ -531,6 +531,8 @@ def _convert_dataset(plan: Plan, out: str, options: ConvertOptions, *, workers: 
         # A manifest grows with the shards (~1.5 kB each): writing it at most once per 20 of its own
         # write times keeps the driver's share of a huge run small.
         now = time.monotonic()
+        if not entries and not force:
+            return  # no shard yet (the first to finish failed): a manifest listing none is not a valid dataset
         if force or now - last_write[0] >= max(MANIFEST_INTERVAL_S, 20 * last_write[1]):
             entries.sort(key=order)  # stable: shards from other runs' inputs keep their place, first
             ds.write_manifest(out, ds.build_manifest(entries), storage_options)

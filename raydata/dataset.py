@@ -122,12 +122,20 @@ def _realpath(path: str, parents: dict[str, str] | None = None) -> str:
 
 def _resolved(root: str, path: str, parents: dict[str, str] | None = None) -> str:
     """Where manifest entry ``path`` really is: symlinks of the shard and its parents resolved locally,
-    the key normalised on an object store (the identity of a shard, for duplicates and containment)."""
+    the key normalised on an object store (the identity of a shard, for duplicates and containment).
+    ``parents`` (see :func:`_realpath`) also keeps the answer, for the next check of the same pass."""
+    key = f"\0{root}\0{path}"  # never a folder's path
+    if parents is not None and key in parents:
+        return parents[key]
     target = shard_url(root, path)
     if _is_url(target):
         scheme, rest = _url_parts(target)
-        return f"{scheme}://{rest.lstrip('/')}"
-    return _realpath(os.path.abspath(_local(target)), parents)
+        resolved = f"{scheme}://{rest.lstrip('/')}"
+    else:
+        resolved = _realpath(os.path.abspath(_local(target)), parents)
+    if parents is not None:
+        parents[key] = resolved
+    return resolved
 
 
 def outside_dataset(root: str, path: str, parents: dict[str, str] | None = None) -> str | None:
@@ -214,7 +222,8 @@ def _check_episode_fields(entry: dict[str, Any], field: str, bad: Any) -> None:
         raise bad(f"{field}.bytes", "must be an object {total: bytes, arrays: {path: bytes}}")
 
 
-def check_manifest(manifest: Any, root: str, allow_empty: bool = False) -> dict[str, Any]:
+def check_manifest(manifest: Any, root: str, allow_empty: bool = False,
+                   parents: dict[str, str] | None = None) -> dict[str, Any]:
     """``manifest`` (parsed ``dataset.json`` of the dataset at ``root``) if its schema holds, else a
     :class:`DatasetError` of one line naming ``dataset.json`` and the field: known format and version,
     a non-empty ``shards`` list (``allow_empty``: a conversion's manifest before its first shard) of
@@ -238,7 +247,7 @@ def check_manifest(manifest: Any, root: str, allow_empty: bool = False) -> dict[
     if "split" in manifest and not isinstance(manifest["split"], dict):
         raise bad("split", "must be an object")
     seen: dict[str, int] = {}
-    parents: dict[str, str] = {}
+    parents = {} if parents is None else parents  # resolutions, reused by the reader's containment check
     for i, entry in enumerate(shards):
         field = f"shards[{i}]"
         if not isinstance(entry, dict):
@@ -285,8 +294,9 @@ def check_manifest(manifest: Any, root: str, allow_empty: bool = False) -> dict[
 
 
 def read_manifest(root: str, storage_options: dict[str, Any] | None = None,
-                  allow_empty: bool = False) -> dict[str, Any]:
-    """The dataset manifest at ``root``, its schema checked once (:func:`check_manifest`)."""
+                  allow_empty: bool = False, parents: dict[str, str] | None = None) -> dict[str, Any]:
+    """The dataset manifest at ``root``, its schema checked once (:func:`check_manifest`, which
+    leaves its path resolutions in ``parents`` for the caller's containment checks)."""
     url = manifest_url(root)
     try:
         if _is_url(url):
@@ -299,7 +309,7 @@ def read_manifest(root: str, storage_options: dict[str, Any] | None = None,
         raise DatasetError(f"{root}: no {MANIFEST} here (not a dataset)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DatasetError(f"{url}: cannot read the dataset manifest: {exc}") from None
-    return check_manifest(manifest, root, allow_empty)
+    return check_manifest(manifest, root, allow_empty, parents)
 
 
 def write_manifest(root: str, manifest: dict[str, Any], storage_options: dict[str, Any] | None = None) -> None:
@@ -528,15 +538,15 @@ class DatasetReader(StoreReader):
                  manifest: dict[str, Any] | None = None) -> None:
         self.url = str(url)
         self.storage_options = storage_options
-        self.manifest = (read_manifest(self.url, storage_options) if manifest is None
-                         else check_manifest(manifest, self.url))
+        parents: dict[str, str] = {}  # path resolutions of the schema check, reused for containment
+        self.manifest = (read_manifest(self.url, storage_options, parents=parents) if manifest is None
+                         else check_manifest(manifest, self.url, parents=parents))
         if split is not None and split not in SPLITS:
             raise DatasetError(f"{self.url}: unknown split {split!r}; expected one of {', '.join(SPLITS)}")
         if split is not None and "split" not in self.manifest:
             raise DatasetError(f"{self.url}: no split recorded (run `raydata split {self.url} --val 0.1`)")
         self.split = split
         self.entries: list[dict[str, Any]] = self.manifest["shards"]
-        parents: dict[str, str] = {}
         for entry in self.entries:
             check_readable(self.url, entry["path"], allow_external, parents)
         self.shard_urls = [shard_url(self.url, e["path"]) for e in self.entries]
@@ -1166,7 +1176,7 @@ class SegmentedFrames(IndexedFrames):
     """A dataset's per-frame array for the streaming loader: one per-store batch reader per shard
     (``make(shard_reader, path)``, e.g. :class:`raydata.train.data.StreamedFrames`), dataset frames
     mapped to their shard's frames, so a batch is still one batched read per shard and camera.
-    Picklable when the per-shard readers are (DataLoader workers reopen their shards)."""
+    Picklable when the per-shard readers are (DataLoader workers open the shards they read)."""
 
     def __init__(self, reader: DatasetReader, path: str, make: Any) -> None:
         self.reader, self.path, self.make = reader, path, make

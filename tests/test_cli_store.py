@@ -51,10 +51,13 @@ def test_validate_exit_codes_and_one_line_per_problem(store_url: str) -> None:
 
 def test_rays_recomputes_after_calibration_change(store_url: str) -> None:
     _store(store_url)
-    root = zarr.open_group(store_url, mode="r+")
-    K = root["data/cameras/front/intrinsics"][:]
-    K[:, 0, 0] *= 1.05  # a new calibration: rays are now stale
-    root["data/cameras/front/intrinsics"][:] = K
+    # A new calibration written through the store's writer (a bare zarr write would also break the chunk
+    # bindings, which no rays recompute may repair): the rays are now stale.
+    with StoreWriter(store_url, create=False) as writer:
+        K = writer.root["data/cameras/front/intrinsics"][:]
+        K[:, 0, 0] *= 1.05
+        writer.root["data/cameras/front/intrinsics"][:] = K
+        writer.write_attrs()
     assert CliRunner().invoke(main, ["validate", store_url]).exit_code == 1
     result = CliRunner().invoke(main, ["rays", store_url, "--patch-size", "8", "--json"])
     assert result.exit_code == 0, result.output
@@ -106,10 +109,11 @@ def test_calibration_labels_and_counts_agree_everywhere(tmp_path: Path) -> None:
     rows = {line.split()[0]: line for line in human.output.splitlines() if line.split()[:1] in (["konly"], ["raw"])}
     assert "uncalibrated (no pose)" in rows["konly"] and "uncalibrated (no K, no pose)" in rows["raw"]
     assert "1 episode ·" in human.output and "episodes" not in human.output.splitlines()[1]
-    root = zarr.open_group(url, mode="r+")
-    poses = root["data/cameras/wrist/cam_from_world"][:]
-    poses[3, :3, :3] *= 1.1
-    root["data/cameras/wrist/cam_from_world"][:] = poses
+    with StoreWriter(url, create=False) as writer:  # one problem: a bad pose, its chunk bindings kept
+        poses = writer.root["data/cameras/wrist/cam_from_world"][:]
+        poses[3, :3, :3] *= 1.1
+        writer.root["data/cameras/wrist/cam_from_world"][:] = poses
+        writer.write_attrs()
     bad = CliRunner().invoke(main, ["validate", url, "--no-rays"])
     assert bad.exit_code == 1 and bad.output.strip().splitlines()[-1].endswith(": 1 error"), bad.output
 

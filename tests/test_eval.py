@@ -115,9 +115,10 @@ def test_trained_checkpoint_end_to_end_sees_perturbed_rays(run_dir, tmp_path, mo
     # Rays come from the cameras the policy saw; under Default, the static camera's equal the training store's.
     for rays, K, T in ((rays_d, K_d, T_d), (rays_v, K_v, T_v)):
         for i, cam in enumerate(cams):
-            np.testing.assert_allclose(rays[i], patch_rays(K[cam], T[cam], 32, 32, 16), atol=1e-6)
+            # rounded to the training store's compact-ray step, as the rays the policy was trained on
+            np.testing.assert_allclose(rays[i], patch_rays(K[cam], T[cam], 32, 32, 16), atol=fmt.RAY_QUANTUM / 2 + 1e-7)
     store_rays = StoreReader(run_dir / "lift.zarr").rays("agentview", 0, 1)[0]
-    np.testing.assert_allclose(rays_d[0], store_rays, atol=1e-5)
+    np.testing.assert_allclose(rays_d[0], store_rays, atol=1e-6)
     assert np.abs(rays_v[0] - rays_d[0]).max() > 0.05  # the perturbed camera's rays differ
     np.testing.assert_allclose(rays_v[1], rays_d[1], atol=1e-6)  # eye-in-hand: same placement, same pose
     np.testing.assert_allclose(np.asarray(report["records"][1]["cam_from_world"]["agentview"]), T_v["agentview"])

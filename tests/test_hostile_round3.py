@@ -164,6 +164,8 @@ def _checkpoint(tmp_path: Path, breaks: str) -> Path:
         meta["image_size"] = "32x32"
     elif breaks == "config-field-type":
         config["policy"]["num_blocks"] = "two"
+    elif breaks == "ray-quantum-type":
+        meta["camera_info"]["agentview"]["ray_quantum"] = "0.001"  # type: ignore[index]
     elif breaks == "weights":
         pass  # an empty state dict: the model's every key is missing
     path = tmp_path / "ckpt.pt"
@@ -175,6 +177,7 @@ def _checkpoint(tmp_path: Path, breaks: str) -> Path:
 @pytest.mark.parametrize("breaks, words", [("missing-cameras", "lacks meta.cameras"),
                                            ("image-size-type", "meta.image_size must be [height, width]"),
                                            ("config-field-type", "policy.num_blocks: expected int"),
+                                           ("ray-quantum-type", "meta.camera_info.agentview.ray_quantum must be"),
                                            ("weights", "ema weights do not fit")])
 def test_eval_checkpoint_fields(tmp_path: Path, breaks: str, words: str) -> None:
     from raydata.train.checkpoint import CheckpointError

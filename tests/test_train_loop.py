@@ -148,7 +148,8 @@ def test_cli_dry_run_json(store: str, tmp_path: Path) -> None:
     assert counts["ray_cls"] > 0 and report["config"]["encoder"]["name"] == "rayvit-cls"
     assert report["anchor_camera"] == HAND_CAMERA and "RANDOM INIT" in report["backbone_weights"]
     res = runner.invoke(main, ["train", "rayvit", "--store", store, "--encoder", "rgb", "--dry-run", "--json",
-                               "--allow-random-init", "--allow-placeholder-language"])
+                               "--allow-random-init", "--allow-placeholder-language",
+                               "--batch-size", "16"])  # the paper's 256 exceeds this store: refused up front
     assert res.exit_code == 0, res.output
     paper = json.loads(res.stdout[res.stdout.index("{"):])["parameters"]
     assert paper["ray_cls"] == paper["ray_patch_mlp"] == 0 and abs(paper["backbone"] / 1e6 - 21.6) < 0.2

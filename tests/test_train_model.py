@@ -231,7 +231,8 @@ def test_paper_preset_dry_run_reports_the_papers_decoder_and_refuses_scratch(tmp
 
     store = make_store(tmp_path / "s.zarr", episodes=1, frames=12, size=32)
     runner = CliRunner()
-    base = ["train", "rayvit", "--store", store, "--preset", "paper", "--dry-run", "--json"]
+    # batch 8: the paper's 256 is more than this store's 12 frames, which train refuses before anything else
+    base = ["train", "rayvit", "--store", store, "--preset", "paper", "--dry-run", "--json", "--batch-size", "8"]
     res = runner.invoke(main, base)
     assert res.exit_code == 1 and "--weights" in res.output and "--allow-random-init" in res.output, res.output
     assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1

@@ -206,7 +206,8 @@ def flush(root: zarr.Group) -> None:
 def _grid(array: zarr.Array[Any], length: int) -> list[range]:
     """Stored-object coordinates along the axes after the first, for the first ``length`` entries."""
     unit = integrity.storage_shape(array)
-    return [range(-(-n // s)) for n, s in zip(array.shape[1:], unit[1:], strict=True)] if length else []
+    # an empty axis (a 0-wide action: no action topic) stores no objects, and its chunk size may be 0
+    return [range(-(-n // s) if n else 0) for n, s in zip(array.shape[1:], unit[1:], strict=True)] if length else []
 
 
 def _chunk_keys(array: zarr.Array[Any], position: int) -> list[str]:

@@ -173,6 +173,9 @@ def policy_fields(data: dict[str, Any], path: str | Path, weights: str = "ema") 
             raise _fail(path, f"meta.camera_info.{cam}", "a mapping with a positive patch_size", entry)
         if not (entry.get("distortion") is None or isinstance(entry["distortion"], dict)):
             raise _fail(path, f"meta.camera_info.{cam}.distortion", "null or a mapping", entry["distortion"])
+        q = entry.get("ray_quantum")
+        if not (q is None or (isinstance(q, float) and 0 < q < 1)):
+            raise _fail(path, f"meta.camera_info.{cam}.ray_quantum", "null or a rounding step in (0, 1)", q)
     if not (meta.get("world_frame") is None or isinstance(meta["world_frame"], str)):
         raise _fail(path, "meta.world_frame", "null or a frame name", meta["world_frame"])
     state = data.get(weights)

@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader
 
 from raydata.dataset import open_store
 from raydata.store import StoreReader
+from raydata.store import format as fmt
 from raydata.train.checkpoint import load_checkpoint, save_checkpoint
 from raydata.train.config import ConfigError, TrainConfig
 from raydata.train.data import (
@@ -85,6 +86,11 @@ def setup_distributed(device: torch.device) -> Dist:
     return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
 
 
+def _ray_quantum(reader: StoreReader, camera: str) -> float | None:
+    path = fmt.camera_array(camera, "rays")
+    return fmt.ray_quantum(reader.array(path)) if reader.has_array(path) else None
+
+
 def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, dict[str, Any]]:
     """The policy for a store, and the metadata a rollout needs to rebuild it without the store."""
     cameras = pick_cameras(reader, cfg.data.cameras)
@@ -96,8 +102,10 @@ def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, di
     meta: dict[str, Any] = {
         "cameras": cameras, "anchor": anchor, "image_size": [first["height"], first["width"]],
         "action_dim": int(np.asarray(stats.mean).size),
+        # ray_quantum: the stored rays' rounding (compact rays), so a rollout feeds bit-identical rays
         "camera_info": {c: {"patch_size": reader.cameras[c]["patch_size"],
-                            "distortion": reader.cameras[c].get("distortion")}
+                            "distortion": reader.cameras[c].get("distortion"),
+                            "ray_quantum": _ray_quantum(reader, c)}
                         for c in cameras},
         "tasks": reader.tasks, "store": reader.url,
         # Rollouts must express camera poses in the frame the rays were trained in.

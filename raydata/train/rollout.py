@@ -16,6 +16,7 @@ import torch
 
 from raydata.errors import RaydataError
 from raydata.geometry import Distortion, patch_rays
+from raydata.store.format import quantize_rays
 from raydata.train.checkpoint import CheckpointError, load_checkpoint, policy_fields
 from raydata.train.device import resolve_device
 from raydata.train.policy import RayViTPolicy
@@ -64,9 +65,11 @@ class Policy:
     def rays(self, intrinsics: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray]) -> np.ndarray:
         """Patch rays (V, [B,] h, w, 6) float32 for the given cameras."""
         H, W = self.meta["image_size"]
+        info = self.meta["camera_info"]
         return np.stack([
-            patch_rays(intrinsics[c], cam_from_world[c], H, W, self.meta["camera_info"][c]["patch_size"],
-                       self._distortion[c])
+            # rounded as the training store's compact rays were (absent in older checkpoints: exact)
+            quantize_rays(patch_rays(intrinsics[c], cam_from_world[c], H, W, info[c]["patch_size"],
+                                     self._distortion[c]), info[c].get("ray_quantum"))
             for c in self.cameras
         ])
 
