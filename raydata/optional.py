@@ -80,8 +80,3 @@ def set_verbose(on: bool) -> None:
     for package in _NOISY_PACKAGES:
         # anchored: a bare "ray" would also match (and hide) raydata's own warnings
         warnings.filterwarnings("ignore", module=rf"{package}(\.|$)")
-
-
-def is_verbose() -> bool:
-    """Whether ``--verbose`` was given (third-party output is let through)."""
-    return _verbose

@@ -104,23 +104,6 @@ def _codec_list_problem(codecs: Any, label: str) -> str | None:
         except Exception as exc:
             return f"{where} ({name!r}): bad configuration ({describe_error(exc)})"
     return None
-    if not isinstance(codecs, list):
-        return None
-    for n, entry in enumerate(codecs):
-        name = entry.get("name") if isinstance(entry, dict) else entry
-        if not isinstance(name, str):
-            return f"codec {n + 1} of {len(codecs)} has the name {json.dumps(name)[:40]}, not a codec name string"
-        try:
-            cls = get_codec_class(name)
-        except KeyError:
-            from zarr.errors import UnknownCodecError
-
-            return f"codec {n + 1} of {len(codecs)}: {unknown_codec_message(UnknownCodecError(f'codec: {name}'))}"
-        try:
-            cls.from_dict(entry) if isinstance(entry, dict) else cls()
-        except Exception as exc:
-            return f"codec {n + 1} of {len(codecs)} ({name!r}): bad configuration ({describe_error(exc)})"
-    return None
 
 
 def describe_error(exc: BaseException) -> str:
