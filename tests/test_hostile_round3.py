@@ -291,3 +291,32 @@ def test_calibrate_from_droid_names_a_yaml_file(tmp_path: Path) -> None:
     save_calibration_file(path, [CameraCalibration(name="cam", height=32, width=32, K=np.eye(3))], format="ros")
     code, out = _invoke(["calibrate", "--from", "droid", str(path)])
     assert code == 1 and "is a ros calibration file, not droid" in _one_error_line(out)
+
+
+@pytest.mark.parametrize("flags, refused", [({"calibrated": True}, False),     # an older store: no has_* flags
+                                            ({"calibrated": False}, True),
+                                            ({"has_intrinsics": True, "has_extrinsics": False}, True)])
+def test_train_preflight_and_info_agree_on_calibration(small: Path, tmp_path: Path, flags: dict[str, bool],
+                                                       refused: bool) -> None:
+    """One rule (``format.camera_uncalibrated``) decides: train refuses exactly the cameras info calls uncalibrated."""
+    from raydata.store import StoreReader
+    from raydata.train.config import preset
+    from raydata.train.preflight import check_store
+
+    store = _copy(small, tmp_path)
+    root = zarr.open_group(str(store), mode="r+")
+    info = dict(root.attrs[fmt.ATTRS_KEY])
+    cam = info["cameras"]["sideview"]
+    for key in ("calibrated", "has_intrinsics", "has_extrinsics"):
+        cam.pop(key, None)
+    cam.update(flags)
+    root.attrs[fmt.ATTRS_KEY] = info
+    cfg = preset("tiny")
+    cfg.data.store, cfg.optim.batch_size = str(store), 8
+    label = fmt.calibration_label(StoreReader(str(store)).cameras["sideview"])
+    assert label.startswith("uncalibrated") == refused
+    if refused:
+        with pytest.raises(Exception, match=r"\['sideview'\] are uncalibrated"):
+            check_store(cfg, StoreReader(str(store)))
+    else:
+        check_store(cfg, StoreReader(str(store)))

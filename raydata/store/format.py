@@ -102,6 +102,18 @@ def uncalibrated_reason(has_intrinsics: bool, has_extrinsics: bool) -> str | Non
     return f"uncalibrated ({', '.join(missing)})" if missing else None
 
 
+def camera_uncalibrated(camera: dict[str, Any]) -> str | None:
+    """:func:`uncalibrated_reason` of a camera's entry of the store attrs (``has_intrinsics``,
+    ``has_extrinsics``; a store without those flags falls back to its ``calibrated`` flag).
+
+    >>> camera_uncalibrated({"calibrated": True}), camera_uncalibrated({"has_intrinsics": True})
+    (None, 'uncalibrated (no pose)')
+    """
+    flag = bool(camera.get("calibrated"))
+    has_k, has_pose = camera.get("has_intrinsics"), camera.get("has_extrinsics")
+    return uncalibrated_reason(flag if has_k is None else bool(has_k), flag if has_pose is None else bool(has_pose))
+
+
 def calibration_label(camera: dict[str, Any]) -> str:
     """A stored camera's calibration in a few words: ``uncalibrated (no pose)``, else its method and
     residual from the provenance (``apriltag 0.31px``), else ``calibrated``.
@@ -115,9 +127,7 @@ def calibration_label(camera: dict[str, Any]) -> str:
     ...                    "calibration": {"method": "apriltag", "reprojection_rms_px": 0.314}})
     'apriltag 0.31px'
     """
-    flag = bool(camera.get("calibrated"))
-    has_k, has_pose = camera.get("has_intrinsics"), camera.get("has_extrinsics")
-    reason = uncalibrated_reason(flag if has_k is None else bool(has_k), flag if has_pose is None else bool(has_pose))
+    reason = camera_uncalibrated(camera)
     if reason:
         return reason
     calib = camera.get("calibration")

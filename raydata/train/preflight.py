@@ -31,8 +31,7 @@ def check_store(cfg: TrainConfig, reader: StoreReader) -> None:
     cameras = pick_cameras(reader, cfg.data.cameras)
     uses_rays = get_encoder_spec(cfg.encoder.name).uses_rays
     if uses_rays:
-        uncalibrated = [c for c in cameras if not (reader.cameras[c].get("has_intrinsics")
-                                                   and reader.cameras[c].get("has_extrinsics"))]
+        uncalibrated = [c for c in cameras if fmt.camera_uncalibrated(reader.cameras[c])]
         if uncalibrated:
             raise StoreError(f"{url}: camera(s) {uncalibrated} are uncalibrated (no K or pose, so no rays); "
                              f"calibrate them, pick others with --cameras, or train --encoder rgb")
