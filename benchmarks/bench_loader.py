@@ -1,4 +1,4 @@
-"""DataLoader throughput: streaming JPEG frames from the store vs the decoded cache vs the decode limit.
+"""DataLoader throughput: streaming frames (JPEG or AVIF) from the store vs the decoded cache vs the decode limit.
 
 Prints JSON lines: samples/s (and per worker) of
 - ``stream_jpeg``: StoreDataset streaming frames from a JPEG store (``raydata train --cache off``):
@@ -6,13 +6,16 @@ Prints JSON lines: samples/s (and per worker) of
 - ``stream_jpeg_no_rays``: the same without the rays (what the ``rgb`` encoder reads; compare this
   one with the decode limit, which decodes only the JPEG frames);
 - ``cached``: StoreDataset over the decoded memmap cache (``--cache auto`` on a small store);
-- ``decode_limit`` (the baseline, measured in the same run): the same JPEG bytes, already in RAM,
-  decoded by the same library (simplejpeg) on one core, divided by the cameras per sample;
+- ``decode_limit`` (the baseline, measured in the same run): the same stored image bytes, already in
+  RAM, decoded by the store's own codec (simplejpeg, or imagecodecs' libavif) on one core, divided by
+  the cameras per sample;
 - ``zarr_per_sample`` (``--naive``): one zarr ``a[i]`` per camera array per sample (context),
 for 3 cameras, action chunk 10, batch 32, at 128x128 and 256x256, with 0 and 2 workers. Streaming
 and cached samples include the rays (Blosc float32), as training the RayViT encoder reads them.
 
-    python benchmarks/bench_loader.py [--frames 640] [--sizes 128 256] [--batches 60] [--store URL]
+    python benchmarks/bench_loader.py [--frames 640] [--sizes 128 256] [--codec jpeg|avif] [--batches 60] [--store URL]
+
+The ``stream_*`` lines are named by the store's codec (``stream_jpeg``, ``stream_avif``).
 
 Without ``--store`` a synthetic JPEG store is generated per size (simple images decode faster than
 camera frames; ``--store`` measures a given store, e.g. a ``raydata sim collect`` one, at its size).
@@ -37,7 +40,7 @@ from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from raydata.store import StoreLayout, StoreReader
 from raydata.store import format as fmt
-from raydata.store.codecs import FrameBatchReader, JpegCodec
+from raydata.store.codecs import FrameBatchReader, ImageCodec
 from raydata.train.data import BatchIndexSampler, StoreDataset, load_arrays
 from raydata.train.synthetic import make_store
 
@@ -112,22 +115,24 @@ def rate(loader: DataLoader, batches: int, batch: int) -> tuple[float, float]:
     return batches * batch / wall, counted * batch / max(worker_cpu, 1e-9)
 
 
-def jpeg_chunks(reader: StoreReader, camera: str, frames: np.ndarray) -> tuple[list[bytes], JpegCodec, tuple[int, ...]]:
-    """The stored JPEG files of ``frames`` (what the loader decodes), read into RAM."""
+def image_chunks(reader: StoreReader, camera: str, frames: np.ndarray
+                 ) -> tuple[list[bytes], ImageCodec, tuple[int, ...]]:
+    """The stored image files of ``frames`` (what the loader decodes), read into RAM."""
     array = reader.array(fmt.camera_array(camera, "rgb"))
     fast = FrameBatchReader(array)
-    if not isinstance(fast.serializer, JpegCodec):
-        raise SystemExit(f"{reader.url}: camera {camera} is not a sharded jpeg array")
+    if not isinstance(fast.serializer, ImageCodec):
+        raise SystemExit(f"{reader.url}: camera {camera} is not a sharded image-codec array (jpeg, avif, png)")
     strip = 4 if fast.checksummed else 0
     return [d[: len(d) - strip] for d in fast.encoded(frames)], fast.serializer, tuple(array.shape[1:])
 
 
 def decode_limit(reader: StoreReader, cameras: list[str], n: int, seconds: float = 1.5) -> tuple[float, float]:
-    """Samples/s of decoding the cameras' JPEG bytes (in RAM) on this core, one frame per camera per sample."""
+    """Samples/s of decoding the cameras' stored image bytes (in RAM) on this core, one frame per camera
+    per sample."""
     frames = np.arange(min(n, reader.num_frames))
     chunks, frame_shape, codec = [], None, None
     for cam in cameras:
-        data, codec, frame_shape = jpeg_chunks(reader, cam, frames)
+        data, codec, frame_shape = image_chunks(reader, cam, frames)
         chunks.extend(data)
     out = np.empty(frame_shape, np.uint8)
     done, t, c = 0, time.perf_counter(), time.process_time()
@@ -146,7 +151,8 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=60)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
-    ap.add_argument("--store", help="measure this JPEG store instead of generated ones")
+    ap.add_argument("--codec", default="jpeg", help="image codec of the generated stores (jpeg, avif)")
+    ap.add_argument("--store", help="measure this store (jpeg or avif cameras) instead of generated ones")
     ap.add_argument("--naive", action="store_true", help="also time a per-sample zarr loop (slow)")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -156,7 +162,7 @@ def main() -> None:
         for size, url in runs:
             if url is None:
                 url = make_store(Path(tmp) / f"s{size}.zarr", episodes=max(1, args.frames // 64), frames=64, size=size,
-                                 layout=StoreLayout(rgb_codec="jpeg"))
+                                 layout=StoreLayout(rgb_codec=args.codec))
             reader = StoreReader(url)
             cams = sorted(reader.cameras)[:3]
             A = reader.lowdim(fmt.ACTION).shape[1]
@@ -171,8 +177,11 @@ def main() -> None:
                                       sampler=BatchIndexSampler(n, args.batch, seed=0))
                 limit_run = decode_limit(reader, cams, 256)
                 limit = limit_run[0]
-                results = {"stream_jpeg": rate(loader(CpuTimed(StoreDataset(streamed))), args.batches, args.batch),
-                           "stream_jpeg_no_rays": rate(loader(CpuTimed(StoreDataset(streamed_rgb))), args.batches,
+                # the stored codec's zarr name, "raydata.jpeg" -> "jpeg"
+                codec = image_chunks(reader, cams[0], np.arange(1))[1].to_dict()["name"].rsplit(".", 1)[-1]
+                results = {f"stream_{codec}": rate(loader(CpuTimed(StoreDataset(streamed))), args.batches,
+                                                   args.batch),
+                           f"stream_{codec}_no_rays": rate(loader(CpuTimed(StoreDataset(streamed_rgb))), args.batches,
                                                        args.batch),
                            "cached": rate(loader(CpuTimed(StoreDataset(cached))), args.batches, args.batch),
                            "decode_limit": limit_run}

@@ -44,7 +44,7 @@ def main() -> None:
         reader = StoreReader(url)
         torch.manual_seed(0)
         model, meta = build_model(cfg, reader)
-        data = StoreDataset(load_arrays(reader, meta["cameras"], cfg.policy.horizon, True, cfg.policy.lang_dim, None,
+        data = StoreDataset(load_arrays(reader, list(meta.cameras), cfg.policy.horizon, True, cfg.policy.lang_dim, None,
                                         model.action_mean.numpy(), model.action_std.numpy(),
                                         patch_size=model.encoder.patch_size))
         opt = make_optimizer(model, cfg)
@@ -53,7 +53,7 @@ def main() -> None:
         loads = []
 
         def step(s: int) -> None:
-            noise = step_noise(0, s, 0, a.batch, cfg.policy.horizon, model.action_mean.numel(), len(meta["cameras"]),
+            noise = step_noise(0, s, 0, a.batch, cfg.policy.horizon, model.action_mean.numel(), len(meta.cameras),
                                cfg)
             loss = model(batch["images"], batch["rays"], batch["lang"], batch["actions"], noise["sigma"],
                          noise["noise"])

@@ -19,6 +19,13 @@ preset (random init and placeholder language: no DINOv3 / CLIP weights can be fe
 for ~10 minutes per run on one H100.
 
     python benchmarks/viewpoint_table.py --size smoke --out /tmp/vt [--workers 2] [--docs docs/results.md]
+    python benchmarks/viewpoint_table.py --size cpu --protocols c --encoders rgb,rayvit --seeds 0,1,2 --episodes 34 ...
+
+``--seeds`` trains every arm once per seed (run folders ``OUT/PROTOCOL/ENCODER/sSEED``); the table
+pools an arm's seeds into one row, with the std over training seeds. The demos and the evaluation
+episodes stay those of ``--seed``, so seeds differ only in initialisation and batch order.
+Interrupted, the same command continues: collection and training resume, and finished rollout
+jobs are kept under ``OUT/table_PROTOCOL/jobs``.
 
 Prints one JSON line per phase (collect, train, eval: seconds) and writes ``OUT/results.md``; with
 ``--docs`` the section of this size in that file is replaced by it.
@@ -34,7 +41,7 @@ import re
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -156,7 +163,14 @@ def train_one(args: tuple[Path, Path, str, Size, int, str, int, float]) -> dict[
     result = train(train_config(store, run, encoder, size, seed, device, cos), resume=True)
     tail = result.losses[-50:]
     return {"phase": "train", "encoder": encoder, "run": str(run), "steps": result.step,
-            "seconds": round(time.perf_counter() - t0, 1), "final_loss": sum(tail) / max(1, len(tail))}
+            "seconds": round(time.perf_counter() - t0, 1),
+            "final_loss": sum(tail) / len(tail) if tail else None}  # None: resumed a finished run
+
+
+def run_folder(out: Path, protocol: str, encoder: str, seed: int, n_seeds: int) -> Path:
+    """An arm's run folder: ``OUT/PROTOCOL/ENCODER``, with a ``sSEED`` level when several seeds train."""
+    run = out / protocol / encoder
+    return run / f"s{seed}" if n_seeds > 1 else run
 
 
 def machine() -> str:
@@ -186,14 +200,23 @@ def main() -> None:
     ap.add_argument("--encoders", default=",".join(ENCODERS))
     ap.add_argument("--workers", type=int, default=2, help="parallel trainings and rollout processes")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads per training process")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the demos and of the evaluation episodes")
+    ap.add_argument("--seeds", help="comma-separated training seeds, pooled per arm [default: --seed]")
+    ap.add_argument("--episodes", type=int, help="evaluation episodes per condition and training seed "
+                                                 "[default: the size's]")
     ap.add_argument("--cos", type=float, default=0.0,
                     help="cosine-loss weight for EVERY encoder, at the intermediate block [default: 0, none]; "
                          "the rgb+cos arm always has 0.01")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--docs", type=Path, help="replace this size's section of this Markdown file (docs/results.md)")
     a = ap.parse_args()
-    size = SIZES[a.size]
+    size = SIZES[a.size] if a.episodes is None else replace(SIZES[a.size], episodes=a.episodes)
+    try:
+        seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else [a.seed]
+    except ValueError:
+        ap.error(f"--seeds {a.seeds!r}: comma-separated integers")
+    if len(set(seeds)) != len(seeds):
+        ap.error(f"--seeds {a.seeds!r}: repeated seed")
     protocols = a.protocols.split(",")
     if unknown := [p for p in protocols if p not in PROTOCOLS]:
         ap.error(f"--protocols: unknown {', '.join(unknown)}; choose from {', '.join(PROTOCOLS)}")
@@ -209,7 +232,8 @@ def main() -> None:
         store = collect_store(a.out, size, protocol, a.seed)
         timings[f"collect {protocol}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        jobs = [(store, a.out / protocol / e, e, size, a.seed, a.device, a.threads, a.cos) for e in encoders]
+        arms = [(e, s, run_folder(a.out, protocol, e, s, len(seeds))) for s in seeds for e in encoders]
+        jobs = [(store, run, e, size, s, a.device, a.threads, a.cos) for e, s, run in arms]
         if a.workers > 1:
             with ProcessPoolExecutor(max_workers=a.workers, mp_context=get_context("spawn")) as pool:
                 for row in pool.map(train_one, jobs):
@@ -219,7 +243,7 @@ def main() -> None:
                 jsonl(protocol=protocol, **train_one(job))
         timings[f"train {protocol}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        runs = [a.out / protocol / e for e in encoders]  # table rows are named by the folder: the encoder
+        runs = [run for _, _, run in arms]
         done = []
 
         def on_done(job: Any, result: dict[str, Any], done: list[Any] = done, protocol: str = protocol) -> None:
@@ -230,7 +254,8 @@ def main() -> None:
 
         report = compare(runs, ["Lift"], [a.seed], size.episodes, a.out / f"table_{protocol}",
                          asdict(eval_ranges(protocol, a.ring)),
-                         a.workers, "last", list(RAY_PROBES), size.max_steps, a.device, on_done=on_done)
+                         a.workers, "last", list(RAY_PROBES), size.max_steps, a.device, on_done=on_done,
+                         rows=[e for e, _, _ in arms])  # one row per encoder, pooling its training seeds
         timings[f"eval {protocol}"] = time.perf_counter() - t0
         # cells are {"mean", "se", ...}; ray_probe (what the static ablation can detect) is not a rate
         means = {r: {k: v["mean"] for k, v in report["table"][r]["Lift"].items() if isinstance(v, dict) and "mean" in v}
@@ -241,14 +266,14 @@ def main() -> None:
     total = time.perf_counter() - t_start
     jsonl(phase="total", size=a.size, seconds=round(total, 1))
     command = "python benchmarks/viewpoint_table.py " + " ".join(sys.argv[1:])
-    text = section(a.size, size, command, machine(), tables, timings, total, a.ring)
+    text = section(a.size, size, command, tables, timings, total, a.ring, seeds)
     (a.out / "results.md").write_text(text)
     if a.docs:
         replace_section(a.docs, a.size, text)
 
 
-def section(name: str, size: Size, command: str, host: str, tables: dict[str, str], timings: dict[str, float],
-            total: float, ring: bool = False) -> str:
+def section(name: str, size: Size, command: str, tables: dict[str, str], timings: dict[str, float],
+            total: float, ring: bool = False, seeds: list[int] | None = None) -> str:
     ring_text = (f"; Variant on the held-out ring |azimuth| {RING['azimuth_min_deg']:g}-{RING['azimuth_deg']:g}°"
                  if ring else "")
     title = {"a": "Protocol (a): demos from the default cameras only",
@@ -257,11 +282,13 @@ def section(name: str, size: Size, command: str, host: str, tables: dict[str, st
                   f"±{BASE_JITTER[1]:g} m per episode, cube within ±{PLACEMENT_RANGE:g} m, default camera offsets; "
                   "poses in the scene-fixed table frame"}
     lines = [f"<!-- viewpoint_table:{name} -->", f"### `--size {name}`", "",
-             f"Command: `{command}`", "", f"Machine: {host}", "",
+             f"Command: `{command}`", "", f"Machine: {machine()}", "",
              f"Settings: {size.demos} Lift demos at {size.image}x{size.image}, cameras {', '.join(CAMERAS)}; "
              f"{size.preset} preset, width {size.width}, backbone depth {size.depth}, decoder blocks {size.blocks}; "
-             f"{size.steps} steps of batch {size.batch}, lr {size.lr}; {size.episodes} evaluation episodes per "
-             "condition.",
+             f"{size.steps} steps of batch {size.batch}, lr {size.lr}; "
+             + (f"training seeds {', '.join(map(str, seeds))}, each arm " if seeds and len(seeds) > 1 else "")
+             + f"{size.episodes} evaluation episodes per condition"
+             + (f" and training seed ({size.episodes * len(seeds)} per cell)." if seeds and len(seeds) > 1 else "."),
              ""]
     for p, table in tables.items():
         lines += [f"#### {title[p]}", "", table.strip(), ""]

@@ -2,117 +2,148 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 from raydata.errors import ConversionError, StoreInputError
-from raydata.imageops import size_problem
-from raydata.sim.options import RENDER_QUALITIES, PerturbRequest
 from raydata.store import Episode, Frames, StoreLayout
-from raydata.store.codecs import check_avif_quality, check_image_codec
+from raydata.store.output import StoreOutput
 from raydata.sync import fps_problem
 
+F = TypeVar("F")
 
-@dataclass
+
+@dataclass(init=False)
 class ConvertOptions:
-    """Options of ``raydata convert``; each converter uses those that apply to its format.
+    """Options of ``raydata convert``: the store output, what to take of each source, and each format's own.
 
-    ``size`` is ``(height, width)`` of stored images (centre crop + resize, K updated); ``None`` keeps
-    the source size. The options travel to worker processes, so every field is a plain picklable
-    value, never a callback.
+    The options travel to worker processes, so every field is a plain picklable value, never a callback.
 
-    Format- and engine-specific fields:
+    Attributes:
+        output: the stored images and rays (:class:`raydata.store.output.StoreOutput`: size, patch
+            size, image codecs). Staging stores of parallel workers stay ``raw`` (lossless); only
+            the output store encodes.
+        fps: the frame clock in Hz (``None``: the source's or its reference camera's).
+        task: the language instruction of every episode (``None``: the source's).
+        world_frame: the frame poses are stored in (``None``: the converter's default).
+        cameras: the cameras to store (``None``: all a source has).
+        formats: options of single formats, one object per format, declared by its converter
+            (:class:`converters.ros.options.RosOptions`, ``converters.robosuite.RobosuiteOptions``,
+            :class:`converters.lerobot_options.LeRobotOptions`); a converter reads its own with
+            :meth:`format_options`. An options object with a ``check(options)`` method is checked
+            against the whole run when the options are made.
 
-    - ``perturbation``: simulator demos re-render a Variant, the static cameras orbiting as
-      ``raydata sim collect --perturb`` does (:class:`raydata.sim.options.PerturbRequest`); ``None``
-      renders the recorded cameras.
-    - ``render_quality``: simulator rendering, one of :data:`raydata.sim.options.RENDER_QUALITIES`.
-    - ``decode_threads``: image decoding threads per ROS/MCAP conversion.
-    - ``ray_address``: the Ray cluster of ``--executor ray`` (default: start a local one).
-    - ``image_codec`` / ``jpeg_quality`` / ``avif_quality`` / ``camera_codecs``: the store codec of camera ``rgb``
-      arrays (:data:`raydata.store.codecs.IMAGE_CODECS`; ``camera_codecs`` maps a camera to another
-      codec than ``image_codec``). Staging stores of parallel workers stay ``raw`` (lossless); only
-      the output store encodes.
-    - ``calibration``: camera name -> calibration file (``--calibration CAM=FILE``; any format
-      :func:`raydata.calibration_files.load_calibration_file` reads). LeRobot input only: K,
-      distortion and ``cam_from_world`` (or ``cam_from_ee`` composed with the end-effector pose
-      state) for cameras without geometry columns, replacing those columns where they exist.
-      Each file is checked (readable, a calibration file) when the options are made.
+    Executor settings (Ray address, workers) are :class:`raydata.convert.ExecutorOptions`, not these.
+
+    For callers written before :attr:`output` and :attr:`formats`, the keywords ``size``,
+    ``patch_size``, ``image_codec``, ``jpeg_quality``, ``avif_quality``, ``camera_codecs`` (fields
+    of the output) and ``recipe``, ``decode_threads`` (ROS) and ``calibration`` (LeRobot) are
+    still accepted, and read back as attributes.
     """
 
-    size: tuple[int, int] | None = None
-    patch_size: int = 16
-    fps: float | None = None
-    task: str | None = None
-    world_frame: str | None = None
-    cameras: list[str] | None = None
-    recipe: Path | None = None
-    perturbation: PerturbRequest | None = None
-    render_quality: str = "fast"
-    decode_threads: int = 2
-    ray_address: str | None = None
-    image_codec: str = "jpeg"
-    jpeg_quality: int = 90
-    avif_quality: int = 60
-    camera_codecs: dict[str, str] | None = None
-    calibration: dict[str, Path] | None = None
+    output: StoreOutput
+    fps: float | None
+    task: str | None
+    world_frame: str | None
+    cameras: list[str] | None
+    formats: tuple[Any, ...]
 
-    def store_layout(self) -> StoreLayout:
-        """The output store's layout: the image codecs chosen here."""
-        return StoreLayout(rgb_codec=self.image_codec, jpeg_quality=self.jpeg_quality, avif_quality=self.avif_quality,
-                           camera_codecs=tuple(sorted((self.camera_codecs or {}).items())))
+    # The spelled-out output and format keywords are those of callers older than output/formats.
+    def __init__(  # noqa: PLR0913
+        self, *, output: StoreOutput | None = None, fps: float | None = None, task: str | None = None,
+        world_frame: str | None = None, cameras: list[str] | None = None, formats: Iterable[Any] = (),
+        size: tuple[int, int] | None = None, patch_size: int | None = None, image_codec: str | None = None,
+        jpeg_quality: int | None = None, avif_quality: int | None = None,
+        camera_codecs: Mapping[str, str] | None = None, recipe: Path | str | None = None,
+        decode_threads: int | None = None, calibration: Mapping[str, Path | str] | None = None,
+    ) -> None:
+        spelled: dict[str, Any] = {
+            k: v for k, v in (("size", size), ("patch_size", patch_size), ("image_codec", image_codec),
+                              ("jpeg_quality", jpeg_quality), ("avif_quality", avif_quality),
+                              ("camera_codecs", camera_codecs)) if v is not None}
+        if output is not None and spelled:
+            raise ConversionError(f"give the store output as output= or as {', '.join(spelled)}=, not both")
+        try:
+            self.output = output if output is not None else StoreOutput(**spelled)
+        except StoreInputError as exc:
+            raise ConversionError(str(exc)) from None
+        if not isinstance(self.output, StoreOutput):
+            raise ConversionError(f"output must be a StoreOutput, got {type(self.output).__name__}")
+        self.fps, self.task, self.world_frame, self.cameras = fps, task, world_frame, cameras
+        found = list(formats)
+        if recipe is not None or decode_threads is not None:
+            from converters.ros.options import DEFAULT_DECODE_THREADS, RosOptions
 
-    def __post_init__(self) -> None:
-        for cam, codec in [("", self.image_codec), *(self.camera_codecs or {}).items()]:
-            try:
-                check_image_codec(codec, self.jpeg_quality, f"camera {cam}" if cam else "")
-                if codec == "avif":
-                    check_avif_quality(self.avif_quality, f"camera {cam}" if cam else "")
-            except StoreInputError as exc:
-                raise ConversionError(str(exc)) from None
+            threads = DEFAULT_DECODE_THREADS if decode_threads is None else decode_threads
+            found.append(RosOptions(recipe=Path(recipe) if recipe is not None else None, decode_threads=threads))
+        if calibration is not None:
+            from converters.lerobot_options import LeRobotOptions
+
+            found.append(LeRobotOptions(calibration=calibration))  # type: ignore[arg-type]  # LeRobotOptions makes them Paths
+        self.formats = tuple(found)
+        self._check()
+
+    def _check(self) -> None:
+        """Everything a run could get wrong before any source is read: one line, not one per worker."""
+        kinds = [type(f) for f in self.formats]
+        twice = next((k for k in kinds if kinds.count(k) > 1), None)
+        if twice is not None:
+            raise ConversionError(f"{twice.__name__} given twice; give each format's options once")
         # A codec for a camera --cameras leaves out would be ignored: a typo that silently keeps the default.
-        unknown = sorted(set(self.camera_codecs or {}) - set(self.cameras)) if self.cameras else []
+        unknown = self.output.unknown_cameras(self.cameras)
         if unknown:
             raise ConversionError(f"--camera-codec {unknown[0]}: not one of the cameras chosen with --cameras "
                                   f"({', '.join(self.cameras or [])})")
-        self._check_calibration()
-        # Checked once here so a typo fails before any source is read, not in every worker.
-        if self.render_quality not in RENDER_QUALITIES:
-            raise ConversionError(f"unknown render quality {self.render_quality!r}; "
-                                  f"expected one of {', '.join(RENDER_QUALITIES)}")
-        if isinstance(self.decode_threads, bool) or not isinstance(self.decode_threads, int) or self.decode_threads < 1:
-            raise ConversionError(f"decode_threads must be a positive integer, got {self.decode_threads!r}")
-        if self.perturbation is not None and not isinstance(self.perturbation, PerturbRequest):
-            raise ConversionError("perturbation must be a PerturbRequest or None, got "
-                                  f"{type(self.perturbation).__name__}")
-        # NaN, inf or 1e12 Hz would build an unallocatable clock; 100000x100000 an unallocatable image.
-        problem = ((fps_problem(self.fps) if self.fps is not None else None)
-                   or size_problem(self.size, self.patch_size))
+        # NaN, inf or 1e12 Hz would build an unallocatable clock.
+        problem = fps_problem(self.fps) if self.fps is not None else None
         if problem:
             raise ConversionError(problem)
+        for fmt in self.formats:
+            check = getattr(fmt, "check", None)
+            if callable(check):
+                check(self)
 
-    def _check_calibration(self) -> None:
-        """Each ``calibration`` file readable as a calibration file: one line naming it, before any source is read."""
-        if not self.calibration:
-            return
-        if not isinstance(self.calibration, dict):
-            raise ConversionError(f"calibration must map camera names to files, got {type(self.calibration).__name__}")
-        self.calibration = {str(cam): Path(path) for cam, path in self.calibration.items()}
-        unknown = sorted(set(self.calibration) - set(self.cameras)) if self.cameras else []
-        if unknown:
-            raise ConversionError(f"--calibration {unknown[0]}: not one of the cameras chosen with --cameras "
-                                  f"({', '.join(self.cameras or [])})")
-        from raydata.calibration_files import load_calibration_file
-        from raydata.errors import RaydataError
+    def format_options(self, kind: type[F]) -> F:
+        """This run's options of one format: the ``kind`` object in :attr:`formats`, else ``kind()`` (its defaults)."""
+        given = next((f for f in self.formats if isinstance(f, kind)), None)
+        return kind() if given is None else given
 
-        # Parsed here only to fail before any source is read (a few kB each); the converter reads them again.
-        for cam, path in self.calibration.items():
-            try:
-                load_calibration_file(path)
-            except RaydataError as exc:
-                raise ConversionError(f"--calibration {cam}: {exc}") from None
+    def store_layout(self) -> StoreLayout:
+        """The output store's layout: the image codecs and shard length chosen here."""
+        return StoreLayout.from_output(self.output)
+
+    @property
+    def size(self) -> tuple[int, int] | None:
+        """``(height, width)`` of stored images, or ``None`` to keep each source's (:attr:`StoreOutput.size`)."""
+        return self.output.size
+
+    @property
+    def patch_size(self) -> int:
+        """The ray-map patch size (:attr:`StoreOutput.patch_size`)."""
+        return self.output.patch_size
+
+    @property
+    def recipe(self) -> Path | None:
+        """The ROS recipe file (:attr:`converters.ros.options.RosOptions.recipe`)."""
+        from converters.ros.options import RosOptions
+
+        return self.format_options(RosOptions).recipe
+
+    @property
+    def decode_threads(self) -> int:
+        """Image decoding threads per ROS conversion (:attr:`converters.ros.options.RosOptions.decode_threads`)."""
+        from converters.ros.options import RosOptions
+
+        return self.format_options(RosOptions).decode_threads
+
+    @property
+    def calibration(self) -> dict[str, Path] | None:
+        """LeRobot calibration files by camera (:attr:`converters.lerobot_options.LeRobotOptions.calibration`)."""
+        from converters.lerobot_options import LeRobotOptions
+
+        return self.format_options(LeRobotOptions).calibration
 
 
 @dataclass(frozen=True)
@@ -198,6 +229,10 @@ class Converter(Protocol):
         takes_calibration_files: optional; ``True`` when the converter reads
             :attr:`ConvertOptions.calibration` (``--calibration CAM=FILE``). The runner refuses
             that option for inputs of converters without it.
+
+    A converter with options of its own declares them as a frozen dataclass beside it and reads
+    them with :meth:`ConvertOptions.format_options` (callers pass them in
+    :attr:`ConvertOptions.formats`).
 
     Errors: every method raises :class:`raydata.errors.RaydataError` subclasses with one line
     naming the file (and topic, demo, episode or frame), never a traceback: ``ConversionError``

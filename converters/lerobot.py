@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from converters.base import ConvertOptions, FrameStream, Source
+from converters.lerobot_options import LeRobotOptions
 from raydata.errors import ConversionError, InputError, RaydataError
 from raydata.geometry import Distortion, invert_transform, transform_from_xyz_quat
 from raydata.inputs import check_input, read_small
@@ -125,6 +126,119 @@ class _EpisodeMeta:
     data_file: Path
     from_index: int | None
     videos: dict[str, tuple[Path, float, float]]  # video key -> (file, from_s, to_s)
+
+
+@dataclass(frozen=True)
+class _EpisodeRows:
+    """One episode's rows of the data table in frame order, and the arrays read from them."""
+
+    meta: _EpisodeMeta
+    table: Any  # pyarrow.Table
+    n: int
+    timestamp: np.ndarray  # (n,) int64 ns
+    action: np.ndarray  # (n, A) float32
+    state: dict[str, np.ndarray]
+    task: str
+
+
+@dataclass(frozen=True)
+class _CameraPlan:
+    """One camera's frames to decode: its feature, where they are, and its K and pose per frame."""
+
+    key: str  # the video or image feature
+    path: Path  # the video file, or the data file for parquet images
+    t0: float  # the episode's span in the video, seconds
+    t1: float
+    size: tuple[int, int]  # stored (h, w)
+    K: np.ndarray | None  # (n, 3, 3)
+    pose: np.ndarray | None  # (n, 4, 4) cam_from_world
+
+
+_UNUSED = " (the dataset's {} column not used)"
+
+
+def _camera_intrinsics(cam: str, rows: _EpisodeRows, fc: _FileCalibration | None, size: tuple[int, int],
+                       options: ConvertOptions) -> tuple[np.ndarray | None, str]:
+    """``cam``'s K per frame (None: uncalibrated) and where it came from: the file, else the K column."""
+    from raydata.imageops import stored_intrinsics
+    from raydata.interop import lerobot as lr
+
+    table, n = rows.table, rows.n
+    kcol = lr.INTRINSICS_PREFIX + cam
+    K, k_source = None, "none"
+    if fc is not None and fc.cal.K is not None:
+        K = np.repeat(fc.cal.K[None], n, axis=0)
+        k_source = fc.label + (_UNUSED.format(kcol) if kcol in table.column_names else "")
+    elif kcol in table.column_names:
+        f = _column(table, kcol, n).astype(np.float64).reshape(n, 4)
+        K = np.zeros((n, 3, 3))
+        K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = f[:, 0], f[:, 1], f[:, 2], f[:, 3], 1.0
+        k_source = f"column {kcol}"
+    if K is not None and options.size:
+        K = np.stack([stored_intrinsics(k, size, options.size) for k in K])
+    return K, k_source
+
+
+def _camera_pose(cam: str, rows: _EpisodeRows, fc: _FileCalibration | None) -> tuple[np.ndarray | None, str]:
+    """``cam``'s cam_from_world per frame (None: no pose) and where it came from: the file, else the pose column."""
+    from raydata.interop import lerobot as lr
+
+    table, n, e = rows.table, rows.n, rows.meta
+    pcol = lr.EXTRINSICS_PREFIX + cam
+    if fc is not None and (fc.cal.cam_from_world is not None or fc.cal.cam_from_ee is not None):
+        replaced = _UNUSED.format(pcol) if pcol in table.column_names else ""
+        if fc.cal.cam_from_world is not None:
+            return (np.repeat(fc.cal.cam_from_world[None], n, axis=0),
+                    f"{fc.label} cam_from_world (static){replaced}")
+        return _wrist_pose(cam, rows, fc), (f"{fc.label} cam_from_ee @ state {'+'.join(fc.ee_keys or ())} "
+                                            f"(per frame){replaced}")
+    if pcol in table.column_names:
+        x = _column(table, pcol, n).astype(np.float64).reshape(n, 7)
+        try:
+            pose = transform_from_xyz_quat(x[:, :3], x[:, 3:])
+        except RaydataError as exc:
+            raise ConversionError(f"{e.data_file}: episode {e.index} {pcol}: {exc}") from None
+        return pose, f"column {pcol}"
+    return None, "none"
+
+
+def _wrist_pose(cam: str, rows: _EpisodeRows, fc: _FileCalibration) -> np.ndarray:
+    """A wrist camera's cam_from_world per frame: the file's cam_from_ee composed with the end-effector state."""
+    from raydata.eef import eef_poses
+
+    e = rows.meta
+    assert fc.cal.cam_from_ee is not None and fc.ee_keys is not None  # file_calibrations checked
+    absent = [k for k in fc.ee_keys if k not in rows.state]
+    if absent:
+        raise ConversionError(f"{e.data_file}: episode {e.index} has no end-effector state {absent[0]} "
+                              f"for camera {cam} (--calibration {cam})")
+    try:
+        world_from_ee = eef_poses(rows.state, fc.ee_keys)
+    except RaydataError as exc:
+        raise ConversionError(f"{e.data_file}: episode {e.index} end-effector pose "
+                              f"{'+'.join(fc.ee_keys)}: {exc}") from None
+    return fc.cal.cam_from_ee @ invert_transform(world_from_ee)
+
+
+def _decode_block(decoder: Any, plan: _CameraPlan, a: int, b: int, rows: _EpisodeRows,
+                  options: ConvertOptions) -> CameraFrames:
+    """Frames ``a:b`` of one camera from its decoder, cropped to the stored size (and resized)."""
+    from raydata.imageops import crop_resize
+    from raydata.interop import InteropError
+
+    try:
+        images = [rgb for _, rgb in itertools.islice(decoder, b - a)]
+    except InteropError as exc:
+        raise ConversionError(str(exc)) from None
+    if len(images) < b - a:
+        raise ConversionError(f"{plan.path}: episode {rows.meta.index} of {plan.key} has {a + len(images)} video "
+                              "frames "
+                              f"in [{plan.t0:.4f}, {plan.t1:.4f}) s, but {rows.n} data rows")
+    h, w = plan.size
+    rgb = np.stack(images)[:, :h, :w]
+    if options.size:
+        rgb = np.stack([crop_resize(im, options.size) for im in rgb])
+    return CameraFrames(rgb, None if plan.K is None else plan.K[a:b], None if plan.pose is None else plan.pose[a:b])
 
 
 class LeRobotDataset:
@@ -304,7 +418,7 @@ class LeRobotDataset:
 
         keys = {self.camera_name(k): k for k in self.video_keys + self.image_keys}
         out: dict[str, _FileCalibration] = {}
-        for cam, path in (options.calibration or {}).items():
+        for cam, path in (options.format_options(LeRobotOptions).calibration or {}).items():
             path = Path(path)
             if cam not in keys:
                 raise ConversionError(f"--calibration {cam}: {self.root} has no camera {cam!r} (cameras: "
@@ -338,12 +452,32 @@ class LeRobotDataset:
         return out
 
     def episode(self, e: _EpisodeMeta, options: ConvertOptions) -> Episode:
+        rows = self._episode_rows(e)
+        files = self.file_calibrations(options)
+        infos: dict[str, CameraInfo] = {}
+        plans: dict[str, _CameraPlan] = {}
+        sources: dict[str, str] = {}  # camera -> where its K and pose came from, for the report
+        wanted = set(options.cameras) if options.cameras else None
+        for key in self.video_keys + self.image_keys:
+            cam = self.camera_name(key)
+            if wanted is not None and cam not in wanted:
+                continue
+            infos[cam], sources[cam], plans[cam] = self._camera(key, rows, files.get(cam), options)
+        attrs = self.raydata.get("attrs") or {}
+        return Episode(
+            source_id=f"{self.root}#episode_{e.index:06d}",
+            frames=FrameStream(self._batches(rows, plans, options), rows.n),
+            cameras=infos, task=options.task or rows.task,
+            report={"calibration": sources},
+            world_frame=options.world_frame or attrs.get("world_frame"),
+            fps=self.fps if _on_clock(rows.timestamp, self.fps) else None,
+        )
+
+    def _episode_rows(self, e: _EpisodeMeta) -> _EpisodeRows:
+        """Episode ``e``'s rows in frame order, with its timestamps, actions, state and task."""
         import pyarrow.compute as pc
 
-        from raydata.imageops import crop_resize, stored_intrinsics
-        from raydata.interop import InteropError
         from raydata.interop import lerobot as lr
-        from raydata.interop.video import decode_range
 
         table = self._read_table(e.data_file)
         table = table.filter(pc.equal(table.column("episode_index"), e.index))
@@ -359,6 +493,14 @@ class LeRobotDataset:
         else:
             timestamp = np.round(frame_index * (1e9 / self.fps)).astype(np.int64)
         action = _column(table, "action", n).astype(np.float32).reshape(n, -1)
+        state = self._state(table, n)
+        task = e.tasks[0] if e.tasks else ""
+        if not task and "task_index" in table.column_names:
+            task = self.tasks.get(int(_column(table, "task_index", n)[0]), "")
+        return _EpisodeRows(e, table, n, timestamp, action, state, task)
+
+    def _state(self, table: Any, n: int) -> dict[str, np.ndarray]:
+        """State arrays of the numeric ``observation.*`` columns (a raydata export's own slices again)."""
         state: dict[str, np.ndarray] = {}
         slices = self.raydata.get("state_slices") or {}
         for key, ft in self.features.items():
@@ -371,130 +513,62 @@ class LeRobotDataset:
                     state[name] = values[:, a:b]
             else:
                 state[key[len("observation."):].replace(".", "_")] = values
-        task = e.tasks[0] if e.tasks else ""
-        if not task and "task_index" in table.column_names:
-            task = self.tasks.get(int(_column(table, "task_index", n)[0]), "")
-        infos: dict[str, CameraInfo] = {}
-        # camera -> (video feature, file, from_s, to_s, stored (h, w), K (n, 3, 3) or None, pose (n, 4, 4) or None)
-        plans: dict[str, tuple[str, Path, float, float, tuple[int, int], Any, Any]] = {}
-        wanted = set(options.cameras) if options.cameras else None
-        files = self.file_calibrations(options)
-        sources: dict[str, str] = {}  # camera -> where its K and pose came from, for the report
-        for key in self.video_keys + self.image_keys:
-            cam = self.camera_name(key)
-            if wanted is not None and cam not in wanted:
-                continue
-            block = (self.features[key].get("info") or {}).get("raydata.camera") or {}
-            # an export padded odd sizes at the bottom/right for yuv420p: crop back to the stored size
-            h, w = self._stored_size(key, cam)
-            K = pose = None
-            k_source = pose_source = "none"
-            kcol, pcol = lr.INTRINSICS_PREFIX + cam, lr.EXTRINSICS_PREFIX + cam
-            fc = files.get(cam)
-            unused = " (the dataset's {} column not used)"
-            if fc is not None and fc.cal.K is not None:
-                K = np.repeat(fc.cal.K[None], n, axis=0)
-                k_source = fc.label + (unused.format(kcol) if kcol in table.column_names else "")
-            elif kcol in table.column_names:
-                f = _column(table, kcol, n).astype(np.float64).reshape(n, 4)
-                K = np.zeros((n, 3, 3))
-                K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = f[:, 0], f[:, 1], f[:, 2], f[:, 3], 1.0
-                k_source = f"column {kcol}"
-            if K is not None and options.size:
-                K = np.stack([stored_intrinsics(k, (h, w), options.size) for k in K])
-            if fc is not None and (fc.cal.cam_from_world is not None or fc.cal.cam_from_ee is not None):
-                replaced = unused.format(pcol) if pcol in table.column_names else ""
-                if fc.cal.cam_from_world is not None:
-                    pose = np.repeat(fc.cal.cam_from_world[None], n, axis=0)
-                    pose_source = f"{fc.label} cam_from_world (static){replaced}"
-                else:
-                    from raydata.eef import eef_poses
+        return state
 
-                    assert fc.cal.cam_from_ee is not None and fc.ee_keys is not None  # file_calibrations checked
-                    absent = [k for k in fc.ee_keys if k not in state]
-                    if absent:
-                        raise ConversionError(f"{e.data_file}: episode {e.index} has no end-effector state {absent[0]} "
-                                              f"for camera {cam} (--calibration {cam})")
-                    try:
-                        world_from_ee = eef_poses(state, fc.ee_keys)
-                    except RaydataError as exc:
-                        raise ConversionError(f"{e.data_file}: episode {e.index} end-effector pose "
-                                              f"{'+'.join(fc.ee_keys)}: {exc}") from None
-                    pose = fc.cal.cam_from_ee @ invert_transform(world_from_ee)
-                    pose_source = (f"{fc.label} cam_from_ee @ state {'+'.join(fc.ee_keys)} (per frame)"
-                                   f"{replaced}")
-            elif pcol in table.column_names:
-                x = _column(table, pcol, n).astype(np.float64).reshape(n, 7)
-                try:
-                    pose = transform_from_xyz_quat(x[:, :3], x[:, 3:])
-                except RaydataError as exc:
-                    raise ConversionError(f"{e.data_file}: episode {e.index} {pcol}: {exc}") from None
-                pose_source = f"column {pcol}"
-            if fc is not None and fc.cal.K is not None:
-                dist = fc.cal.distortion  # the file's lens model goes with the file's K
-            else:
-                try:
-                    dist = Distortion.parse(block.get("distortion_model"), block.get("distortion_coeffs"))
-                except RaydataError as exc:
-                    raise ConversionError(f"{self.root / INFO}: {key} distortion: {exc}") from None
-            hh, ww = options.size or (h, w)
-            patch = int(block.get("patch_size") or options.patch_size)
-            if fc is not None:
-                calibration = fc.attrs(k_source, pose_source)
-                mount = ("static" if fc.cal.cam_from_world is not None
-                         else "eye_in_hand" if fc.cal.cam_from_ee is not None else block.get("mount"))
-            else:
-                calibration, mount = dict(block.get("calibration") or {}), block.get("mount")
-            infos[cam] = CameraInfo(hh, ww, patch if hh % patch == 0 and ww % patch == 0 else options.patch_size,
-                                    dist, calibration, block.get("frame_id"), mount)
-            status = uncalibrated_reason(K is not None, pose is not None)  # the store's rule, as `raydata info`
-            sources[cam] = (f"{status}; " if status else "") + f"K: {k_source}; pose: {pose_source}"
-            path, t0, t1 = e.videos[key] if key in e.videos else (e.data_file, 0.0, n / self.fps)
-            plans[cam] = (key, path, t0, t1, (h, w), K, pose)
-
-        def batches() -> Any:
-            """Frames in blocks, decoding every camera's video alongside, so an episode never sits in memory whole."""
-            decoders = {cam: decode_range(p[1], p[2], p[3]) if p[0] in self.video_keys
-                        else self._parquet_images(table, p[0], e) for cam, p in plans.items()}
+    def _camera(self, key: str, rows: _EpisodeRows, fc: _FileCalibration | None,
+                options: ConvertOptions) -> tuple[CameraInfo, str, _CameraPlan]:
+        """Camera feature ``key``'s info, where its K and pose came from, and its frames to decode."""
+        cam = self.camera_name(key)
+        block = (self.features[key].get("info") or {}).get("raydata.camera") or {}
+        # an export padded odd sizes at the bottom/right for yuv420p: crop back to the stored size
+        h, w = self._stored_size(key, cam)
+        K, k_source = _camera_intrinsics(cam, rows, fc, (h, w), options)
+        pose, pose_source = _camera_pose(cam, rows, fc)
+        if fc is not None and fc.cal.K is not None:
+            dist = fc.cal.distortion  # the file's lens model goes with the file's K
+        else:
             try:
-                for a in range(0, n, DECODE_BLOCK):
-                    b = min(a + DECODE_BLOCK, n)
-                    cams = {}
-                    for cam, (key, path, t0, t1, (h, w), K, pose) in plans.items():
-                        try:
-                            images = [rgb for _, rgb in itertools.islice(decoders[cam], b - a)]
-                        except InteropError as exc:
-                            raise ConversionError(str(exc)) from None
-                        if len(images) < b - a:
-                            raise ConversionError(f"{path}: episode {e.index} of {key} has {a + len(images)} video "
-                                                  "frames "
-                                                  f"in [{t0:.4f}, {t1:.4f}) s, but {n} data rows")
-                        rgb = np.stack(images)[:, :h, :w]
-                        if options.size:
-                            rgb = np.stack([crop_resize(im, options.size) for im in rgb])
-                        cams[cam] = CameraFrames(rgb, None if K is None else K[a:b],
-                                                 None if pose is None else pose[a:b])
-                    yield Frames(timestamp=timestamp[a:b], action=action[a:b],
-                                 state={k: v[a:b] for k, v in state.items()},
-                                 cameras=cams)
-                for cam, (key, path, t0, t1, *_rest) in plans.items():
-                    extra = sum(1 for _ in decoders[cam])
-                    if extra:
-                        raise ConversionError(f"{path}: episode {e.index} of {key} has {n + extra} video frames in "
-                                              f"[{t0:.4f}, {t1:.4f}) s, but {n} data rows")
-            finally:
-                for decoder in decoders.values():
-                    decoder.close()
+                dist = Distortion.parse(block.get("distortion_model"), block.get("distortion_coeffs"))
+            except RaydataError as exc:
+                raise ConversionError(f"{self.root / INFO}: {key} distortion: {exc}") from None
+        hh, ww = options.size or (h, w)
+        patch = int(block.get("patch_size") or options.patch_size)
+        if fc is not None:
+            calibration = fc.attrs(k_source, pose_source)
+            mount = ("static" if fc.cal.cam_from_world is not None
+                     else "eye_in_hand" if fc.cal.cam_from_ee is not None else block.get("mount"))
+        else:
+            calibration, mount = dict(block.get("calibration") or {}), block.get("mount")
+        info = CameraInfo(hh, ww, patch if hh % patch == 0 and ww % patch == 0 else options.patch_size,
+                          dist, calibration, block.get("frame_id"), mount)
+        status = uncalibrated_reason(K is not None, pose is not None)  # the store's rule, as `raydata info`
+        source = (f"{status}; " if status else "") + f"K: {k_source}; pose: {pose_source}"
+        e = rows.meta
+        path, t0, t1 = e.videos[key] if key in e.videos else (e.data_file, 0.0, rows.n / self.fps)
+        return info, source, _CameraPlan(key, path, t0, t1, (h, w), K, pose)
 
-        attrs = self.raydata.get("attrs") or {}
-        return Episode(
-            source_id=f"{self.root}#episode_{e.index:06d}",
-            frames=FrameStream(batches(), n),
-            cameras=infos, task=options.task or task,
-            report={"calibration": sources},
-            world_frame=options.world_frame or attrs.get("world_frame"),
-            fps=self.fps if _on_clock(timestamp, self.fps) else None,
-        )
+    def _batches(self, rows: _EpisodeRows, plans: dict[str, _CameraPlan], options: ConvertOptions) -> Any:
+        """Frames in blocks, decoding every camera's video alongside, so an episode never sits in memory whole."""
+        from raydata.interop.video import decode_range
+
+        e, n = rows.meta, rows.n
+        decoders = {cam: decode_range(p.path, p.t0, p.t1) if p.key in self.video_keys
+                    else self._parquet_images(rows.table, p.key, e) for cam, p in plans.items()}
+        try:
+            for a in range(0, n, DECODE_BLOCK):
+                b = min(a + DECODE_BLOCK, n)
+                cams = {cam: _decode_block(decoders[cam], p, a, b, rows, options) for cam, p in plans.items()}
+                yield Frames(timestamp=rows.timestamp[a:b], action=rows.action[a:b],
+                             state={k: v[a:b] for k, v in rows.state.items()},
+                             cameras=cams)
+            for cam, p in plans.items():
+                extra = sum(1 for _ in decoders[cam])
+                if extra:
+                    raise ConversionError(f"{p.path}: episode {e.index} of {p.key} has {n + extra} video frames in "
+                                          f"[{p.t0:.4f}, {p.t1:.4f}) s, but {n} data rows")
+        finally:
+            for decoder in decoders.values():
+                decoder.close()
 
     def _parquet_images(self, table: Any, key: str, e: _EpisodeMeta) -> Any:
         """``(frame_index, rgb)`` of an image feature's encoded frames (``{bytes, path}`` structs)."""
@@ -565,7 +639,7 @@ class LeRobotConverter:
 
     name = "lerobot"
     description = "LeRobot datasets v3.0 / v2.1 (parquet + mp4)"
-    takes_calibration_files = True  # --calibration CAM=FILE (ConvertOptions.calibration)
+    takes_calibration_files = True  # --calibration CAM=FILE (LeRobotOptions.calibration)
 
     def claims(self, path: Path) -> bool:
         path = Path(path)

@@ -11,7 +11,7 @@ robosuite builds for the task, provided its state size matches.
 
 Poses and proprio are stored in the robot base frame (``robot0_base``; ``--world-frame
 mujoco_world`` keeps MuJoCo's world, any other name picks that MuJoCo body); ``world_from_base``
-is in each camera's calibration record and the episode report. ``ConvertOptions.perturbation``
+is in each camera's calibration record and the episode report. ``RobosuiteOptions.perturbation``
 (a :class:`raydata.sim.options.PerturbRequest`: half-ranges and a seed) re-renders a Variant: the
 static cameras orbit their look-at points exactly as ``raydata sim collect --perturb`` does, demo
 ``N`` of a file seeded by ``(seed, N)``.
@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,19 +36,44 @@ from raydata.errors import ConversionError
 from raydata.limits import MAX_CHUNK_BYTES_ENV, max_chunk_bytes
 from raydata.optional import require_package
 from raydata.sim.errors import SimError
-from raydata.sim.options import PerturbRequest
+from raydata.sim.options import DEFAULT_RENDER_SIZE, RENDER_QUALITIES, PerturbRequest
 from raydata.store import Episode
 
 if TYPE_CHECKING:  # MuJoCo is the [sim] extra: imported by convert(), so the registry loads without it
     import mujoco
 
-DEFAULT_SIZE = (128, 128)
+DEFAULT_SIZE = DEFAULT_RENDER_SIZE
 DEFAULT_CAMERAS = ("agentview", "robot0_eye_in_hand")
 #: robosuite's default control_freq: the rate of demo files that do not record theirs (robosuite v1.0).
 DEFAULT_FPS = 20.0
 #: Bytes one read of an HDF5 dataset inflates at most (beyond the demo's own arrays): gzip chunks
 #: declare no size, so datasets are bounded by their declared shape and read in slices.
 _READ_BYTES = 16 << 20
+
+
+@dataclass(frozen=True)
+class RobosuiteOptions:
+    """What a re-rendering of robosuite / robomimic demos takes beyond the store output and the cameras
+    (a :attr:`ConvertOptions.formats` entry; the converter reads ``options.format_options(RobosuiteOptions)``).
+
+    Attributes:
+        perturbation: re-render a Variant, the static cameras orbiting as ``raydata sim collect
+            --perturb`` does (:class:`raydata.sim.options.PerturbRequest`); ``None`` renders the
+            recorded cameras.
+        render_quality: one of :data:`raydata.sim.options.RENDER_QUALITIES`.
+    """
+
+    perturbation: PerturbRequest | None = None
+    render_quality: str = "fast"
+
+    def __post_init__(self) -> None:
+        # Checked once here so a typo fails before any source is read, not in every worker.
+        if self.render_quality not in RENDER_QUALITIES:
+            raise ConversionError(f"unknown render quality {self.render_quality!r}; "
+                                  f"expected one of {', '.join(RENDER_QUALITIES)}")
+        if self.perturbation is not None and not isinstance(self.perturbation, PerturbRequest):
+            raise ConversionError("perturbation must be a PerturbRequest or None, got "
+                                  f"{type(self.perturbation).__name__}")
 
 
 def _world_body(world_frame: str | None) -> str | None:
@@ -177,9 +203,10 @@ class RobosuiteConverter:
     The :class:`ConvertOptions` it reads: ``cameras`` (default ``agentview`` and
     ``robot0_eye_in_hand`` where the model has them), ``size`` (default 128x128, rendered at that
     size), ``patch_size``, ``fps`` (default the file's control rate, else 20), ``task`` (default
-    the task's instruction), ``world_frame`` (default the robot base), ``render_quality`` and
-    ``perturbation`` (re-render a Variant: static cameras orbit their look-at points as
-    ``raydata sim collect --perturb`` does, demo ``N`` seeded by ``(seed, N)``).
+    the task's instruction), ``world_frame`` (default the robot base), and its
+    :class:`RobosuiteOptions`: ``render_quality`` and ``perturbation`` (re-render a Variant: static
+    cameras orbit their look-at points as ``raydata sim collect --perturb`` does, demo ``N`` seeded
+    by ``(seed, N)``).
 
     Raises:
         ConversionError: one line naming the file (and demo): not readable HDF5, no demos, no
@@ -299,16 +326,17 @@ class RobosuiteConverter:
         height, width = options.size or DEFAULT_SIZE
         fps = float(options.fps or meta["fps"] or DEFAULT_FPS)
         frame = _world_body(options.world_frame)
+        sim_options = options.format_options(RobosuiteOptions)
         try:
             rig = CameraRig(model, names or camera_names(model), height, width,
-                            quality=options.render_quality, frame=frame)
+                            quality=sim_options.render_quality, frame=frame)
             proprio = Proprio(model, frame=frame)
         except SimError as exc:
             raise ConversionError(f"{where}: {exc}") from None
         try:
             sim_data = mujoco.MjData(model)
             replay = check_replay(model, sim_data, states[:T])
-            provenance = self._perturb(model, sim_data, rig.names, states[0], options.perturbation,
+            provenance = self._perturb(model, sim_data, rig.names, states[0], sim_options.perturbation,
                                        _demo_number(source.key or ""), where)
             rec = EpisodeRecorder(rig, proprio)
             for t in range(T):

@@ -45,6 +45,8 @@ from raydata.store import Episode, Frames, StoreReader, StoreWriter
 from raydata.urls import filesystem, is_url, local_path
 
 EXECUTORS = ("process", "ray")
+#: Tries again for a shard task whose worker died or that raised (``--retries``).
+DEFAULT_RETRIES = 2
 #: Folder of the shard stores inside a dataset.
 SHARDS_DIR = "shards"
 #: A shard task waits this long for a shard's writer lock still held by a worker of a killed run.
@@ -52,6 +54,43 @@ LOCK_WAIT_S = 60.0
 #: The driver rewrites the manifest at most this often (and at the end); a shard committed but not
 #: yet recorded when the driver dies is adopted by the rerun, so delaying costs no work.
 MANIFEST_INTERVAL_S = 1.0
+
+
+@dataclass(frozen=True)
+class ExecutorOptions:
+    """How a conversion runs: serially into one store, or as shard tasks on local processes or Ray.
+
+    Attributes:
+        executor: ``"process"`` or ``"ray"`` (a dataset of shards), or ``None``: one store,
+            serially, unless ``workers > 1`` (then processes).
+        workers: parallel shard writers.
+        shard_episodes: sources per shard (default :func:`default_shard_episodes`).
+        retries: tries again for a shard task whose worker died or that raised.
+        ray_address: the Ray cluster of ``executor="ray"`` (``auto``, ``HOST:PORT``,
+            ``ray://HOST:10001``; default: ``RAY_ADDRESS`` or a new local one, see
+            :func:`raydata.distributed.connect`).
+    """
+
+    executor: str | None = None
+    workers: int = 1
+    shard_episodes: int | None = None
+    retries: int = DEFAULT_RETRIES
+    ray_address: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.executor is not None and self.executor not in EXECUTORS:
+            raise ConversionError(f"unknown executor {self.executor!r}; expected one of {', '.join(EXECUTORS)}")
+        if self.workers < 1:
+            raise ConversionError(f"workers must be at least 1, got {self.workers}")
+        if self.shard_episodes is not None and self.shard_episodes < 1:
+            raise ConversionError(f"shard episodes must be at least 1, got {self.shard_episodes}")
+        if self.retries < 0:
+            raise ConversionError(f"retries must be 0 or more, got {self.retries}")
+
+    @property
+    def parallel(self) -> bool:
+        """Whether the output is a dataset of shards (an executor named, or more than one worker)."""
+        return self.executor is not None or self.workers > 1
 
 
 @dataclass
@@ -476,10 +515,10 @@ class _RayExecutor:
 _LOST = object()  # a task whose worker died with it (process pool)
 
 
-def _executor(executor: str, workers: int, retries: int, options: ConvertOptions) -> Any:
-    if executor == "ray":
-        return _RayExecutor(retries, options.ray_address)
-    return _InlineExecutor() if workers <= 1 else _ProcessExecutor(workers)
+def _executor(run: ExecutorOptions) -> Any:
+    if run.executor == "ray":
+        return _RayExecutor(run.retries, run.ray_address)
+    return _InlineExecutor() if run.workers <= 1 else _ProcessExecutor(run.workers)
 
 
 def default_shard_episodes(num_sources: int, workers: int) -> int:
@@ -489,10 +528,9 @@ def default_shard_episodes(num_sources: int, workers: int) -> int:
     return max(1, min(64, math.ceil(num_sources / (4 * max(workers, 1)))))
 
 
-def _convert_dataset(plan: Plan, out: str, options: ConvertOptions, *, workers: int, executor: str,
-                     shard_episodes: int | None, retries: int, storage_options: dict[str, Any] | None,
-                     record: Callable[[SourceResult], None],
-                     on_frames: Callable[[Source, int, int | None], None] | None, summary: ConvertSummary) -> None:
+def _existing_shards(out: str, storage_options: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """The shard entries already recorded at ``out`` (none for a new folder), after refusing a
+    single store or a ``shards/`` that leads outside the dataset."""
     if not ds.is_dataset(out, storage_options) and _is_store(out):
         raise ConversionError(f"{out}: is a single store; a parallel conversion writes a dataset of shards: "
                               "name a new folder (`raydata merge` can join the two later)")
@@ -501,7 +539,14 @@ def _convert_dataset(plan: Plan, out: str, options: ConvertOptions, *, workers: 
     escaped = ds.outside_dataset(out, SHARDS_DIR)
     if escaped is not None:  # a symlink planted as shards/ would take every new shard elsewhere
         raise ConversionError(f"{out}: {SHARDS_DIR}/ resolves outside the dataset (to {escaped}); refusing to write")
-    position = {s.id: i for i, s in enumerate(plan.sources)}
+    return entries
+
+
+def _shard_tasks(plan: Plan, out: str, options: ConvertOptions, run: ExecutorOptions,
+                 storage_options: dict[str, Any] | None, entries: list[dict[str, Any]],
+                 record: Callable[[SourceResult], None]) -> list[ShardTask]:
+    """The shard tasks of a run: recorded shards first, for their missing sources, then new shards of
+    ``run.shard_episodes`` unassigned sources each. Sources already converted are recorded as skipped."""
     by_id = {s.id: s for s in plan.sources}
     assigned = {sid: e for e in entries for sid in e.get("sources", [])}
     tasks: list[ShardTask] = []
@@ -517,86 +562,127 @@ def _convert_dataset(plan: Plan, out: str, options: ConvertOptions, *, workers: 
         if s.id in assigned and s.id not in retry_ids:
             record(SourceResult(s, "skipped"))
     todo = [s for s in plan.sources if s.id not in assigned]
-    k = shard_episodes or default_shard_episodes(len(plan.sources), workers)
+    k = run.shard_episodes or default_shard_episodes(len(plan.sources), run.workers)
     for i in range(0, len(todo), k):
         group = todo[i:i + k]
         tasks.append(ShardTask(out, shard_name(group), group, options, storage_options))
+    return tasks
 
-    def order(entry: dict[str, Any]) -> int:
-        return min((position[sid] for sid in entry.get("sources", []) if sid in position), default=-1)
 
-    last_write = [0.0, 0.0]  # when, and what it cost
+@dataclass
+class _ShardCollector:
+    """The driver's side of a dataset run: takes each shard task's outcome into the manifest
+    ``entries``, reports its sources, and writes the manifest now and then."""
 
-    def save(force: bool = False) -> None:
+    out: str
+    entries: list[dict[str, Any]]
+    position: dict[str, int]  # source id -> its place in the plan
+    storage_options: dict[str, Any] | None
+    record: Callable[[SourceResult], None]
+    on_frames: Callable[[Source, int, int | None], None] | None
+    summary: ConvertSummary
+    last_write_at: float = 0.0  # time.monotonic() of the last manifest write
+    last_write_s: float = 0.0  # and what it cost
+
+    def _order(self, entry: dict[str, Any]) -> int:
+        return min((self.position[sid] for sid in entry.get("sources", []) if sid in self.position), default=-1)
+
+    def save(self, force: bool = False) -> None:
+        """Write the manifest, at most once per 20 of its own write times unless ``force``."""
         # A manifest grows with the shards (~1.5 kB each): writing it at most once per 20 of its own
         # write times keeps the driver's share of a huge run small.
         now = time.monotonic()
-        if not entries and not force:
+        if not self.entries and not force:
             return  # no shard yet (the first to finish failed): a manifest listing none is not a valid dataset
-        if force or now - last_write[0] >= max(MANIFEST_INTERVAL_S, 20 * last_write[1]):
-            entries.sort(key=order)  # stable: shards from other runs' inputs keep their place, first
-            ds.write_manifest(out, ds.build_manifest(entries), storage_options)
-            last_write[:] = [time.monotonic(), time.monotonic() - now]
+        if force or now - self.last_write_at >= max(MANIFEST_INTERVAL_S, 20 * self.last_write_s):
+            self.entries.sort(key=self._order)  # stable: shards from other runs' inputs keep their place, first
+            ds.write_manifest(self.out, ds.build_manifest(self.entries), self.storage_options)
+            self.last_write_at, self.last_write_s = time.monotonic(), time.monotonic() - now
 
-    def accept(task: ShardTask, result: ShardResult) -> None:
-        summary.worker_cpu_s += result.cpu_s
-        entry = result.entry
-        if entry is not None:
-            reference = next((e for e in entries if e["episodes"] and e["path"] != entry["path"]), None)
-            try:
-                if reference is not None:
-                    ds.check_compatible(reference["geometry"], entry["geometry"], f"{out}: shard {entry['path']}",
-                                        f"shard {reference['path']}")
-            except ds.DatasetError as exc:
-                for r in result.results:
-                    record(SourceResult(r.source, "failed", error=str(exc)) if r.status == "converted" else r)
-                return
-            known = next((i for i, e in enumerate(entries) if e["path"] == entry["path"]), None)
-            if known is None:
-                entries.append(entry)
-            else:
-                entries[known] = entry
+    def _add_entry(self, result: ShardResult, entry: dict[str, Any]) -> bool:
+        """Record (or replace) the shard's entry; False, its converted sources failed, when its
+        geometry does not match the dataset's other shards."""
+        reference = next((e for e in self.entries if e["episodes"] and e["path"] != entry["path"]), None)
+        try:
+            if reference is not None:
+                ds.check_compatible(reference["geometry"], entry["geometry"], f"{self.out}: shard {entry['path']}",
+                                    f"shard {reference['path']}")
+        except ds.DatasetError as exc:
+            for r in result.results:
+                self.record(SourceResult(r.source, "failed", error=str(exc)) if r.status == "converted" else r)
+            return False
+        known = next((i for i, e in enumerate(self.entries) if e["path"] == entry["path"]), None)
+        if known is None:
+            self.entries.append(entry)
+        else:
+            self.entries[known] = entry
+        return True
+
+    def accept(self, task: ShardTask, result: ShardResult) -> None:
+        """Take in the result of a shard task that ran to its end."""
+        self.summary.worker_cpu_s += result.cpu_s
+        if result.entry is not None and not self._add_entry(result, result.entry):
+            return
         for r in result.results:
-            if r.status == "converted" and on_frames:
-                on_frames(r.source, 0, r.frames)
-                on_frames(r.source, r.frames, r.frames)
-            record(r)
-        save()
+            if r.status == "converted" and self.on_frames:
+                self.on_frames(r.source, 0, r.frames)
+                self.on_frames(r.source, r.frames, r.frames)
+            self.record(r)
+        self.save()
 
-    def fail(task: ShardTask, error: str) -> None:
+    def fail(self, task: ShardTask, error: str) -> None:
+        """Record every source of a shard task that failed for good."""
         for s in task.sources:
-            record(SourceResult(s, "failed", error=f"{s.id}: shard {task.path}: {error}"))
+            self.record(SourceResult(s, "failed", error=f"{s.id}: shard {task.path}: {error}"))
 
-    pool = _executor(executor, workers, retries, options)
-    window = 2 * max(workers, 1)
+
+def _failure(outcome: Any, attempts: int) -> str:
+    """The one line a shard task's sources fail with, after ``attempts`` tries ending in ``outcome``."""
+    if outcome is _LOST:
+        reason = "its worker process died"
+    else:
+        reason = str(outcome).splitlines()[-1] if str(outcome) else type(outcome).__name__
+    return f"{reason} ({attempts} attempts)" if attempts > 1 else reason
+
+
+def _drive(pool: Any, tasks: list[ShardTask], run: ExecutorOptions, collector: _ShardCollector) -> None:
+    """Run ``tasks`` on ``pool``, at most two per worker in flight, retrying failed ones ``run.retries`` times."""
+    window = 2 * max(run.workers, 1)
     pending = deque(range(len(tasks)))
     attempts = [0] * len(tasks)
     inflight = 0
+    while pending or inflight:
+        while pending and inflight < window:
+            key = pending.popleft()
+            pool.submit(key, tasks[key])
+            inflight += 1
+        key, outcome = pool.wait()
+        inflight -= 1
+        task = tasks[key]
+        if isinstance(outcome, ShardResult):
+            collector.accept(task, outcome)
+            continue
+        attempts[key] += 1
+        # Ray retries dead workers itself; here come the process pool's losses and task errors.
+        if attempts[key] <= run.retries and (outcome is _LOST or run.executor != "ray"):
+            pending.append(key)
+            continue
+        collector.fail(task, _failure(outcome, attempts[key]))
+
+
+def _convert_dataset(plan: Plan, out: str, options: ConvertOptions, run: ExecutorOptions, *,
+                     storage_options: dict[str, Any] | None, record: Callable[[SourceResult], None],
+                     on_frames: Callable[[Source, int, int | None], None] | None, summary: ConvertSummary) -> None:
+    entries = _existing_shards(out, storage_options)
+    position = {s.id: i for i, s in enumerate(plan.sources)}
+    tasks = _shard_tasks(plan, out, options, run, storage_options, entries, record)
+    collector = _ShardCollector(out, entries, position, storage_options, record, on_frames, summary)
+    pool = _executor(run)
     try:
-        while pending or inflight:
-            while pending and inflight < window:
-                key = pending.popleft()
-                pool.submit(key, tasks[key])
-                inflight += 1
-            key, outcome = pool.wait()
-            inflight -= 1
-            task = tasks[key]
-            if isinstance(outcome, ShardResult):
-                accept(task, outcome)
-                continue
-            attempts[key] += 1
-            # Ray retries dead workers itself; here come the process pool's losses and task errors.
-            if attempts[key] <= retries and (outcome is _LOST or executor != "ray"):
-                pending.append(key)
-                continue
-            if outcome is _LOST:
-                reason = "its worker process died"
-            else:
-                reason = str(outcome).splitlines()[-1] if str(outcome) else type(outcome).__name__
-            fail(task, f"{reason} ({attempts[key]} attempts)" if attempts[key] > 1 else reason)
+        _drive(pool, tasks, run, collector)
     finally:
         pool.close()
-        save(force=True)  # also with no shard: the output is then an empty dataset, recognised as one
+        collector.save(force=True)  # also with no shard: the output is then an empty dataset, recognised as one
     summary.shards = len(entries)
 
 
@@ -607,15 +693,17 @@ def _is_store(url: str) -> bool:
     return (p / "zarr.json").is_file()
 
 
-def convert(
+# The spelled-out workers, shard_episodes and retries keywords are those of callers older than
+# ExecutorOptions.
+def convert(  # noqa: PLR0913
     inputs: Iterable[str | Path] | Plan,
     out: str,
     options: ConvertOptions,
     *,
     workers: int = 1,
-    executor: str | None = None,
+    executor: str | ExecutorOptions | None = None,
     shard_episodes: int | None = None,
-    retries: int = 2,
+    retries: int = DEFAULT_RETRIES,
     storage_options: dict[str, Any] | None = None,
     on_source: Callable[[SourceResult], None] | None = None,
     on_frames: Callable[[Source, int, int | None], None] | None = None,
@@ -625,7 +713,9 @@ def convert(
     ``out`` is one store (serial: ``workers=1`` and no ``executor``) or a dataset of shards
     (``executor="process"|"ray"``, ``workers > 1``, or ``out`` already a dataset); see the module
     docstring. ``shard_episodes`` sources per shard (default :func:`default_shard_episodes`);
-    ``retries``: tries again for a shard task whose worker died or that raised.
+    ``retries``: tries again for a shard task whose worker died or that raised. ``executor`` may
+    instead be an :class:`ExecutorOptions` holding all of these (and the Ray address); the
+    keywords are then left at their defaults.
     ``inputs`` are paths (files, directories, globs) or their :func:`plan_sources` result, for a
     caller that wants the number of sources before converting starts (a progress bar's total).
     ``on_source`` gets each source's result as it is decided (failed to list, skipped, converted,
@@ -633,14 +723,12 @@ def convert(
     the episode's frames as they are appended (``total`` is ``None`` when the converter cannot tell
     in advance); in a dataset run 0 and then all frames, when its shard task returns.
     """
-    if executor is not None and executor not in EXECUTORS:
-        raise ConversionError(f"unknown executor {executor!r}; expected one of {', '.join(EXECUTORS)}")
-    if workers < 1:
-        raise ConversionError(f"workers must be at least 1, got {workers}")
-    if shard_episodes is not None and shard_episodes < 1:
-        raise ConversionError(f"shard episodes must be at least 1, got {shard_episodes}")
-    if retries < 0:
-        raise ConversionError(f"retries must be 0 or more, got {retries}")
+    if isinstance(executor, ExecutorOptions):
+        if (workers, shard_episodes, retries) != (1, None, DEFAULT_RETRIES):
+            raise ConversionError("give workers, shard_episodes and retries in the ExecutorOptions, not beside it")
+        run = executor
+    else:
+        run = ExecutorOptions(executor, workers, shard_episodes, retries)
     summary = ConvertSummary(store=out)
     plan = inputs if isinstance(inputs, Plan) else plan_sources(inputs, options, storage_options)
 
@@ -651,10 +739,9 @@ def convert(
 
     for f in plan.failures:
         record(f)
-    if executor is not None or workers > 1 or ds.is_dataset(out, storage_options):
-        _convert_dataset(plan, out, options, workers=workers, executor=executor or "process",
-                         shard_episodes=shard_episodes, retries=retries, storage_options=storage_options,
-                         record=record, on_frames=on_frames, summary=summary)
+    if run.parallel or ds.is_dataset(out, storage_options):
+        _convert_dataset(plan, out, options, replace(run, executor=run.executor or "process"),
+                         storage_options=storage_options, record=record, on_frames=on_frames, summary=summary)
         # Reported as they finish; summarised in source order, as a serial run lists them.
         rank = {s.id: i for i, s in enumerate(plan.sources)}
         summary.results.sort(key=lambda r: rank.get(r.source.id, -1))

@@ -23,7 +23,7 @@ import json
 import os
 import posixpath
 from collections import OrderedDict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ from raydata.errors import StoreError
 from raydata.store import format as fmt
 from raydata.store.codecs import IndexedFrames
 from raydata.store.reader import StoreReader
+from raydata.store.spec import StoreInfo
 from raydata.store.stats import RunningStats
 from raydata.urls import filesystem
 from raydata.urls import is_url as _is_url
@@ -222,18 +223,8 @@ def _check_episode_fields(entry: dict[str, Any], field: str, bad: Any) -> None:
         raise bad(f"{field}.bytes", "must be an object {total: bytes, arrays: {path: bytes}}")
 
 
-def check_manifest(manifest: Any, root: str, allow_empty: bool = False,
-                   parents: dict[str, str] | None = None) -> dict[str, Any]:
-    """``manifest`` (parsed ``dataset.json`` of the dataset at ``root``) if its schema holds, else a
-    :class:`DatasetError` of one line naming ``dataset.json`` and the field: known format and version,
-    a non-empty ``shards`` list (``allow_empty``: a conversion's manifest before its first shard) of
-    entries with a path (each store listed once), a non-negative episode count and, optionally,
-    ``select`` / ``val`` lists of distinct episode numbers ``0 .. episodes-1``."""
-    where = manifest_url(root)
-
-    def bad(field: str, problem: str) -> DatasetError:
-        return DatasetError(f"{where}: {field}: {problem}")
-
+def _check_header(manifest: Any, where: str, allow_empty: bool, bad: Callable[[str, str], DatasetError]) -> list[Any]:
+    """The ``shards`` list of ``manifest`` after checking its format, version, shards and split."""
     if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
         raise DatasetError(f"{where}: not a raydata dataset manifest (format is not {DATASET_FORMAT!r})")
     if manifest.get("version") != DATASET_VERSION:
@@ -246,45 +237,78 @@ def check_manifest(manifest: Any, root: str, allow_empty: bool = False,
         raise bad("shards", "is empty: a dataset lists at least one shard")
     if "split" in manifest and not isinstance(manifest["split"], dict):
         raise bad("split", "must be an object")
+    return shards
+
+
+def _check_chosen(entry: dict[str, Any], field: str, bad: Callable[[str, str], DatasetError]) -> None:
+    """The optional ``select`` / ``val`` lists of an entry: distinct episode numbers of the shard."""
+    n = int(entry["episodes"])
+    for key in ("select", "val"):
+        chosen = entry.get(key)
+        if chosen is None:  # absent (or null): every episode / no validation episode
+            continue
+        if not isinstance(chosen, list):
+            raise bad(f"{field}.{key}", f"must be a list of episode numbers, got {chosen!r}")
+        listed: set[int] = set()
+        for j, e in enumerate(chosen):
+            if not _is_count(e) or e >= n:
+                raise bad(f"{field}.{key}[{j}]", f"{e!r} is not an episode number 0..{n - 1} of the shard")
+            if e in listed:
+                raise bad(f"{field}.{key}[{j}]", f"episode {e} is listed twice")
+            listed.add(e)
+
+
+def _check_described(entry: dict[str, Any], field: str, bad: Callable[[str, str], DatasetError]) -> None:
+    """The optional descriptive fields of an entry: ``reference``, ``geometry``, ``stats`` and the string lists."""
+    if not isinstance(entry.get("reference", False), bool):
+        raise bad(f"{field}.reference", "must be true or false")
+    for key in ("geometry", "stats"):
+        if entry.get(key) is not None and not isinstance(entry[key], dict):
+            raise bad(f"{field}.{key}", "must be an object")
+    if isinstance(entry.get("geometry"), dict) and not isinstance(entry["geometry"].get("cameras", {}), dict):
+        raise bad(f"{field}.geometry.cameras", "must be an object")
+    for key in ("sources", "missing", "tasks"):
+        if entry.get(key) is not None and not (isinstance(entry[key], list)
+                                               and all(isinstance(x, str) for x in entry[key])):
+            raise bad(f"{field}.{key}", "must be a list of strings")
+
+
+def _check_entry(entry: Any, field: str, bad: Callable[[str, str], DatasetError]) -> str:
+    """The shard path of one ``shards`` entry after checking every field it records."""
+    if not isinstance(entry, dict):
+        raise bad(field, "must be an object {path, episodes, ...}")
+    path: Any = entry.get("path")
+    n: Any = entry.get("episodes")
+    if not isinstance(path, str) or not path.strip():
+        raise bad(f"{field}.path", "must be a non-empty string (the shard store)")
+    if not _is_count(n):
+        raise bad(f"{field}.episodes", f"must be a non-negative integer, got {n!r}")
+    if entry.get("frames") is not None and not _is_count(entry["frames"]):
+        raise bad(f"{field}.frames", f"must be a non-negative integer, got {entry['frames']!r}")
+    _check_episode_fields(entry, field, bad)
+    _check_chosen(entry, field, bad)
+    _check_described(entry, field, bad)
+    return path
+
+
+def check_manifest(manifest: Any, root: str, allow_empty: bool = False,
+                   parents: dict[str, str] | None = None) -> dict[str, Any]:
+    """``manifest`` (parsed ``dataset.json`` of the dataset at ``root``) if its schema holds, else a
+    :class:`DatasetError` of one line naming ``dataset.json`` and the field: known format and version,
+    a non-empty ``shards`` list (``allow_empty``: a conversion's manifest before its first shard) of
+    entries with a path (each store listed once), a non-negative episode count and, optionally,
+    ``select`` / ``val`` lists of distinct episode numbers ``0 .. episodes-1``."""
+    where = manifest_url(root)
+
+    def bad(field: str, problem: str) -> DatasetError:
+        return DatasetError(f"{where}: {field}: {problem}")
+
+    shards = _check_header(manifest, where, allow_empty, bad)
     seen: dict[str, int] = {}
     parents = {} if parents is None else parents  # resolutions, reused by the reader's containment check
     for i, entry in enumerate(shards):
         field = f"shards[{i}]"
-        if not isinstance(entry, dict):
-            raise bad(field, "must be an object {path, episodes, ...}")
-        path: Any = entry.get("path")
-        n: Any = entry.get("episodes")
-        if not isinstance(path, str) or not path.strip():
-            raise bad(f"{field}.path", "must be a non-empty string (the shard store)")
-        if not _is_count(n):
-            raise bad(f"{field}.episodes", f"must be a non-negative integer, got {n!r}")
-        if entry.get("frames") is not None and not _is_count(entry["frames"]):
-            raise bad(f"{field}.frames", f"must be a non-negative integer, got {entry['frames']!r}")
-        _check_episode_fields(entry, field, bad)
-        for key in ("select", "val"):
-            chosen = entry.get(key)
-            if chosen is None:  # absent (or null): every episode / no validation episode
-                continue
-            if not isinstance(chosen, list):
-                raise bad(f"{field}.{key}", f"must be a list of episode numbers, got {chosen!r}")
-            listed: set[int] = set()
-            for j, e in enumerate(chosen):
-                if not _is_count(e) or e >= int(n):
-                    raise bad(f"{field}.{key}[{j}]", f"{e!r} is not an episode number 0..{int(n) - 1} of the shard")
-                if e in listed:
-                    raise bad(f"{field}.{key}[{j}]", f"episode {e} is listed twice")
-                listed.add(e)
-        if not isinstance(entry.get("reference", False), bool):
-            raise bad(f"{field}.reference", "must be true or false")
-        for key in ("geometry", "stats"):
-            if entry.get(key) is not None and not isinstance(entry[key], dict):
-                raise bad(f"{field}.{key}", "must be an object")
-        if isinstance(entry.get("geometry"), dict) and not isinstance(entry["geometry"].get("cameras", {}), dict):
-            raise bad(f"{field}.geometry.cameras", "must be an object")
-        for key in ("sources", "missing", "tasks"):
-            if entry.get(key) is not None and not (isinstance(entry[key], list)
-                                                   and all(isinstance(x, str) for x in entry[key])):
-                raise bad(f"{field}.{key}", "must be a list of strings")
+        path = _check_entry(entry, field, bad)
         identity = _resolved(root, path, parents)
         if identity in seen:
             raise bad(f"{field}.path", f"{path!r} is the same store as shards[{seen[identity]}] "
@@ -344,17 +368,14 @@ def write_manifest(root: str, manifest: dict[str, Any], storage_options: dict[st
 # -- shard summaries (small: metadata only, never frames) ---------------------------------------------
 
 
-def geometry_summary(info: dict[str, Any]) -> dict[str, Any]:
+def geometry_summary(info: StoreInfo) -> dict[str, Any]:
     """What every shard of a dataset must share, from a store's attrs: cameras and their model,
     action and state dimensions, world frame."""
-    cams = {cam: {k: c.get(k) for k in ("height", "width", "patch_size", "distortion_model", "has_intrinsics",
-                                          "has_extrinsics")}
-            for cam, c in sorted(info.get("cameras", {}).items())}
     return {
-        "cameras": cams,
-        "action_dim": info.get("action", {}).get("dim"),
-        "state": {k: v.get("dim") for k, v in sorted(info.get("state", {}).items())},
-        "world_frame": info.get("world_frame"),
+        "cameras": {cam: c.geometry() for cam, c in sorted(info.cameras.items())},
+        "action_dim": info.action_dim,
+        "state": info.state_dims(),
+        "world_frame": info.world_frame,
     }
 
 
@@ -666,18 +687,15 @@ class DatasetReader(StoreReader):
         tasks = self.entries[s].get("tasks")
         return list(tasks) if tasks is not None else self.shard(s).tasks
 
-    def _merged_info(self) -> dict[str, Any]:
+    def _merged_info(self) -> StoreInfo:
         first = self.shard(self.first_shard)
-        info = {k: v for k, v in first.info.items() if k not in ("stats", "tasks", "source")}
         tasks: list[str] = []
         for s in range(len(self.entries)):
             tasks.extend(t for t in self._shard_tasks(s) if t not in tasks)
-        info["tasks"] = tasks
-        info["stats"] = {}
-        info["source"] = {"dataset": self.url, "shards": [e["path"] for e in self.entries]}
+        source: dict[str, Any] = {"dataset": self.url, "shards": [e["path"] for e in self.entries]}
         if self.split:
-            info["source"]["split"] = self.split
-        return info
+            source["split"] = self.split
+        return first.info.replace(tasks=tuple(tasks), stats={}, source=source)
 
     # -- structure ---------------------------------------------------------------------------------
     @property
@@ -701,7 +719,7 @@ class DatasetReader(StoreReader):
 
     @functools.cached_property
     def episode_task_index(self) -> np.ndarray:
-        index = {t: i for i, t in enumerate(self.info["tasks"])}
+        index = {t: i for i, t in enumerate(self.info.tasks)}
         remap: dict[int, np.ndarray] = {}
         per_shard: dict[int, np.ndarray] = {}
         out = np.empty(len(self._episode_rows), dtype=np.int64)

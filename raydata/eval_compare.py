@@ -9,10 +9,16 @@ over seeds, with the binomial standard error of the pooled rate beside it. Rollo
 parallel processes (spawned: robosuite, MuJoCo's EGL context and torch do not survive a fork),
 one torch thread each, one job per (run, checkpoint, task, seed, condition). A job's episodes
 depend only on (seed, episode), so splitting the work by condition changes no result.
+
+Runs given one row name (``rows``) are replicates, e.g. the same arm trained with several seeds:
+their rows pool into one, whose spread is over (training run, evaluation seed) pairs. Each job's
+result is kept under ``OUT/jobs/``, so an interrupted comparison continues where it stopped.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import math
 import os
@@ -116,6 +122,44 @@ def run_jobs(jobs: Sequence[Job], workers: int, on_done: Callable[[Job, dict[str
     return [results[i] for i in range(len(jobs))]
 
 
+def job_key(job: Job) -> str:
+    """A job's identity for the result cache: its fields and its checkpoint's size and mtime, so a
+    retrained checkpoint is evaluated again."""
+    stamp: list[int] = []
+    if job.checkpoint is not None:
+        st = Path(job.checkpoint).stat()
+        stamp = [st.st_size, st.st_mtime_ns]
+    text = json.dumps([asdict(job), stamp], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def run_cached(jobs: Sequence[Job], workers: int, cache: Path,
+               on_done: Callable[[Job, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """:func:`run_jobs`, keeping each result in ``cache/<job_key>.json`` as it finishes and reusing
+    those already there; results in job order."""
+    cache.mkdir(parents=True, exist_ok=True)
+    keys = [job_key(j) for j in jobs]
+    have: dict[int, dict[str, Any]] = {}
+    for i, k in enumerate(keys):
+        f = cache / f"{k}.json"
+        if f.exists():
+            with contextlib.suppress(OSError, ValueError):  # unreadable: run the job again
+                have[i] = json.loads(f.read_text())
+    todo = [i for i in range(len(jobs)) if i not in have]
+
+    def keep(job: Job, result: dict[str, Any]) -> None:
+        path = cache / f"{job_key(job)}.json"
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        tmp.write_text(json.dumps(result))
+        os.replace(tmp, path)  # a job killed mid-write leaves no half result to reuse
+        if on_done:
+            on_done(job, result)
+
+    for i, r in zip(todo, run_jobs([jobs[i] for i in todo], workers, keep), strict=True):
+        have[i] = r
+    return [have[i] for i in range(len(jobs))]
+
+
 def run_names(runs: Sequence[str | Path]) -> list[str]:
     """Table names of run folders: their folder names, with parents added until they are unique."""
     paths = [Path(r) for r in runs]
@@ -157,28 +201,32 @@ def _diff(a: Stat, b: Stat) -> dict[str, Any]:
 
 
 def aggregate(results: list[dict[str, Any]], runs: list[str], tasks: list[str], seeds: list[int],
-              cells: list[str]) -> dict[str, Any]:
-    """``{run: {task | "average": {cell: Stat dict, "drop": ...}}}`` from job results."""
-    counts: dict[tuple[str, str, str, int], tuple[int, int]] = {}
+              cells: list[str], rows: dict[str, str] | None = None) -> dict[str, Any]:
+    """``{row: {task | "average": {cell: Stat dict, "drop": ...}}}`` from job results. ``rows`` maps a
+    run to its table row [default: its own]; the runs of one row are pooled as replicates, each
+    (run, seed) pair one entry of ``per_seed``."""
+    rows = rows or {r: r for r in runs}
+    counts: dict[tuple[str, str, str, str, int], tuple[int, int]] = {}
     probes: dict[str, dict[str, Any]] = {}
     for r in results:
         j = r["job"]
-        counts[(j["run"], j["task"], j["cell"], j["seed"])] = (r["successes"], r["episodes"])
+        counts[(j["run"], j["task"], j["cell"], j["run"], j["seed"])] = (r["successes"], r["episodes"])
         if r.get("ray_probe"):
-            probes[j["run"]] = r["ray_probe"]
+            probes[rows.get(j["run"], j["run"])] = r["ray_probe"]
     table: dict[str, Any] = {}
-    for run in runs:
-        rows: dict[str, Any] = {}
+    for name in dict.fromkeys(rows[r] for r in runs):
+        reps = [(r, s) for r in runs if rows[r] == name for s in seeds]
+        out: dict[str, Any] = {}
         for task in [*tasks, "average"]:
             row: dict[str, Any] = {}
             stats: dict[str, Stat] = {}
             for cell in cells:
-                keys = [(run, t, cell, s) for t in (tasks if task == "average" else [task]) for s in seeds]
+                keys = [(r, t, cell, r, s) for t in (tasks if task == "average" else [task]) for r, s in reps]
                 if not all(k in counts for k in keys):
                     continue  # e.g. the ray ablation of the expert, which has no rays
                 per_seed = []
-                for s in seeds:
-                    ks = [k for k in keys if k[3] == s]
+                for rep in reps:
+                    ks = [k for k in keys if k[3:] == rep]
                     per_seed.append(float(np.mean([counts[k][0] / counts[k][1] for k in ks])))
                 stats[cell] = Stat(per_seed, sum(counts[k][0] for k in keys), sum(counts[k][1] for k in keys))
                 row[cell] = stats[cell].to_dict()
@@ -187,10 +235,10 @@ def aggregate(results: list[dict[str, Any]], runs: list[str], tasks: list[str], 
             for cell, drop, _, ref, _static in PROBES:
                 if ref in stats and cell in stats:
                     row[drop] = _diff(stats[ref], stats[cell])
-            if run in probes:
-                row["ray_probe"] = probes[run]
-            rows[task] = row
-        table[run] = rows
+            if name in probes:
+                row["ray_probe"] = probes[name]
+            out[task] = row
+        table[name] = out
     return table
 
 
@@ -203,8 +251,14 @@ def _fmt(stat: dict[str, Any] | None, seeds: int) -> str:
     return text + f" [{100 * stat['se']:.1f}]"
 
 
+def _replicates(report: dict[str, Any]) -> int:
+    """Entries per cell's ``per_seed``: evaluation seeds times the most runs pooled into one row."""
+    pooled = report.get("replicates") or {}
+    return len(report["seeds"]) * max([len(v) for v in pooled.values()] or [1])
+
+
 def markdown(report: dict[str, Any]) -> str:
-    cells, seeds = report["cells"], len(report["seeds"])
+    cells, seeds = report["cells"], _replicates(report)
     probes = [p for p in PROBES if p[0] in cells]
     headers = [CELLS[c][2] for c in cells if c in ("default", "variant")] + ["Drop"]
     for cell, _, drop_header, _, _ in probes:
@@ -212,7 +266,8 @@ def markdown(report: dict[str, Any]) -> str:
     flagged = False
     lines = [
         f"Success rate (%) over {report['episodes']} episodes per task, condition and seed; seeds "
-        f"{', '.join(map(str, report['seeds']))}. Cells: mean" + (" ± std over seeds" if seeds > 1 else "")
+        f"{', '.join(map(str, report['seeds']))}" + _pooled_text(report) + ". Cells: mean"
+        + (" ± std over " + ("training runs x seeds" if report.get("replicates") else "seeds") if seeds > 1 else "")
         + " [binomial standard error of the pooled rate]. Drop = Default − Variant.",
         "",
         "| Task | Run | " + " | ".join(headers) + " |",
@@ -241,6 +296,14 @@ def markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _pooled_text(report: dict[str, Any]) -> str:
+    pooled = report.get("replicates") or {}
+    if not pooled:
+        return ""
+    return "; each row pools " + "; ".join(f"{row}: {len(runs)} training runs ({', '.join(runs)})"
+                                            for row, runs in pooled.items())
+
+
 def bar_chart(report: dict[str, Any], out: Path) -> Path:
     """Grouped bars: one panel per task (and the average), one group per run, one bar per column;
     error bars are the std over seeds (several seeds) or the binomial standard error (one)."""
@@ -262,7 +325,7 @@ def bar_chart(report: dict[str, Any], out: Path) -> Path:
                     continue
                 xs.append(i + (k - (len(cells) - 1) / 2) * width)
                 ys.append(100 * stat["mean"])
-                errs.append(100 * (stat["std"] if len(report["seeds"]) > 1 else stat["se"]))
+                errs.append(100 * (stat["std"] if len(stat["per_seed"]) > 1 else stat["se"]))
             ax.bar(xs, ys, width, yerr=errs, capsize=2, color=colors[cell], label=CELLS[cell][2])
         ax.set_xticks(range(len(runs)), runs, rotation=30, ha="right", fontsize=7)
         ax.set_ylim(0, 105)
@@ -270,7 +333,7 @@ def bar_chart(report: dict[str, Any], out: Path) -> Path:
         if g == 0:
             ax.set_ylabel("success rate (%)")
             ax.legend(fontsize=7, loc="upper right")
-    fig.suptitle(f"{report['episodes']} episodes x {len(report['seeds'])} seed(s) per bar", fontsize=9)
+    fig.suptitle(f"{report['episodes']} episodes x {_replicates(report)} seed(s) per bar", fontsize=9)
     fig.tight_layout()
     return save_figure(fig, out)
 
@@ -280,12 +343,14 @@ def compare(runs: Sequence[str | Path], tasks: Sequence[str], seeds: Sequence[in
             max_steps: int | None = None, device: str | None = None, world_frame: str | None = None,
             expert_cameras: Sequence[str] = (), expert_size: tuple[int, int] = (128, 128),
             on_done: Callable[[Job, dict[str, Any]], None] | None = None,
-            on_plan: Callable[[int], None] | None = None) -> dict[str, Any]:
+            on_plan: Callable[[int], None] | None = None, rows: Sequence[str] | None = None) -> dict[str, Any]:
     """Evaluate every run (a run folder, a ``.pt`` file, or ``"expert"``) and write ``table.md``,
     ``table.json`` and ``table.png`` under ``out``. ``select`` picks each run's checkpoint as in
     :func:`raydata.evaluate.select_checkpoints`; ``best-of`` first evaluates Default for every kept
     checkpoint (all tasks and seeds) and keeps :func:`raydata.evaluate.best_of`'s pick, whose
-    Default results are then reused. ``on_plan(n)`` is told each batch's number of jobs."""
+    Default results are then reused. ``on_plan(n)`` is told each batch's number of jobs. ``rows``
+    (one per run) names each run's table row; runs with one row name are pooled as replicates.
+    Finished jobs are kept under ``out/jobs`` and not run again (a changed checkpoint is a new job)."""
     from raydata.evaluate import EvalError, best_of, select_checkpoints
     from raydata.sim.tasks import get_task
 
@@ -299,6 +364,10 @@ def compare(runs: Sequence[str | Path], tasks: Sequence[str], seeds: Sequence[in
     names = run_names(runs)
     if len(set(names)) != len(names):
         raise EvalError(f"runs {list(runs)} do not have distinct names")
+    if rows is not None and len(rows) != len(names):
+        raise EvalError(f"{len(rows)} row names for {len(names)} runs")
+    row_of = dict(zip(names, rows or names, strict=True))
+    cache = out / "jobs"
     cells = ["default", "variant"] + [c for c, (_, mode, _) in CELLS.items() if mode != "observed" and mode in rays]
     candidates = {n: (None if str(r) == EXPERT else select_checkpoints(r, select))
                   for n, r in zip(names, runs, strict=True)}
@@ -319,7 +388,7 @@ def compare(runs: Sequence[str | Path], tasks: Sequence[str], seeds: Sequence[in
     if first:
         if on_plan:
             on_plan(len(first))
-        done = run_jobs(first, workers, on_done)
+        done = run_cached(first, workers, cache, on_done)
         for n, c in candidates.items():
             if c is None or len(c) == 1:
                 continue
@@ -342,13 +411,15 @@ def compare(runs: Sequence[str | Path], tasks: Sequence[str], seeds: Sequence[in
         second += jobs_for(n, ckpt, wanted)
     if on_plan:
         on_plan(len(second))
-    results += run_jobs(second, workers, on_done)
+    results += run_cached(second, workers, cache, on_done)
 
+    pooled = {r: [n for n in names if row_of[n] == r] for r in dict.fromkeys(row_of.values())}
     report: dict[str, Any] = {
-        "runs": names, "tasks": list(tasks), "seeds": list(seeds), "episodes": episodes, "cells": cells,
+        "runs": list(pooled), "tasks": list(tasks), "seeds": list(seeds), "episodes": episodes, "cells": cells,
         "ranges": dict(ranges), "select": select, "selected": selected, "selection": selection,
         "selection_rule": "best-of: highest Default success rate over all tasks and seeds; ties go to the later epoch",
-        "table": aggregate(results, names, list(tasks), list(seeds), cells),
+        "replicates": {r: v for r, v in pooled.items() if len(v) > 1},
+        "table": aggregate(results, names, list(tasks), list(seeds), cells, row_of),
         "jobs": results,
     }
     out.mkdir(parents=True, exist_ok=True)

@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # mujoco picks its GL backend at import: headless EGL unless MUJOCO_GL is set
 
@@ -29,12 +29,17 @@ import mujoco
 import numpy as np
 
 from raydata.errors import EvalError as EvalError
+from raydata.geometry import DEFAULT_PATCH_SIZE
 from raydata.sim.cameras import CameraRig
 from raydata.sim.env import DEFAULT_CAMERAS, SimEnv
 from raydata.sim.errors import SimError
 from raydata.sim.frames import MUJOCO_WORLD, ROBOT_BASE, frame_body, frame_from_world
 from raydata.sim.perturb import PerturbRanges
 from raydata.sim.tasks import SimTask, get_task
+
+if TYPE_CHECKING:  # torch loads only with a checkpoint: the scripted expert runs without it
+    from raydata.train.meta import CheckpointMeta
+    from raydata.train.rollout import Policy
 
 CONDITIONS = ("default", "variant")
 # Where a ray-conditioned policy's rays come from (docs/eval.md, "Ray-use probes"):
@@ -159,13 +164,13 @@ class TrainedPolicy:
 
     uses_images = True
 
-    def __init__(self, policy: Any, world_frame: str, name: str = "policy") -> None:
+    def __init__(self, policy: Policy, world_frame: str, name: str = "policy") -> None:
         import torch
 
         self.policy = policy
         self.name = name
         self.cameras: Sequence[str] = list(policy.cameras)
-        self.image_size = tuple(policy.meta["image_size"])
+        self.image_size: tuple[int, int] = policy.meta.image_size
         self.world_frame = world_frame
         self._generator = torch.Generator(device=policy.device)
         self._training_poses: TrainingPoses | None = None
@@ -174,7 +179,7 @@ class TrainedPolicy:
     def training_poses(self) -> TrainingPoses:
         """The poses of the store the checkpoint was trained on (read once), for the ray probes."""
         if self._training_poses is None:
-            store = self.policy.meta.get("store")
+            store = self.policy.meta.store
             if not store:
                 raise EvalError(f"{self.name}: its metadata names no training store; the ray probes need its poses")
             self._training_poses = TrainingPoses.from_store(store, self.cameras, self.storage_options)
@@ -192,13 +197,13 @@ class TrainedPolicy:
 
         path = resolve_checkpoint(checkpoint)
         policy = Policy.load(path, device=device)
-        frame = world_frame or policy.meta.get("world_frame") or _store_world_frame(policy.meta, path, storage_options)
+        frame = world_frame or policy.meta.world_frame or _store_world_frame(policy.meta, path, storage_options)
         loaded = cls(policy, frame, name=str(path))
         loaded.storage_options = storage_options
         return loaded
 
     def reset(self, sim: SimEnv, seed: int) -> None:
-        action_dim = int(self.policy.meta["action_dim"])
+        action_dim = self.policy.meta.action_dim
         if action_dim != sim.env.action_dim:
             raise EvalError(f"{self.name}: policy outputs {action_dim}-D actions, {sim.task.name} takes "
                             f"{sim.env.action_dim}-D (robosuite OSC_POSE)")
@@ -206,6 +211,11 @@ class TrainedPolicy:
             raise EvalError(f"{self.name}: task instruction {sim.task.instruction!r} of {sim.task.name} was not "
                             f"in the training store; its tasks are {self.policy.tasks}")
         self._generator.manual_seed(seed)
+
+    @property
+    def patch_size(self) -> int:
+        """The ray patch size of its first camera (the figure draws ray maps at it)."""
+        return self.policy.meta.camera_info[self.cameras[0]].patch_size
 
     def __call__(self, obs: Observation) -> np.ndarray:
         K = obs.ray_intrinsics if obs.ray_intrinsics is not None else obs.intrinsics
@@ -271,15 +281,15 @@ def best_of(default_rates: dict[Path, float]) -> Path:
     return max(order, key=lambda p: (default_rates[p], order.index(p)))
 
 
-def _store_world_frame(meta: dict[str, Any], checkpoint: Path, storage_options: dict[str, Any] | None = None) -> str:
+def _store_world_frame(meta: CheckpointMeta, checkpoint: Path, storage_options: dict[str, Any] | None = None) -> str:
     from raydata.dataset import open_store
 
-    store = meta.get("store")
+    store = meta.store
     if store is None:
         raise EvalError(f"{checkpoint}: its metadata has no world_frame and names no training store; pass "
                         f"--world-frame (e.g. {ROBOT_BASE} or {MUJOCO_WORLD})")
     try:
-        return str(open_store(store, storage_options).info["world_frame"])
+        return str(open_store(store, storage_options).info.world_frame)
     except Exception as exc:  # gone, moved or unreadable: the user must say which frame
         raise EvalError(f"{checkpoint}: its metadata has no world_frame and its training store {store!r} cannot "
                         f"be read ({exc}); pass --world-frame (e.g. {ROBOT_BASE} or {MUJOCO_WORLD})") from None
@@ -507,7 +517,81 @@ def evaluate(policy: ChunkPolicy, task_name: str, episodes: int = 10, conditions
     return result
 
 
-def eval_figure(result: EvalResult, out: str | Path, patch_size: int = 16) -> Path:
+SELECTION_RULE = "highest Default success rate; ties go to the later epoch"
+
+
+@dataclass
+class Candidate:
+    """One checkpoint of a ``--select`` and its evaluation."""
+
+    checkpoint: Path
+    policy: TrainedPolicy
+    result: EvalResult
+
+
+@dataclass
+class Selection:
+    """What ``--select`` evaluated (in epoch order) and the candidate it keeps (:func:`best_of`'s pick
+    when there are several)."""
+
+    candidates: list[Candidate]
+    picked: Candidate
+
+    def to_dict(self) -> dict[str, Any]:
+        """The picked result's :meth:`EvalResult.to_dict`; with several candidates, ``selection``
+        adds the rule, the pick and every candidate's success rates."""
+        report = self.picked.result.to_dict()
+        if len(self.candidates) > 1:
+            report["selection"] = {
+                "rule": SELECTION_RULE, "selected": str(self.picked.checkpoint),
+                "candidates": [{"checkpoint": str(c.checkpoint), **{k: c.result.success_rate(k)
+                                                                    for k in c.result.conditions}}
+                               for c in self.candidates]}
+        return report
+
+
+def evaluate_selected(run: str | Path, task_name: str, select: str = "last", episodes: int = 10,
+                      conditions: Sequence[str] = CONDITIONS, ranges: PerturbRanges = PerturbRanges(),
+                      seed: int = 0, max_steps: int | None = None, rays: str = "observed", device: str | None = None,
+                      world_frame: str | None = None, storage_options: dict[str, Any] | None = None,
+                      on_candidate: Callable[[Path, int], Callable[[EpisodeRecord], None] | None] | None = None,
+                      ) -> Selection:
+    """Evaluate the checkpoints of ``run`` that ``select`` names (:func:`select_checkpoints`) and
+    keep one: the only one, or for ``best-of`` the highest Default success (:func:`best_of`).
+
+    Args:
+        run: a ``.pt`` file, a run folder or its ``checkpoints/`` folder.
+        task_name, episodes, conditions, ranges, seed, max_steps, rays: as for :func:`evaluate`.
+        select: ``last``, ``epoch:N`` or ``best-of``.
+        device, world_frame, storage_options: as for :meth:`TrainedPolicy.load` (the options reach
+            the training store, read when the checkpoint names no world frame).
+        on_candidate: called with each checkpoint and the number of candidates before it is
+            evaluated; returns the ``on_episode`` callback of its evaluation, or None.
+
+    Returns:
+        The :class:`Selection`.
+
+    Raises:
+        EvalError: no such checkpoint, an unknown selection, or ``best-of`` without the default condition.
+    """
+    paths = select_checkpoints(run, select)
+    if len(paths) > 1 and "default" not in conditions:
+        raise EvalError("--select best-of picks by Default success: include default in --conditions")
+    candidates = []
+    for path in paths:
+        policy = TrainedPolicy.load(path, device=device, world_frame=world_frame, storage_options=storage_options)
+        on_episode = on_candidate(path, len(paths)) if on_candidate is not None else None
+        result = evaluate(policy, task_name, episodes, conditions, ranges, seed, max_steps, on_episode, rays=rays)
+        candidates.append(Candidate(path, policy, result))
+    if len(candidates) == 1:
+        return Selection(candidates, candidates[0])
+    # every candidate ran Default (checked above), so each has a rate
+    rates = {c.checkpoint: c.result.success_rate("default") or 0.0 for c in candidates}
+    best = best_of(rates)
+    return Selection(candidates, next(c for c in candidates if c.checkpoint == best))
+
+
+def eval_figure(result: EvalResult, out: str | Path, patch_size: int = DEFAULT_PATCH_SIZE) -> Path:
     """A PNG: per camera, the first frame of episode 0 under each condition with its ray-direction
     map, and every camera's frustum per condition in the world frame (one colour per camera, the
     Variant dashed). Returns ``out``."""

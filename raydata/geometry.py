@@ -807,6 +807,10 @@ def plucker_rays(
     return _per_camera(K, cam_from_world, lambda k: pixel_directions(k, height, width, distortion))
 
 
+#: Side of the square image patches rays are pooled over, unless a store or run says otherwise.
+DEFAULT_PATCH_SIZE = 16
+
+
 def patch_rays(
     K: np.ndarray,
     cam_from_world: np.ndarray,

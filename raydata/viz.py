@@ -9,6 +9,7 @@ Agg backend (no display needed).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -148,20 +149,53 @@ AXIS_SAMPLES = 24  # points per projected world axis, so lens distortion bends t
 
 def eef_state_key(reader: StoreReader) -> str | None:
     """The state array holding end-effector positions in the world frame, if the store has one."""
-    return eef_position_key({k: int(v.get("dim", 0)) for k, v in reader.info.get("state", {}).items()})
+    return eef_position_key({k: int(v or 0) for k, v in reader.info.state_dims().items()})
+
+
+@dataclass(frozen=True)
+class ProjectionCheck:
+    """What a projection-check panel draws through one camera (``K``, pose, lens model): the world
+    axes, ``axis_length`` metres long, and the end-effector path ``eef (T, 3)`` in the world frame,
+    frame ``eef_now`` ringed; ``world_name`` labels the axes and ``title`` the panel."""
+
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    distortion: Any
+    axis_length: float
+    eef: np.ndarray | None = None
+    eef_now: int = 0
+    world_name: str = "world"
+    title: str = "projection check"
 
 
 def projection_panel(ax: Any, image: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
-                     distortion: Any, axis_length: float, eef: np.ndarray | None = None,
-                     eef_now: int = 0, world_name: str = "world", title: str = "projection check") -> None:
-    """Draw ``image`` with the world axes and end-effector path projected through ``K`` and the pose.
+                     distortion: Any, axis_length: float, eef: np.ndarray | None = None, eef_now: int = 0) -> None:
+    """Draw ``image`` with the world axes and end-effector path projected through ``K`` and the pose
+    (:func:`draw_projection_check` with the default labels).
+
+    Args:
+        ax: the matplotlib axes to draw on.
+        image: the frame, ``(H, W, 3)``.
+        K, cam_from_world, distortion, axis_length, eef, eef_now: as :class:`ProjectionCheck`'s.
+    """
+    draw_projection_check(ax, image, ProjectionCheck(K, cam_from_world, distortion, axis_length, eef, eef_now))
+
+
+def draw_projection_check(ax: Any, image: np.ndarray, check: ProjectionCheck) -> None:
+    """Draw ``image`` with ``check``'s world axes and end-effector path projected through its camera.
 
     A correct calibration puts the axes' origin on the robot base and the marked end-effector point
-    on the gripper; a wrong K or pose shows as overlays off the objects. ``eef`` is ``(T, 3)`` in
-    the world frame; the point of frame ``eef_now`` (the frame shown) is ringed.
+    on the gripper; a wrong K or pose shows as overlays off the objects.
+
+    Args:
+        ax: the matplotlib axes to draw on.
+        image: the frame, ``(H, W, 3)``.
+        check: the camera and what to project.
     """
     from raydata.geometry import project_points
 
+    K, cam_from_world, distortion, axis_length = check.K, check.cam_from_world, check.distortion, check.axis_length
+    eef, eef_now, world_name, title = check.eef, check.eef_now, check.world_name, check.title
     h, w = image.shape[:2]
     ax.imshow(image)
     origin, depth0 = project_points(K, cam_from_world, np.zeros((1, 3)), distortion)
@@ -211,16 +245,16 @@ def contact_sheet(url: str | Path, out: str | Path, episode: int = 0, frames_per
     grid = fig.add_gridspec(rows, cols + rows)
     geometry: dict[str, CameraGeometry] = {}
     trail: dict[str, np.ndarray] = {}
-    world = reader.info.get("world_frame") or "world"
+    world = reader.info.world_frame or "world"
     eef_key = eef_state_key(reader)
     eef = reader.lowdim(fmt.state_array(eef_key))[start:stop, :3].astype(np.float64) if eef_key else None
-    calibrated = [c for c in cams if reader.cameras[c].get("calibrated")]
+    calibrated = [c for c in cams if reader.cameras[c].calibrated]
     poses0 = {c: reader.read(fmt.camera_array(c, "cam_from_world"), start, start + 1)[0] for c in calibrated}
     distances = [float(np.linalg.norm(camera_center(p))) for p in poses0.values()]
     axis_length = 0.2 * float(np.median(distances)) if distances else 0.1
     for row, cam in enumerate(cams):
         info = reader.cameras[cam]
-        h, w = info["height"], info["width"]
+        h, w = info.height, info.width
         first = None
         for col, f in enumerate(picks):
             image = reader.read(fmt.camera_array(cam, "rgb"), int(f), int(f) + 1)[0]
@@ -232,12 +266,12 @@ def contact_sheet(url: str | Path, out: str | Path, episode: int = 0, frames_per
             K = reader.read(fmt.camera_array(cam, "intrinsics"), start, start + 1)[0]
             poses = reader.read(fmt.camera_array(cam, "cam_from_world"), start, stop)
             geometry[cam] = (K, poses[0], h, w)
-            if info.get("mount") == "eye_in_hand":
+            if info.mount == "eye_in_hand":
                 trail[cam] = poses
             assert first is not None  # picks is never empty
-            projection_panel(fig.add_subplot(grid[row, frames_per_camera + 1]), first, K, poses[0],
-                             reader.camera_info(cam).distortion, axis_length, eef, 0, world,
-                             f"projection check ({eef_key or 'no end-effector state'})")
+            draw_projection_check(fig.add_subplot(grid[row, frames_per_camera + 1]), first, ProjectionCheck(
+                K, poses[0], reader.camera_info(cam).distortion, axis_length, eef, 0, world,
+                f"projection check ({eef_key or 'no end-effector state'})"))
         else:
             ax = fig.add_subplot(grid[row, frames_per_camera])
             ax.axis("off")

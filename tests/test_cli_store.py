@@ -95,7 +95,7 @@ def _one_store(url: str) -> None:
 
 def test_calibration_labels_and_counts_agree_everywhere(tmp_path: Path) -> None:
     """info said `calibrated` for a camera with no pose while --json, convert, sheet and train said
-    uncalibrated; one function (format.calibration_label) now decides. Counts of one are singular."""
+    uncalibrated; one function (CameraMeta.calibration_label) now decides. Counts of one are singular."""
     url = str(tmp_path / "one.zarr")
     _one_store(url)
     d = json.loads(CliRunner().invoke(main, ["info", url, "--json"]).output)

@@ -86,3 +86,33 @@ def test_recompute_converts_old_layout(tmp_path: Path) -> None:
         assert array.chunks[0] == 64 and fmt.ray_quantum(array) == fmt.RAY_QUANTUM
         assert np.array_equal(after.rays(cam, 0, after.num_frames), fmt.quantize_rays(rays, fmt.RAY_QUANTUM))
     assert validate_store(url) == []
+
+
+@pytest.mark.parametrize(("height", "width", "patch"), [(16, 16, 16), (16, 32, 16), (32, 16, 16), (32, 48, 16),
+                                                         (16, 16, 8)])
+@pytest.mark.parametrize("frames", [10, 70])
+def test_compact_rays_round_trip_for_every_patch_grid(tmp_path: Path, height: int, width: int, patch: int,
+                                                      frames: int) -> None:
+    """Stored rays equal the writer's rounded ``patch_rays`` for grids of one patch, one row, one column and
+    more, in a partial chunk and across chunks: the compact layout's filters reorder each chunk, and a
+    1x1 grid once came back scrambled (a Fortran-ordered view flattened in memory order)."""
+    from raydata.geometry import intrinsics_from_fovy, invert_transform, make_transform
+    from raydata.store import CameraFrames, CameraInfo, Episode, Frames, StoreWriter
+
+    rng = np.random.default_rng(frames + height + width)
+    K = intrinsics_from_fovy(60, height, width)
+    poses = np.stack([invert_transform(make_transform(np.eye(3), [0.1 * t, 0.02 * t, 1.0 + rng.random()]))
+                      for t in range(frames)])
+    rgb = rng.integers(0, 255, (frames, height, width, 3), dtype=np.uint8)
+    url = str(tmp_path / "s.zarr")
+    with StoreWriter(url, fps=20, world_frame="base", layout=StoreLayout(frames_per_shard=64)) as w:
+        w.append_episode(Episode("e0", Frames(
+            timestamp=(50_000_000 * np.arange(frames)).astype(np.int64), action=np.zeros((frames, 2), np.float32),
+            state={}, cameras={"cam": CameraFrames(rgb, K, poses)}), {"cam": CameraInfo(height, width, patch_size=patch)},
+            task="t"))
+    reader = StoreReader(url)
+    stored = reader.array(fmt.camera_array("cam", "rays"))[:]
+    expected = fmt.quantize_rays(patch_rays(K.astype(np.float32), poses, height, width, patch), fmt.RAY_QUANTUM)
+    assert stored.shape == (frames, height // patch, width // patch, 6)
+    np.testing.assert_array_equal(stored, expected)
+    assert [p for p in validate_store(url) if p.severity == "error"] == []

@@ -291,6 +291,30 @@ def test_table_says_a_constant_static_ray_ablation_cannot_detect_ray_use():
     assert STATIC_CONSTANT_NOTE in table
 
 
+def test_runs_of_one_row_pool_as_training_seed_replicates():
+    from raydata.eval_compare import aggregate, markdown
+
+    cells = ["default", "variant"]
+    # three training runs of one arm (successes out of 10 per cell), one of another, one evaluation seed
+    rates = {"rgb/s0": (8, 4), "rgb/s1": (6, 2), "rgb/s2": (7, 6), "rayvit/s0": (5, 5)}
+    results = [{"job": {"run": run, "task": "Lift", "cell": c, "seed": 0}, "successes": k, "episodes": 10}
+               for run, ks in rates.items() for c, k in zip(cells, ks, strict=True)]
+    rows = {run: run.split("/")[0] for run in rates}
+    table = aggregate(results, list(rates), ["Lift"], [0], cells, rows)
+    assert list(table) == ["rgb", "rayvit"]
+    rgb = table["rgb"]["Lift"]
+    assert rgb["default"]["per_seed"] == pytest.approx([0.8, 0.6, 0.7])
+    assert rgb["default"]["std"] == pytest.approx(0.1) and rgb["default"]["episodes"] == 30
+    assert rgb["default"]["se"] == pytest.approx(np.sqrt(0.7 * 0.3 / 30))
+    assert rgb["drop"]["per_seed"] == pytest.approx([0.4, 0.4, 0.1])  # paired per training run
+    assert table["rayvit"]["Lift"]["default"]["per_seed"] == [0.5]
+    report = {"cells": cells, "seeds": [0], "episodes": 10, "tasks": ["Lift"], "runs": list(table),
+              "replicates": {"rgb": ["rgb/s0", "rgb/s1", "rgb/s2"]}, "table": table}
+    text = markdown(report)
+    assert "| Lift | rgb | 70.0 ± 10.0 [8.4] |" in text and "3 training runs" in text
+    assert "std over training runs x seeds" in text
+
+
 @pytest.mark.slow
 def test_select_best_of_evaluates_each_kept_checkpoint(second_run, tmp_path):
     import shutil
@@ -310,10 +334,11 @@ def test_select_best_of_evaluates_each_kept_checkpoint(second_run, tmp_path):
 
 
 @pytest.mark.slow
-def test_compare_writes_table_one_with_expert_and_two_checkpoints(run_dir, second_run, tmp_path):
+def test_compare_writes_table_one_with_expert_and_two_checkpoints(run_dir, second_run, tmp_path, monkeypatch):
     out = tmp_path / "table"
+    # 60 steps: the scripted expert lifts within 43 (seed 0) and 49 (seed 1); the checkpoints fail and use all 60.
     res = CliRunner().invoke(main, ["eval", "--compare", str(run_dir / "run"), str(second_run), "--expert",
-                                    "--task", "Lift", "--seeds", "0,1", "--episodes", "1", "--max-steps", "100",
+                                    "--task", "Lift", "--seeds", "0,1", "--episodes", "1", "--max-steps", "60",
                                     "--size", "32x32", "--rays", "observed,training", "--workers", "2",
                                     "--device", "cpu", "--out", str(out), "--json"])
     assert res.exit_code == 0, res.output
@@ -333,6 +358,20 @@ def test_compare_writes_table_one_with_expert_and_two_checkpoints(run_dir, secon
     assert "| Lift | expert | 100.0 ± 0.0 [0.0] | 100.0 ± 0.0 [0.0] | 0.0 ± 0.0 [0.0] | n/a | n/a |" in table
     assert table.count("**Average**") == 3
     assert (out / "table.png").stat().st_size > 10_000
+    # Rerun: every job's result is kept under out/jobs, so nothing rolls out again and the table is the same.
+    import raydata.eval_compare as ec
+
+    def no_rollouts(jobs, *a, **k):
+        assert not jobs, f"{len(jobs)} jobs ran again"
+        return []
+
+    monkeypatch.setattr(ec, "run_jobs", no_rollouts)
+    res = CliRunner().invoke(main, ["eval", "--compare", str(run_dir / "run"), str(second_run), "--expert",
+                                    "--task", "Lift", "--seeds", "0,1", "--episodes", "1", "--max-steps", "60",
+                                    "--size", "32x32", "--rays", "observed,training", "--workers", "2",
+                                    "--device", "cpu", "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    assert (out / "table.md").read_text() == table
 
 
 @pytest.mark.parametrize("args, code, message", [

@@ -277,9 +277,9 @@ def test_rays_on_a_store_without_poses_says_so(small: Path, tmp_path: Path) -> N
 
 
 def test_calibrate_store_uses_the_store_k(small: Path) -> None:
-    from raydata.cli.calibrate_cmd import _intrinsics
+    from raydata.calib.workflow import resolve_intrinsics
 
-    K, _, source = _intrinsics(None, "agentview", None, str(small))
+    K, _, source = resolve_intrinsics(None, "agentview", None, str(small))
     stored = StoreReader(str(small)).lowdim(fmt.camera_array("agentview", "intrinsics"))[0]
     assert np.allclose(K, stored) and "the store's K" in source
 
@@ -298,7 +298,7 @@ def test_calibrate_from_droid_names_a_yaml_file(tmp_path: Path) -> None:
                                             ({"has_intrinsics": True, "has_extrinsics": False}, True)])
 def test_train_preflight_and_info_agree_on_calibration(small: Path, tmp_path: Path, flags: dict[str, bool],
                                                        refused: bool) -> None:
-    """One rule (``format.camera_uncalibrated``) decides: train refuses exactly the cameras info calls uncalibrated."""
+    """One rule (``CameraMeta.uncalibrated``) decides: train refuses exactly the cameras info calls uncalibrated."""
     from raydata.store import StoreReader
     from raydata.train.config import preset
     from raydata.train.preflight import check_store
@@ -313,7 +313,7 @@ def test_train_preflight_and_info_agree_on_calibration(small: Path, tmp_path: Pa
     root.attrs[fmt.ATTRS_KEY] = info
     cfg = preset("tiny")
     cfg.data.store, cfg.optim.batch_size = str(store), 8
-    label = fmt.calibration_label(StoreReader(str(store)).cameras["sideview"])
+    label = StoreReader(str(store)).cameras["sideview"].calibration_label()
     assert label.startswith("uncalibrated") == refused
     if refused:
         with pytest.raises(Exception, match=r"\['sideview'\] are uncalibrated"):

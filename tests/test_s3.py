@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+import crash_writer
 import numpy as np
 import pytest
 import ros_fixtures as F
@@ -281,16 +282,14 @@ def test_killed_writer_on_s3_resumes_without_losing_committed_episodes(s3_server
     previous = 0
     total = 200
     for _ in range(3):
-        proc = subprocess.Popen([sys.executable, str(TESTS / "crash_writer.py"), s3_url, str(total)],
-                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
-        line = proc.stdout.readline().strip()
+        proc = crash_writer.ForkedWriter(s3_url, total, env)  # forked from a server that imported raydata once
+        line = proc.readline().strip()
         assert line == b"opened"
         # Kill within the next episode or two after a commit: seconds per episode vary with the load.
         for _ in range(int(rng.integers(1, 3))):
-            assert proc.stdout.readline().startswith(b"committed")
+            assert proc.readline().startswith(b"committed")
         time.sleep(float(rng.uniform(0.0, 1.5)))
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        proc.kill()
         problems = [p for p in validate_store(s3_url, so) if p.severity == "error"]
         assert problems == [], problems
         reader = StoreReader(s3_url, so)

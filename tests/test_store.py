@@ -10,6 +10,7 @@ import time
 import uuid
 from pathlib import Path
 
+import crash_writer
 import numpy as np
 import pytest
 import zarr
@@ -221,13 +222,16 @@ def test_crash_safety_under_sigkill(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": f"{TESTS}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     previous = 0
     kills = 0
+    episode_s = 0.0
     while kills < 20:
-        proc = subprocess.Popen([sys.executable, str(TESTS / "crash_writer.py"), url, str(total)],
-                                stdout=subprocess.PIPE, env=env)
-        assert proc.stdout.readline().strip() == b"opened"
-        time.sleep(float(rng.uniform(0.1, 1.5)))
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        proc = crash_writer.ForkedWriter(url, total)  # forked from a server that imported raydata once
+        assert proc.readline().strip() == b"opened"
+        if not episode_s:  # the first run times one episode: kill moments scale with the machine's speed
+            t0 = time.monotonic()
+            assert proc.readline().startswith(b"committed")
+            episode_s = time.monotonic() - t0
+        time.sleep(float(rng.uniform(0.05, 2.0)) * episode_s)  # anywhere in the first two episodes
+        proc.kill()
         kills += 1
         problems = [p for p in validate_store(url) if p.severity == "error"]
         assert problems == [], problems

@@ -205,12 +205,14 @@ def test_cache_is_rebuilt_when_camera_geometry_changes(store: str, tmp_path: Pat
 
 
 def test_nan_in_the_data_stops_training_with_one_line(tmp_path: Path) -> None:
-    """A damaged store (NaN rays written behind the writer's back) must not train to `final_loss: NaN`."""
+    """A damaged store (NaN rays written behind the writer's back) must not train to `final_loss: NaN`.
+    Exact float32 rays (the layout before compact rays): compact rays are int32 steps, which hold no NaN."""
     import zarr
 
+    from raydata.store import StoreLayout
     from raydata.train.synthetic import make_store
 
-    url = make_store(tmp_path / "nan.zarr", episodes=2, frames=24, size=32)
+    url = make_store(tmp_path / "nan.zarr", episodes=2, frames=24, size=32, layout=StoreLayout(compact_rays=False))
     reader = StoreReader(url)
     cam = sorted(reader.cameras)[0]
     rays = zarr.open_array(str(Path(url) / fmt.camera_array(cam, "rays")), mode="r+")

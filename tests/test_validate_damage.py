@@ -249,8 +249,6 @@ def test_garbage_episode_ends_metadata_is_one_line(store: Path) -> None:
 
 
 @pytest.mark.parametrize(("path", "index"), [
-    ("data/cameras/front/rays", (9, 1, 1, 2)),
-    ("data/cameras/wrist/rays", (30, 0, 0, 0)),
     ("data/cameras/front/intrinsics", (9, 0, 0)),
     ("data/cameras/wrist/cam_from_world", (9, 2, 3)),
     ("data/action", (9, 0)),
@@ -264,6 +262,31 @@ def test_nan_in_any_float_array(store: Path, path: str, index: tuple[int, ...]) 
     frame = index[0]
     episode, local = (0, frame) if frame < 13 else (2, frame - 22)
     _assert_reported(store, [f"{path}: episode {episode}, frame {local} (global frame {frame}): NaN or inf"])
+
+
+@pytest.mark.parametrize(("camera", "index"), [("front", (9, 1, 1, 2)), ("wrist", (30, 0, 0, 0))])
+@pytest.mark.parametrize("compact", [False, True])
+def test_nan_written_into_rays_is_reported(tmp_path: Path, camera: str, index: tuple[int, ...], compact: bool) -> None:
+    """Exact float32 rays keep the NaN and validate names it; compact rays hold int32 steps, where a NaN
+    cannot exist (zarr's cast turns it into a huge value), so validate names the frame whose rays no
+    longer match K and the pose, and the chunk whose bytes the store never wrote."""
+    url = tmp_path / "store.zarr"
+    _write(str(url), StoreLayout(frames_per_shard=8, compact_rays=compact))
+    path = f"data/cameras/{camera}/rays"
+    array = zarr.open_group(url, mode="r+")[path]
+    data = array[:]
+    data[index] = np.nan
+    array[:] = data
+    frame = index[0]
+    episode, local = (0, frame) if frame < 13 else (2, frame - 22)
+    where = f"{path}: episode {episode}, frame {local} (global frame {frame}): "
+    errors = _errors(url)
+    if not compact:
+        assert errors == [f"error: {where}NaN or inf"]
+        return
+    assert len(errors) == 2, errors
+    assert any("was not written at this array" in e for e in errors)
+    assert any(e.startswith(f"error: {where}rays disagree with intrinsics and cam_from_world") for e in errors)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -2,5 +2,6 @@
 recipe (YAML), converter (sync + episode), inspect (summary and suggested recipe)."""
 
 from converters.ros.converter import RosConverter
+from converters.ros.options import RosOptions
 
-__all__ = ["RosConverter"]
+__all__ = ["RosConverter", "RosOptions"]

@@ -33,6 +33,7 @@ from converters.base import ConvertOptions, FrameStream, Source
 from converters.ros import messages as M
 from converters.ros.cameras import detect_cameras, image_topic_problem
 from converters.ros.inspect import describe as describe_recording
+from converters.ros.options import RosOptions
 from converters.ros.recipe import (
     MAX_RECIPE_BYTES,
     SIGNAL_FIELDS,
@@ -657,9 +658,10 @@ def _recipe_key(options: ConvertOptions) -> tuple[Path, bytes | None] | None:
     """The recipe file and its contents: a recipe is tiny, and file times are too coarse (ms) to
     notice a quick rewrite. ``None`` contents (unreadable, a FIFO, too large) let
     :func:`load_recipe` say why."""
-    if not options.recipe:
+    recipe = options.format_options(RosOptions).recipe
+    if not recipe:
         return None
-    path = Path(options.recipe)
+    path = Path(recipe)
     try:
         return path, read_small(path, MAX_RECIPE_BYTES, "recipe")
     except RaydataError:
@@ -703,13 +705,14 @@ class RosConverter:
     that owns the open recording (closing it closes the file). ``inspect`` lists topics, cameras
     and the TF tree and suggests a recipe.
 
-    The :class:`ConvertOptions` it reads: ``recipe`` (a YAML file naming the camera topics, the
-    action and state signals, the time source, world frame, reference camera and calibration
-    files; docs/convert.md), else every image topic is a camera and the joint-state topics give
-    the action and state; ``cameras`` (a subset), ``size`` (centre crop + resize, K updated),
-    ``patch_size``, ``fps`` (the frame clock; the recipe's or the reference camera's rate
-    otherwise), ``task``, ``world_frame`` and ``decode_threads``. ``calibration`` is for LeRobot
-    input; here a recipe's ``calibration_file`` gives a camera's K and pose.
+    The :class:`ConvertOptions` it reads: its :class:`converters.ros.options.RosOptions` (``recipe``:
+    a YAML file naming the camera topics, the action and state signals, the time source, world
+    frame, reference camera and calibration files, docs/convert.md, else every image topic is a
+    camera and the joint-state topics give the action and state; ``decode_threads``), ``cameras``
+    (a subset), ``size`` (centre crop + resize, K updated), ``patch_size``, ``fps`` (the frame
+    clock; the recipe's or the reference camera's rate otherwise), ``task`` and ``world_frame``.
+    ``--calibration`` is for LeRobot input; here a recipe's ``calibration_file`` gives a camera's K
+    and pose.
 
     Raises:
         ConversionError: every problem with a recording or recipe, one line naming the file
@@ -777,8 +780,8 @@ class RosConverter:
             plan = _plan(_pass_one(recording, recipe, options), recipe, options, window)
             # The store records the frame poses map from; poses from calibration files have their own.
             from_tf = any(c.pose_source.startswith("TF") for c in plan.cameras)
-            stream = FrameStream(plan.batches(recording, options.decode_threads), plan.num_frames,
-                                 on_close=recording.close)
+            threads = options.format_options(RosOptions).decode_threads
+            stream = FrameStream(plan.batches(recording, threads), plan.num_frames, on_close=recording.close)
             return Episode(source.id, stream, plan.camera_infos(options.patch_size),
                            task=options.task or recipe.task or "",
                            report=plan.report(), world_frame=plan.world if from_tf else None,

@@ -1,6 +1,7 @@
 """Camera calibration: calibration files, AprilTag and board detection, PnP, hand-eye, refinement.
 
-``raydata calibrate`` (raydata/cli/calibrate_cmd.py) is the command-line front end; docs/calibrate.md
+``raydata calibrate`` (raydata/cli/calibrate_cmd.py) is the command-line front end of
+:mod:`raydata.calib.workflow` (a ``CalibrationRequest`` run by ``run_calibration``); docs/calibrate.md
 describes each mode.
 """
 

@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from raydata.calib.errors import CalibrationError, CalibrationFileError, HandEyeError
 from raydata.calib.pnp import rms_px, solve_pose
-from raydata.calib.refine import bundle_adjust, reproject, stack_observations
+from raydata.calib.refine import BundleAdjustOptions, bundle_adjust, reproject, stack_observations
 from raydata.calib.result import CalibrationResult, FrameObservation
 from raydata.geometry import (
     Distortion,
@@ -156,7 +156,8 @@ def _refine(
     """``cam_from_rig`` after bundle adjustment (or as given), rms before/after (px) and each frame's reprojection."""
     o, _ = stack_observations(obs)
     if refine:
-        res = bundle_adjust(K, distortion, image_size, o, points, rig_from_world, cam_from_rig, refine_points=True)
+        res = bundle_adjust(K, distortion, image_size, o, points, rig_from_world, cam_from_rig,
+                            BundleAdjustOptions(refine_points=True))
         cam_from_rig, before, after, uv = res.cam_from_rig, res.rms_before_px, res.rms_after_px, res.reprojected_px
     else:
         uv = reproject(K, distortion, cam_from_rig, rig_from_world, points, o)

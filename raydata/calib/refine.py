@@ -34,7 +34,7 @@ from raydata.optional import require_package
 if TYPE_CHECKING:
     import pycolmap
 
-__all__ = ["Observations", "RefineResult", "bundle_adjust", "reproject", "stack_observations"]
+__all__ = ["BundleAdjustOptions", "Observations", "RefineResult", "bundle_adjust", "reproject", "stack_observations"]
 
 
 @dataclass
@@ -61,6 +61,16 @@ def stack_observations(frames: list[FrameObservation]) -> tuple[Observations, np
         points[np.searchsorted(uniq, o.ids)] = o.object_points
     frame_index = np.concatenate([np.full(len(o.ids), i) for i, o in enumerate(frames)])
     return Observations(np.concatenate([o.image_points for o in frames]), index, frame_index), points
+
+
+@dataclass(frozen=True)
+class BundleAdjustOptions:
+    """What :func:`bundle_adjust` refines besides ``cam_from_rig``: the target points, the focal
+    lengths and principal point; ``loss_scale_px`` sets a Cauchy robust loss (``None``: plain least squares)."""
+
+    refine_points: bool
+    refine_intrinsics: bool = False
+    loss_scale_px: float | None = 1.0
 
 
 @dataclass
@@ -127,6 +137,28 @@ def _matrix(r: pycolmap.Rigid3d) -> np.ndarray:
     return make_transform(m[:3, :3], m[:3, 3])
 
 
+def _colmap_options(options: BundleAdjustOptions) -> Any:
+    """pycolmap's BundleAdjustmentOptions for ``options`` (a tight, single-threaded, deterministic solve)."""
+    pycolmap = _pycolmap()
+    out = pycolmap.BundleAdjustmentOptions()
+    out.refine_focal_length = options.refine_intrinsics
+    out.refine_principal_point = options.refine_intrinsics
+    out.refine_extra_params = False
+    out.refine_rig_from_world = True  # frames are held constant in the config
+    out.refine_sensor_from_rig = True
+    out.refine_points3D = options.refine_points
+    out.print_summary = False
+    if options.loss_scale_px is not None:
+        out.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        out.ceres.loss_function_scale = float(options.loss_scale_px)
+    solver = out.ceres.solver_options
+    solver.max_num_iterations = 200
+    solver.function_tolerance = solver.parameter_tolerance = 1e-12
+    solver.gradient_tolerance = 1e-12
+    solver.num_threads = 1
+    return out
+
+
 def bundle_adjust(
     K: np.ndarray,
     distortion: Distortion | None,
@@ -135,17 +167,15 @@ def bundle_adjust(
     points_world: np.ndarray,
     rig_from_world: np.ndarray,
     cam_from_rig: np.ndarray,
-    *,
-    refine_points: bool,
-    refine_intrinsics: bool = False,
-    loss_scale_px: float | None = 1.0,
+    options: BundleAdjustOptions,
 ) -> RefineResult:
     """Refine ``cam_from_rig`` (and optionally the points and K) by pycolmap bundle adjustment.
 
     ``rig_from_world (F, 4, 4)`` are the known, constant rig poses of the ``F`` frames (identity for
     a static camera, whose ``cam_from_rig`` is then its ``cam_from_world``). ``image_size`` is
-    ``(height, width)``. ``loss_scale_px`` sets a Cauchy robust loss (``None``: plain least squares).
+    ``(height, width)``. ``options`` say what else is refined, and the robust loss.
     """
+    refine_points, refine_intrinsics = options.refine_points, options.refine_intrinsics
     pycolmap = _pycolmap()
     height, width = image_size
     points_world = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
@@ -214,23 +244,7 @@ def bundle_adjust(
         config.set_constant_cam_intrinsics(1)
     config.set_constant_cam_intrinsics(2)
 
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = refine_intrinsics
-    options.refine_principal_point = refine_intrinsics
-    options.refine_extra_params = False
-    options.refine_rig_from_world = True  # frames are held constant in the config
-    options.refine_sensor_from_rig = True
-    options.refine_points3D = refine_points
-    options.print_summary = False
-    if loss_scale_px is not None:
-        options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-        options.ceres.loss_function_scale = float(loss_scale_px)
-    solver = options.ceres.solver_options
-    solver.max_num_iterations = 200
-    solver.function_tolerance = solver.parameter_tolerance = 1e-12
-    solver.gradient_tolerance = 1e-12
-    solver.num_threads = 1
-    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    summary = pycolmap.create_default_bundle_adjuster(_colmap_options(options), config, rec).solve()
     if not summary.is_solution_usable():
         raise CalibrationError(f"bundle adjustment failed: {summary.brief_report()}")
 

@@ -23,7 +23,7 @@ from raydata.calib.apriltag import (
 from raydata.calib.errors import DetectionError
 from raydata.calib.images import check_image_sizes
 from raydata.calib.pnp import frame_rms, refine_pose, rms_px
-from raydata.calib.refine import bundle_adjust, stack_observations
+from raydata.calib.refine import BundleAdjustOptions, bundle_adjust, stack_observations
 from raydata.calib.result import CalibrationResult, FrameObservation
 from raydata.geometry import Distortion
 
@@ -90,7 +90,7 @@ def calibrate_static_camera(
         obs, points = stack_observations(used)
         result = bundle_adjust(K, distortion, (height, width), obs, points,
                                np.broadcast_to(np.eye(4), (len(used), 4, 4)),
-                               consensus, refine_points=False, refine_intrinsics=refine_intrinsics)
+                               consensus, BundleAdjustOptions(refine_points=False, refine_intrinsics=refine_intrinsics))
         reprojected = {o.name: result.reprojected_px[obs.frame_index == i] for i, o in enumerate(used)}
         per_frame = {o.name: rms_px(reprojected[o.name], o.image_points) for o in used}
         keep = [o for o in used if per_frame[o.name] <= max_rms_px]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -62,10 +63,48 @@ def perturb_range_options(command: Any) -> Any:
     return command
 
 
+class ImageCodecChoice(click.Choice[str]):
+    """``click.Choice`` of the image codec table's names, read when used (a codec registered after the
+    CLI is imported, or a plugin's, is a choice too)."""
+
+    def __init__(self) -> None:
+        super().__init__(())
+
+    @property
+    def choices(self) -> tuple[str, ...]:
+        from raydata.store.codec_registry import image_codec_names
+
+        return image_codec_names()
+
+    @choices.setter
+    def choices(self, value: Any) -> None:
+        pass  # click.Choice.__init__ sets it; the table is the authority
+
+
+class LazyHelpOption(click.Option):
+    """An option whose help is written when shown, by ``help_fn()``: help that lists a registry
+    (image codecs, encoders) then names what was registered after import, and costs nothing otherwise."""
+
+    def __init__(self, *args: Any, help_fn: Callable[[], str], **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.help_fn = help_fn
+
+    def get_help_record(self, ctx: click.Context) -> tuple[str, str] | None:
+        self.help = self.help_fn()
+        return super().get_help_record(ctx)
+
+
+def _image_codec_help() -> str:
+    from raydata.store.codec_registry import image_codec_specs
+
+    codecs = ", ".join(spec.help_phrase() for spec in image_codec_specs())
+    return f"Store codec of camera images: {codecs}. See docs/format.md."
+
+
 def image_codec_options(default: str = "jpeg", with_camera_codecs: bool = True) -> Any:
     """``--image-codec --jpeg-quality --avif-quality [--camera-codec]``: the store codec of camera images, for
     every writing CLI."""
-    from raydata.store.codecs import DEFAULT_AVIF_QUALITY, DEFAULT_JPEG_QUALITY, IMAGE_CODECS
+    from raydata.store.codecs import DEFAULT_AVIF_QUALITY, DEFAULT_JPEG_QUALITY
 
     def add(command: Any) -> Any:
         if with_camera_codecs:
@@ -76,10 +115,8 @@ def image_codec_options(default: str = "jpeg", with_camera_codecs: bool = True) 
                                show_default=True, help="AVIF quality (0..100) of --image-codec avif.")(command)
         command = click.option("--jpeg-quality", type=click.IntRange(1, 100), default=DEFAULT_JPEG_QUALITY,
                                show_default=True, help="JPEG quality of --image-codec jpeg.")(command)
-        return click.option("--image-codec", type=click.Choice(IMAGE_CODECS), default=default, show_default=True,
-                            help="Store codec of camera images: jpeg (lossy, ~10-15x smaller), png (lossless), "
-                                 "avif (AV1 intra, ~3x smaller than jpeg; needs raydata[avif]), "
-                                 "raw (exact pixels, Blosc). See docs/format.md.")(command)
+        return click.option("--image-codec", cls=LazyHelpOption, help_fn=_image_codec_help, type=ImageCodecChoice(),
+                            default=default, show_default=True)(command)
     return add
 
 
@@ -101,10 +138,11 @@ def camera_pairs(values: tuple[str, ...], metavar: str, check: Any = None) -> di
 
 
 def _camera_codecs(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict[str, str] | None:
-    from raydata.store.codecs import IMAGE_CODECS
+    from raydata.store.codec_registry import image_codec_names
 
-    return camera_pairs(values, f"CAM=CODEC with CODEC one of {', '.join(IMAGE_CODECS)}",
-                        lambda codec: None if codec in IMAGE_CODECS else f"unknown codec {codec!r}")
+    names = image_codec_names()
+    return camera_pairs(values, f"CAM=CODEC with CODEC one of {', '.join(names)}",
+                        lambda codec: None if codec in names else f"unknown codec {codec!r}")
 
 
 def camera_files(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict[str, Path] | None:

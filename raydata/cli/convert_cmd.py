@@ -26,11 +26,11 @@ from raydata.cli.common import (
     progress_bar,
     storage_options_option,
 )
-from raydata.convert import SourceResult, plan_sources
+from raydata.convert import DEFAULT_RETRIES, ExecutorOptions, SourceResult, plan_sources
 from raydata.convert import convert as run_convert
-from raydata.errors import one_line, plural
-from raydata.sim.options import PerturbRequest
+from raydata.errors import ConversionError, StoreInputError, one_line, plural
 from raydata.store.group import check_reachable
+from raydata.store.output import DEFAULT_PATCH_SIZE, StoreOutput
 
 
 @click.command()
@@ -42,7 +42,7 @@ from raydata.store.group import check_reachable
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True),
               help="Frame clock in Hz (default: the source's / reference camera's).")
 @click.option("--size", help="Stored image size HxW, e.g. 256x256 (centre crop + resize, K updated).")
-@click.option("--patch-size", type=POSITIVE, default=16, show_default=True, help="Ray-map patch size.")
+@click.option("--patch-size", type=POSITIVE, default=DEFAULT_PATCH_SIZE, show_default=True, help="Ray-map patch size.")
 @click.option("--world-frame", help="World frame for extrinsics (default: the TF root / robot base).")
 @click.option("--task", help="Language instruction stored with every episode.")
 @click.option("--cameras", type=NAMES, help="Comma-separated camera names to store (default: all detected).")
@@ -60,7 +60,7 @@ from raydata.store.group import check_reachable
                    "one).")
 @click.option("--shard-episodes", type=POSITIVE, default=None,
               help="Sources per shard of a dataset (default: about 4 shards per worker, at most 64).")
-@click.option("--retries", type=click.IntRange(min=0), default=2, show_default=True,
+@click.option("--retries", type=click.IntRange(min=0), default=DEFAULT_RETRIES, show_default=True,
               help="Tries again for a shard task whose worker died or failed.")
 @click.option("--perturb", is_flag=True, help="Simulator demos: re-render with perturbed static cameras (a Variant).")
 @perturb_range_options
@@ -82,13 +82,23 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
     already converted are skipped, so rerunning after a failure or a kill resumes. A source that
     fails is reported and the others still convert; the exit status is 1 if any failed.
     """
-    options = ConvertOptions(
-        size=parse_size(size), patch_size=patch_size, fps=fps, task=task, world_frame=world_frame,
-        cameras=cameras, recipe=recipe, calibration=calibration,
-        ray_address=ray_address, image_codec=image_codec, jpeg_quality=jpeg_quality, avif_quality=avif_quality,
-        camera_codecs=camera_codecs,
-        perturbation=PerturbRequest(perturb_ranges(azimuth, elevation, distance), seed) if perturb else None,
-    )
+    from converters.lerobot import LeRobotOptions
+    from converters.robosuite import RobosuiteOptions
+    from converters.ros.options import RosOptions
+    from raydata.sim.options import PerturbRequest
+
+    try:
+        output = StoreOutput(size=parse_size(size), patch_size=patch_size, image_codec=image_codec,
+                             jpeg_quality=jpeg_quality, avif_quality=avif_quality,
+                             camera_codecs=tuple((camera_codecs or {}).items()))
+    except StoreInputError as exc:
+        raise ConversionError(str(exc)) from None
+    formats = (RosOptions(recipe=recipe), LeRobotOptions(calibration=calibration),
+               RobosuiteOptions(perturbation=PerturbRequest(perturb_ranges(azimuth, elevation, distance), seed)
+                                if perturb else None))
+    options = ConvertOptions(output=output, fps=fps, task=task, world_frame=world_frame, cameras=cameras,
+                             formats=formats)
+    run = ExecutorOptions(executor, workers, shard_episodes, retries, ray_address)
     check_reachable(out, storage_options)  # a wrong endpoint, credentials or bucket: one line, before any input is read
     with progress_bar() as bar:
         # Listing can take a pass over split recordings: the bar spins until the count is known.
@@ -114,9 +124,8 @@ def convert(paths: tuple[str, ...], out: str, recipe: Path | None, fps: float | 
                 bar.console.print(f"[yellow]warning[/] {escape(result.source.id)}: {escape(str(warning))}",
                                   markup=True, highlight=False)
 
-        summary = run_convert(plan, out, options, workers=workers, executor=executor, shard_episodes=shard_episodes,
-                              retries=retries, on_source=on_source,
-                              on_frames=on_frames, storage_options=storage_options)
+        summary = run_convert(plan, out, options, executor=run, on_source=on_source, on_frames=on_frames,
+                              storage_options=storage_options)
     d = summary.to_dict()
     # --camera-codec is matched against camera names only as episodes are written: one that no
     # converted recording has (a typo) changed nothing, which the user should hear about.

@@ -4,12 +4,11 @@ builds the paper's Table 1 for several runs, tasks and seeds."""
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
 import click
-from rich.progress import TaskID
 
 from raydata.cli.common import (
     NAMES,
@@ -137,62 +136,38 @@ def _single(checkpoint: Path | None, expert: bool, select: str, task: str, episo
         EvalResult,
         ExpertPolicy,
         TrainedPolicy,
-        best_of,
         eval_figure,
         evaluate,
-        select_checkpoints,
+        evaluate_selected,
     )
     from raydata.sim.env import DEFAULT_CAMERAS
 
-    candidates: Sequence[Path | None]  # None: the scripted expert
-    if expert:
-        frame = {"world_frame": world_frame} if world_frame else {}
-        candidates = [None]
-    elif checkpoint is None:
+    if not expert and checkpoint is None:
         raise click.UsageError("give exactly one of --checkpoint DIR and --expert")
-    else:
-        candidates = select_checkpoints(checkpoint, select)
-        if len(candidates) > 1 and "default" not in conditions:
-            from raydata.evaluate import EvalError
-
-            raise EvalError("--select best-of picks by Default success: include default in --conditions")
-    evaluated: list[tuple[Path | None, ExpertPolicy | TrainedPolicy, EvalResult]] = []
     with progress_bar() as bar:
-        for ckpt in candidates:
-            policy: ExpertPolicy | TrainedPolicy
-            if ckpt is None:
-                policy = ExpertPolicy(cameras or DEFAULT_CAMERAS, parse_size(size) or (128, 128), **frame)
-            else:
-                # The options reach the checkpoint's training store, read when it names no world frame.
-                policy = TrainedPolicy.load(ckpt, device=device, world_frame=world_frame,
-                                            storage_options=storage_options)
-            label = f"{task} {ckpt.name}" if ckpt is not None and len(candidates) > 1 else task
+
+        def on_episodes(label: str) -> Callable[[EpisodeRecord], None]:
             tids = {c: bar.add_task(f"{label} {c}", total=episodes) for c in conditions}
+            return lambda r: bar.advance(tids[r.condition])
 
-            def on_episode(r: EpisodeRecord, tids: dict[str, TaskID] = tids) -> None:
-                bar.advance(tids[r.condition])
-
-            evaluated.append((ckpt, policy, evaluate(policy, task, episodes, conditions, ranges, seed, max_steps,
-                                                     on_episode, rays=rays)))
-    pick = 0
-    if len(evaluated) > 1:
-        # Several candidates are checkpoints (never the expert), all evaluated on Default (checked above).
-        rates = {ck: rate for ck, _, res in evaluated
-                 if ck is not None and (rate := res.success_rate("default")) is not None}
-        best = best_of(rates)
-        pick = [ck for ck, _, _ in evaluated].index(best)
-    ckpt, policy, result = evaluated[pick]
-    report = result.to_dict()
-    if len(evaluated) > 1:
-        report["selection"] = {"rule": "highest Default success rate; ties go to the later epoch",
-                               "selected": str(ckpt),
-                               "candidates": [{"checkpoint": str(ck), **{c: r.success_rate(c) for c in r.conditions}}
-                                              for ck, _, r in evaluated]}
+        policy: ExpertPolicy | TrainedPolicy
+        result: EvalResult
+        if checkpoint is None:
+            frame = {"world_frame": world_frame} if world_frame else {}
+            policy = ExpertPolicy(cameras or DEFAULT_CAMERAS, parse_size(size) or (128, 128), **frame)
+            result = evaluate(policy, task, episodes, conditions, ranges, seed, max_steps, on_episodes(task), rays=rays)
+            report = result.to_dict()
+        else:
+            selection = evaluate_selected(
+                checkpoint, task, select, episodes, conditions, ranges, seed, max_steps, rays=rays, device=device,
+                world_frame=world_frame, storage_options=storage_options,
+                on_candidate=lambda ck, n: on_episodes(f"{task} {ck.name}" if n > 1 else task))
+            policy, result = selection.picked.policy, selection.picked.result
+            report = selection.to_dict()
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "eval.json").write_text(json.dumps(report, indent=2))
-        patch = policy.policy.meta["camera_info"][policy.cameras[0]]["patch_size"] if isinstance(policy,
-                                                                                                 TrainedPolicy) else 16
+        patch = policy.patch_size if isinstance(policy, TrainedPolicy) else 16
         report["figure"] = str(eval_figure(result, out / "eval_cameras.png", patch))
     if as_json:
         print_json(report)
@@ -201,7 +176,8 @@ def _single(checkpoint: Path | None, expert: bool, select: str, task: str, episo
         for cand in report["selection"]["candidates"]:
             cand_rates = ", ".join(f"{c} {v:.0%}" for c, v in cand.items() if c != "checkpoint")
             console.print(f"{Path(cand['checkpoint']).name}: {cand_rates}")
-        console.print(f"selected {Path(str(ckpt)).name} (highest Default success; ties: the later epoch)")
+        console.print(f"selected {Path(report['selection']['selected']).name} (highest Default success; ties: "
+                      "the later epoch)")
     for c, s in report["conditions"].items():
         note = {"training": " [rays of the training cameras]",
                 "wrist-shuffle": " [wrist rays of random training frames]",

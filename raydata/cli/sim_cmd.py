@@ -24,7 +24,11 @@ from raydata.cli.common import (
     storage_options_option,
 )
 from raydata.errors import plural
-from raydata.sim.options import MAX_BASE_JITTER_M, MAX_PLACEMENT_RANGE_M
+from raydata.sim.options import DEFAULT_RENDER_SIZE, MAX_BASE_JITTER_M, MAX_PLACEMENT_RANGE_M
+from raydata.store.output import DEFAULT_PATCH_SIZE
+
+#: ``--size`` default of the simulator commands.
+DEFAULT_SIZE_TEXT = f"{DEFAULT_RENDER_SIZE[0]}x{DEFAULT_RENDER_SIZE[1]}"
 
 
 def _base_jitter(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, float] | None:
@@ -39,6 +43,17 @@ def _base_jitter(ctx: click.Context, param: click.Parameter, value: str | None) 
         raise click.BadParameter(f"{value!r}: give two half-ranges X,Y in [0, {MAX_BASE_JITTER_M:g}] m "
                                  "(e.g. 0.15,0.05)", ctx, param)
     return parts[0], parts[1]
+
+
+def store_output(size: str, patch_size: int, image_codec: str, jpeg_quality: int, avif_quality: int,
+                 camera_codecs: dict[str, str] | None) -> Any:
+    """The :class:`raydata.store.output.StoreOutput` of ``--size --patch-size --image-codec --jpeg-quality
+    --avif-quality --camera-codec``."""
+    from raydata.store.output import StoreOutput
+
+    return StoreOutput(size=parse_size(size) or DEFAULT_RENDER_SIZE, patch_size=patch_size, image_codec=image_codec,
+                       jpeg_quality=jpeg_quality, avif_quality=avif_quality,
+                       camera_codecs=tuple((camera_codecs or {}).items()))
 
 
 def scene_variation(base_jitter: tuple[float, float] | None, placement_range: float | None) -> Any:
@@ -64,7 +79,7 @@ def sim() -> None:
                    "skipped).")
 @click.option("--cameras", type=NAMES,
               help="Comma-separated MuJoCo camera names [default: agentview,sideview,robot0_eye_in_hand].")
-@click.option("--size", default="128x128", show_default=True, help="Rendered image size HxW.")
+@click.option("--size", default=DEFAULT_SIZE_TEXT, show_default=True, help="Rendered image size HxW.")
 @click.option("--seed", type=SEED, default=0, show_default=True, help="Seed of placements and perturbations.")
 @click.option("--hdf5", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write robomimic-compatible HDF5 here (appended to; demos not in the store are dropped).")
@@ -76,17 +91,17 @@ def sim() -> None:
                    "static cameras move with it and poses are stored in the scene-fixed 'table' frame.")
 @click.option("--placement-range", type=click.FloatRange(0.0, MAX_PLACEMENT_RANGE_M, min_open=True), metavar="M",
               help="Place the objects uniformly within +-M metres in x and y [default: the task's, Lift +-0.03].")
-@click.option("--patch-size", type=POSITIVE, default=16, show_default=True, help="Ray-map patch size.")
+@click.option("--patch-size", type=POSITIVE, default=DEFAULT_PATCH_SIZE, show_default=True, help="Ray-map patch size.")
 @click.option("--max-attempts", type=POSITIVE,
               help="Give up after this many attempts, earlier runs' included [default: 3 x episodes].")
 @storage_options_option
-@image_codec_options(with_camera_codecs=False)
+@image_codec_options()
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size: str, seed: int, hdf5: Path | None,
             perturb: bool, azimuth: float, elevation: float, distance: float,
             base_jitter: tuple[float, float] | None, placement_range: float | None, patch_size: int,
             max_attempts: int | None, storage_options: dict, image_codec: str, jpeg_quality: int,
-            avif_quality: int, as_json: bool) -> None:
+            avif_quality: int, camera_codecs: dict[str, str] | None, as_json: bool) -> None:
     """Run TASK's scripted expert (Lift, Stack, PickPlaceCan) and keep the successful demos.
 
     Resumable: rerun the same command after a crash or kill, or with a larger --episodes, and it
@@ -98,10 +113,15 @@ def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size:
     from raydata.sim.collect import Attempt
     from raydata.sim.collect import collect as run_collect
     from raydata.sim.env import DEFAULT_CAMERAS
+    from raydata.sim.options import collection_output
     from raydata.sim.tasks import get_task
     from raydata.store.group import check_reachable
 
     get_task(task)  # fail fast on an unknown task, before robosuite loads
+    cameras = cameras or list(DEFAULT_CAMERAS)
+    # and on a bad size or codec, or a --camera-codec for a camera not rendered
+    output = collection_output(store_output(size, patch_size, image_codec, jpeg_quality, avif_quality, camera_codecs),
+                               cameras)
     check_reachable(out, storage_options)  # and on a wrong endpoint, credentials or bucket
     with progress_bar() as bar:
         tid = bar.add_task(f"{task} demos", total=episodes)
@@ -117,11 +137,10 @@ def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size:
                                   highlight=False)
 
         summary = run_collect(
-            task, episodes, out, cameras=cameras or DEFAULT_CAMERAS, size=parse_size(size) or (128, 128),
-            seed=seed, hdf5=hdf5, perturb=perturb_ranges(azimuth, elevation, distance) if perturb else None,
-            patch_size=patch_size, max_attempts=max_attempts, on_attempt=on_attempt, on_start=on_start,
-            storage_options=storage_options, image_codec=image_codec, jpeg_quality=jpeg_quality,
-            avif_quality=avif_quality, scene=scene_variation(base_jitter, placement_range),
+            task, episodes, out, cameras=cameras, seed=seed, hdf5=hdf5,
+            perturb=perturb_ranges(azimuth, elevation, distance) if perturb else None,
+            max_attempts=max_attempts, on_attempt=on_attempt, on_start=on_start,
+            storage_options=storage_options, output=output, scene=scene_variation(base_jitter, placement_range),
         )
     d = summary.to_dict()
     if as_json:
@@ -142,21 +161,21 @@ def collect(task: str, episodes: int, out: str, cameras: list[str] | None, size:
               type=click.Path(file_okay=False, path_type=Path),
               help="Folder for demo.zarr, demo.hdf5 and contact_sheet.png.")
 @click.option("--episodes", type=POSITIVE, default=2, show_default=True, help="Scripted Lift demos to collect.")
-@click.option("--size", default="128x128", show_default=True, help="Rendered image size HxW.")
+@click.option("--size", default=DEFAULT_SIZE_TEXT, show_default=True, help="Rendered image size HxW.")
 @click.option("--seed", type=SEED, default=0, show_default=True)
-@image_codec_options(with_camera_codecs=False)
+@image_codec_options()
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def demo(out_dir: Path, episodes: int, size: str, seed: int, image_codec: str, jpeg_quality: int,
-         avif_quality: int, as_json: bool) -> None:
+         avif_quality: int, camera_codecs: dict[str, str] | None, as_json: bool) -> None:
     """The whole pipeline, no data needed: scripted Lift demos (agentview, sideview, eye-in-hand) ->
     store with K, per-frame poses and rays -> validation -> summary and contact sheet PNG."""
     from raydata.sim.demo import run_demo
 
     with progress_bar() as bar:
         tid = bar.add_task("Lift demos", total=episodes)
-        result = run_demo(out_dir, episodes=episodes, size=parse_size(size) or (128, 128), seed=seed,
-                          on_attempt=lambda a: bar.advance(tid) if a.success else None,
-                          image_codec=image_codec, jpeg_quality=jpeg_quality, avif_quality=avif_quality)
+        output = store_output(size, DEFAULT_PATCH_SIZE, image_codec, jpeg_quality, avif_quality, camera_codecs)
+        result = run_demo(out_dir, episodes=episodes, output=output, seed=seed,
+                          on_attempt=lambda a: bar.advance(tid) if a.success else None)
     s = result.summary
     if as_json:
         print_json({**s, "problems": result.problems, "contact_sheet": str(result.contact_sheet),

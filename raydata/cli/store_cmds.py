@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import click
@@ -24,6 +24,7 @@ from raydata.cli.common import (
 from raydata.dataset import is_dataset, open_store, recompute_dataset_rays, validate_any, writable_shards
 from raydata.errors import StoreError, plural
 from raydata.store import format as fmt
+from raydata.store.spec import StoreInfo
 from raydata.store.validate import QUICK_UNITS
 
 
@@ -53,40 +54,29 @@ def describe_store(url: str, storage_options: dict[str, Any] | None = None) -> d
         return int(r.array(path).nbytes_stored())
 
     for cam, c in r.cameras.items():
-        c = c if isinstance(c, dict) else {}
         ray_path = fmt.camera_array(cam, "rays")
         ray_shape = safe(functools.partial(shape_of, ray_path)) if r.has_array(ray_path) else None
-        cams[cam] = {
-            "height": c.get("height"), "width": c.get("width"), "patch_size": c.get("patch_size"),
-            "distortion_model": c.get("distortion_model", "none"), "calibrated": bool(c.get("calibrated")),
-            "calibration_status": fmt.calibration_label(c),
-            "has_intrinsics": c.get("has_intrinsics"), "has_extrinsics": c.get("has_extrinsics"),
-            "rays": ray_shape, "mount": c.get("mount"),
-            "frame_id": c.get("frame_id"), "calibration": c.get("calibration") or {},
-            "rgb_bytes": safe(functools.partial(stored_bytes, fmt.camera_array(cam, "rgb"))),
-            "image_codec": c.get("image_codec", "raw"), "jpeg_quality": c.get("jpeg_quality"),
-            "avif_quality": c.get("avif_quality"),
-        }
+        cams[cam] = {**c.describe(), "rays": ray_shape,
+                     "rgb_bytes": safe(functools.partial(stored_bytes, fmt.camera_array(cam, "rgb")))}
         # per committed frame, and against the decoded pixels (H x W x 3 bytes)
         stored, n = cams[cam]["rgb_bytes"], r.num_frames
-        h, w = c.get("height"), c.get("width")  # damaged attrs may hold anything
-        pixels = h * w * 3 if isinstance(h, int) and isinstance(w, int) else 0
+        pixels = c.height * c.width * 3
         cams[cam]["rgb_bytes_per_frame"] = round(stored / n, 1) if stored is not None and n else None
         cams[cam]["compression_ratio"] = round(pixels * n / stored, 2) if stored and n and pixels else None
-    action_info, state_info = r.info.get("action"), r.info.get("state")
+    action_info, state_info = r.info.action, r.info.state
     action: dict[str, Any] = action_info if isinstance(action_info, dict) else {}
     state: dict[str, Any] = state_info if isinstance(state_info, dict) else {}
     state = {k: v for k, v in state.items() if isinstance(v, dict)}
     return {
         "store": url,
         "shards": getattr(r, "num_shards", None),  # a dataset of shards (docs/format.md), else None
-        "format": f"{r.info['format']} v{r.info['version']}",
+        "format": f"{fmt.FORMAT_NAME} v{r.info.version}",
         "episodes": r.num_episodes,
         "frames": r.num_frames,
         "episode_length": {"min": int(lengths.min()), "mean": float(lengths.mean()),
                            "max": int(lengths.max())} if r.num_episodes else None,
         "fps": r.fps,
-        "world_frame": r.info.get("world_frame"),
+        "world_frame": r.info.world_frame,
         "world_frame_fixed_to": _world_frame_fixed_to(r.info),
         "tasks": r.tasks,
         "action_dim": action.get("dim"),
@@ -96,21 +86,21 @@ def describe_store(url: str, storage_options: dict[str, Any] | None = None) -> d
         "cameras": cams,
         "task_embedding": r.has_array(fmt.TASK_EMBEDDING),
         "bytes_stored": safe(r.nbytes_stored),
-        "source": r.info.get("source", {}),
+        "source": r.info.source,
         "damaged": damaged,
     }
 
 
-def _world_frame_fixed_to(info: dict[str, Any]) -> str | None:
+def _world_frame_fixed_to(info: StoreInfo) -> str | None:
     """What the world frame (of every ``cam_from_world`` and ray) is fixed to, where the store says:
     ``"scene"`` for simulator stores whose robot base moved per episode, ``"robot base"`` for other
     simulator stores (robot0_base), else ``None`` (not recorded)."""
-    raw = info.get("source")
-    source: dict[str, Any] = raw if isinstance(raw, dict) else {}
+    raw = info.source
+    source: Mapping[str, Any] = raw if isinstance(raw, Mapping) else {}
     scene = source.get("scene_variation")
     if isinstance(scene, dict) and isinstance(scene.get("world_frame_fixed_to"), str):
         return str(scene["world_frame_fixed_to"])
-    if source.get("simulator") == "robosuite" and info.get("world_frame") == "robot0_base":
+    if source.get("simulator") == "robosuite" and info.world_frame == "robot0_base":
         return "robot base"
     return None
 
@@ -133,7 +123,7 @@ _LENS = {"rational_polynomial": "rational", "equidistant": "fisheye"}  # short n
 
 
 def _calibration(c: dict[str, Any]) -> Text:
-    label = c["calibration_status"]  # fmt.calibration_label: the one wording of info, --json, convert, sheet
+    label = c["calibration_status"]  # CameraMeta.calibration_label: the one wording of info, --json, convert, sheet
     return Text(label, style="yellow" if label.startswith("uncalibrated") else "")
 
 
@@ -244,11 +234,11 @@ def rays(store: str, patch_size: int | None, cameras: list[str] | None, as_json:
     if is_dataset(store, storage_options):
         writable_shards(store, storage_options)  # before opening: the refusal, not the opt-in to read, is the answer
     reader = open_store(store, storage_options)
-    names = cameras or [c for c, v in reader.cameras.items() if v["calibrated"]]
+    names = cameras or [c for c, v in reader.cameras.items() if v.calibrated]
     if not names:
         # Exiting 0 here once looked like success while no ray was written.
-        lacks = ", ".join(f"{c} (" + ", ".join(w for w, has in (("no K", v.get("has_intrinsics")),
-                                                              ("no pose", v.get("has_extrinsics"))) if not has) + ")"
+        lacks = ", ".join(f"{c} (" + ", ".join(w for w, has in (("no K", v.has_intrinsics),
+                                                              ("no pose", v.has_extrinsics)) if not has) + ")"
                           for c, v in reader.cameras.items()) or "none"
         raise StoreError(f"{store}: no camera has both K and a pose, so there are no rays to recompute (cameras: "
                          f"{lacks}); calibrate one first: raydata calibrate ... --store {store} --camera CAM")

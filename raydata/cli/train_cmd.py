@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import logging
+import types
+import typing
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import click
 
-from raydata.cli.common import NAMES, console_err, print_json, storage_options_option
+from raydata.cli.common import NAMES, LazyHelpOption, console_err, print_json, storage_options_option
+
+if TYPE_CHECKING:
+    from raydata.train.config import Flag
 
 
 class EncoderName(click.ParamType):
@@ -26,59 +32,94 @@ class EncoderName(click.ParamType):
         return value
 
 
+def _encoder_help() -> str:
+    from raydata.train.registry import list_encoders
+
+    return f"A registered encoder: {', '.join(list_encoders())} (plugins: docs/train.md) [default: rayvit]."
+
+
 @click.group("train")
 def train_group() -> None:
     """Train policies on raydata stores."""
 
 
+def _click_type(hint: Any, spec: Flag) -> Any:
+    """The click type of a config field's option, from its type hint and :class:`Flag`."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    base = args[0] if typing.get_origin(hint) in (typing.Union, types.UnionType) and len(args) == 1 else hint
+    if spec.kind == "encoder":
+        return EncoderName()
+    if spec.kind == "path":
+        return click.Path(dir_okay=False)
+    if spec.kind == "epochs" or typing.get_origin(base) is list:
+        return NAMES
+    if spec.choices:
+        return click.Choice(list(spec.choices))
+    if spec.minimum is not None:
+        return click.FloatRange(min=spec.minimum) if base is float else click.IntRange(min=int(spec.minimum))
+    return base
+
+
+def _whole_epochs(ctx: click.Context, param: click.Parameter, value: list[str] | None) -> list[int] | None:
+    if value is None:
+        return None
+    try:
+        return [int(e) for e in value]
+    except ValueError:
+        raise click.BadParameter(f"{','.join(value)}: expected whole epochs, e.g. 30,40,50") from None
+
+
+def config_options(command: Any) -> Any:
+    """One click option per config field with a :class:`raydata.train.config.Flag` (the flag's one
+    definition, beside its field); every option defaults to None (or off): unset, the preset's value stays."""
+    from raydata.train.config import flags
+
+    for _section, name, hint, spec in reversed(flags()):
+        option = spec.option or "--" + name.replace("_", "-")
+        dest = spec.dest or name
+        kw: dict[str, Any] = {"help": spec.help or None, "required": spec.required}
+        if hint is bool or (spec.negatable and typing.get_origin(hint) in (typing.Union, types.UnionType)):
+            decls = [f"{option}/--no-{option[2:]}" if spec.negatable else option, dest]
+            kw.update({"default": None} if spec.negatable else {"default": False, "is_flag": True})
+            command = click.option(*decls, **kw)(command)
+            continue
+        kw.update(type=_click_type(hint, spec), metavar=spec.metavar)
+        if not spec.required:  # click counts an explicit default of None as given
+            kw["default"] = None
+        if spec.kind == "epochs":
+            kw["callback"] = _whole_epochs
+        if spec.kind == "encoder":
+            kw.update(cls=LazyHelpOption, help_fn=_encoder_help)
+            del kw["help"]
+        command = click.option(option, dest, **kw)(command)
+    return command
+
+
+def apply_flags(cfg: Any, values: dict[str, Any]) -> None:
+    """Set the config fields whose options were given (``values``: the command's parameters by dest).
+
+    A flag that only turns on counts as given when on; ``clears`` empties its sibling field; a flag
+    whose ``unless`` field's flag is given too is ignored (``--steps`` wins over ``--epochs``).
+    """
+    from raydata.train.config import flags, set_field
+
+    table = flags()
+    # identity, not equality: 0 and 0.0 are given values (--cache-budget 0), only an off flag is not
+    given = {name for _, name, _, spec in table
+             if (v := values.get(spec.dest or name)) is not None and (v is not False or spec.negatable)}
+    for section, name, _hint, spec in table:
+        if name not in given or (spec.unless and spec.unless in given):
+            continue
+        set_field(cfg, f"{section}.{name}", values[spec.dest or name])
+        if spec.clears:
+            setattr(getattr(cfg, section), spec.clears, None)
+
+
 @train_group.command("rayvit")
-@click.option("--store", required=True, help="Store URL (local path or fsspec URL).")
 @click.option("--preset", type=click.Choice(["paper", "tiny"]), default="paper", show_default=True,
               help="paper: the paper's hyper-parameters; tiny: CPU smoke-test sizes.")
-@click.option("--encoder", type=EncoderName(), default=None,
-              help="A registered encoder: rayvit, rayvit-cls, rgb, campose, or a plugin's [default: rayvit].")
-@click.option("--backbone", default=None, help="timm model name [default: vit_small_patch16_dinov3].")
-@click.option("--weights", type=click.Path(dir_okay=False), default=None,
-              help="Backbone state dict (.safetensors/.pt).")
-@click.option("--allow-random-init", is_flag=True, default=False,
-              help="Train without pretrained backbone weights (the paper's scratch ablation).")
-@click.option("--allow-placeholder-language", is_flag=True, default=False,
-              help="Train on placeholder task embeddings instead of CLIP's (see `raydata embed-tasks --clip`).")
-@click.option("--decoder", type=click.Choice(["xlstm-large", "mlstm"]), default=None,
-              help="xLSTM decoder block [default: xlstm-large, the paper's; mlstm: the original block].")
-@click.option("--steps", type=int, default=None, help="Optimiser steps (overrides --epochs).")
-@click.option("--epochs", type=float, default=None, help="Epochs over the store's frames.")
-@click.option("--batch-size", type=int, default=None, help="Global batch per optimiser step.")
-@click.option("--grad-accum", type=int, default=None, help="Micro-batches per optimiser step.")
-@click.option("--lr", type=float, default=None)
-@click.option("--cameras", type=NAMES, default=None, help="Comma-separated cameras [default: all].")
-@click.option("--anchor-camera", default=None, help="Cross-view loss anchor [default: the eye-in-hand camera].")
-@click.option("--cos-weight", type=float, default=None,
-              help="Cross-view cosine loss weight (0 disables) [default: paper preset 0.01, but 0 for rgb (the "
-                   "paper's recipe, not a matched comparison); tiny preset 0 for every encoder].")
-@click.option("--cos-layer", type=int, default=None, help="1-based block for the cosine loss [default: 10].")
-@click.option("--workers", type=int, default=None, help="DataLoader workers.")
-@click.option("--cache", default=None, metavar="auto|off|DIR",
-              help="Decoded frame cache: auto (only when it fits --cache-budget and the free disk), off (decode "
-                   "JPEG/PNG frames from the store in the DataLoader workers), or a folder (always) [default: auto].")
-@click.option("--cache-budget", type=click.FloatRange(min=0), default=None, metavar="GB",
-              help="Largest decoded cache --cache auto builds [default: 32].")
-@click.option("--cache-dir", default=None, help="Where --cache auto puts the decoded cache [default: OUT/cache].")
-@click.option("--augment/--no-augment", default=None, help="Colour jitter.")
-@click.option("--split", "data_split", type=click.Choice(["train", "val"]), default=None,
-              help="Train on one side of the dataset's recorded split (`raydata split DATASET --val 0.1`) [default: "
-                   "all episodes].")
-@click.option("--compile/--no-compile", "compile_", default=None, help="torch.compile the model.")
-@click.option("--bf16/--no-bf16", default=None,
-              help="bfloat16 autocast [default: on CUDA only; --bf16 also on CPU].")
-@click.option("--device", default=None, help="cpu, cuda, cuda:1 [default: cuda when available].")
-@click.option("--seed", type=int, default=None)
-@click.option("--out", default=None, help="Run folder [default: runs/rayvit].")
-@click.option("--log-every", type=int, default=None, help="Steps between metrics rows.")
-@click.option("--ckpt-every", type=int, default=None, help="Steps between checkpoints.")
+@config_options
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoints/last.pt.")
-@click.option("--keep-epochs", type=NAMES, default=None,
-              help="Also keep checkpoints/epoch_NNN.pt at these epochs [default: 30,40,50 (paper), none (tiny)].")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="YAML file of {section: {field: value}} applied on top of the preset.")
 @click.option("--set", "set_items", multiple=True, metavar="SECTION.FIELD=VALUE",
@@ -88,59 +129,27 @@ def train_group() -> None:
 @click.option("--json", "as_json", is_flag=True,
               help="Print JSON: with --dry-run the config and parameter counts, else the run summary (out, step, "
                    "checkpoint, final loss).")
-def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | None, weights: str | None,
-               allow_random_init: bool, allow_placeholder_language: bool, decoder: str | None,
-               steps: int | None, epochs: float | None, batch_size: int | None, grad_accum: int | None,
-               lr: float | None, cameras: list[str] | None, anchor_camera: str | None, cos_weight: float | None,
-               cos_layer: int | None, workers: int | None, cache: str | None, cache_budget: float | None,
-               cache_dir: str | None, augment: bool | None, data_split: str | None,
-               compile_: bool | None, bf16: bool | None, device: str | None, seed: int | None, out: str | None,
-               log_every: int | None, ckpt_every: int | None, resume: bool, keep_epochs: list[str] | None,
-               config_file: str | None, set_items: tuple[str, ...],
-               dry_run: bool, storage_options: dict, as_json: bool) -> None:
+def rayvit_cmd(store: str, preset: str, resume: bool, config_file: str | None, set_items: tuple[str, ...],
+               dry_run: bool, storage_options: dict, as_json: bool, **flag_values: Any) -> None:
     """Train a RayViT / RayViT-cls / RGB encoder with the xLSTM diffusion policy on STORE.
+
+    The options from --encoder to --keep-epochs each set one config field (docs/train.md); --set
+    reaches any field.
 
     Multi-GPU: torchrun --nproc_per_node N $(which raydata) train rayvit --store S ...
     """
     from raydata.train.config import preset as make_preset
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from raydata.train.config import apply_config_file, apply_overrides, set_field
+    from raydata.train.config import apply_config_file, apply_overrides
 
     cfg = make_preset(preset)
     if config_file:
         apply_config_file(cfg, config_file)
-    cfg.data.store = store
     cfg.data.storage_options = storage_options
-    overrides = [
-        (cfg.encoder, "name", encoder), (cfg.encoder, "backbone", backbone), (cfg.encoder, "weights", weights),
-        (cfg.encoder, "anchor_camera", anchor_camera), (cfg.encoder, "cos_weight", cos_weight),
-        (cfg.encoder, "cos_layer", cos_layer), (cfg.optim, "batch_size", batch_size),
-        (cfg.optim, "grad_accum", grad_accum), (cfg.optim, "lr", lr), (cfg.optim, "seed", seed),
-        (cfg.data, "num_workers", workers), (cfg.data, "cache_dir", cache_dir),
-        (cfg.data, "cache", cache), (cfg.data, "cache_budget_gb", cache_budget), (cfg.data, "augment", augment),
-        (cfg.data, "split", data_split),
-        (cfg.run, "compile", compile_), (cfg.run, "bf16", bf16), (cfg.run, "device", device), (cfg.run, "out", out),
-        (cfg.run, "log_every", log_every), (cfg.run, "ckpt_every", ckpt_every), (cfg.policy, "decoder", decoder),
-        (cfg.encoder, "allow_random_init", allow_random_init or None),
-        (cfg.policy, "allow_placeholder_language", allow_placeholder_language or None),
-    ]
-    for section, name, value in overrides:
-        if value is not None:
-            setattr(section, name, value)
-    if backbone is not None and preset == "tiny":
-        cfg.encoder.backbone_kwargs = {}
-    if cameras:
-        cfg.data.cameras = cameras
-    if steps is not None:
-        cfg.optim.steps, cfg.optim.epochs = steps, None
-    elif epochs is not None:
-        cfg.optim.steps, cfg.optim.epochs = None, epochs
-    if keep_epochs is not None:
-        try:
-            set_field(cfg, "run.keep_epochs", [int(e) for e in keep_epochs])
-        except ValueError:
-            raise click.BadParameter(f"{','.join(keep_epochs)}: expected whole epochs, e.g. 30,40,50") from None
+    apply_flags(cfg, {**flag_values, "store": store})
+    if flag_values.get("backbone") is not None and preset == "tiny":
+        cfg.encoder.backbone_kwargs = {}  # the tiny sizes belong to the default backbone
     apply_overrides(cfg, set_items)
     cfg.validate()
 
@@ -155,15 +164,15 @@ def rayvit_cmd(store: str, preset: str, encoder: str | None, backbone: str | Non
         reader = open_store(store, storage_options, split=cfg.data.split)
         check_store(cfg, reader)  # what training would refuse, a dry run refuses too
         model, meta = build_model(cfg, reader)
-        report = {"config": cfg.to_dict(), "parameters": model.param_counts(),
-                  "cameras": meta["cameras"], "anchor_camera": meta["anchor"], "image_size": meta["image_size"],
-                  "backbone_weights": meta["weights_info"]}
+        report: dict = {"config": cfg.to_dict(), "parameters": model.param_counts(), "cameras": list(meta.cameras),
+                        "anchor_camera": meta.anchor, "image_size": list(meta.image_size),
+                        "backbone_weights": meta.weights_info}
         if as_json:
             print_json(report)
         else:
             for k, v in report["parameters"].items():
                 console_err.print(f"{k:>14}: {v / 1e6:8.3f} M")
-            console_err.print(f"backbone weights: {meta['weights_info']}")
+            console_err.print(f"backbone weights: {meta.weights_info}")
         return
 
     from raydata.cli.common import progress_bar

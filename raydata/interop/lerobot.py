@@ -38,6 +38,7 @@ from raydata.jsonutil import plain
 from raydata.optional import require_package
 from raydata.store import StoreReader
 from raydata.store import format as fmt
+from raydata.store.spec import CameraMeta
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -125,17 +126,17 @@ class LeRobotExporter:
         self.state_slices: dict[str, list[int]] = {}
         at = 0
         for key in self.state_keys:
-            dim = int(reader.info["state"][key]["dim"])
+            dim = int(reader.info.state_dims()[key] or 0)
             self.state_slices[key] = [at, at + dim]
             at += dim
         self.state_dim = at
-        self.action_dim = int(reader.info["action"]["dim"])
+        self.action_dim = int(reader.info.action_dim or 0)
         self.sizes: dict[str, tuple[int, int]] = {}
         for cam in self.cameras:
             c = reader.cameras[cam]
-            self.sizes[cam] = vid.even_size(c["height"], c["width"])
-            if self.sizes[cam] != (c["height"], c["width"]):
-                notes.append(f"camera {cam}: {c['width']}x{c['height']} is odd for yuv420p; padded to "
+            self.sizes[cam] = vid.even_size(c.height, c.width)
+            if self.sizes[cam] != (c.height, c.width):
+                notes.append(f"camera {cam}: {c.width}x{c.height} is odd for yuv420p; padded to "
                              f"{self.sizes[cam][1]}x{self.sizes[cam][0]} at the bottom/right (edge pixels repeated, "
                              "K unchanged; raydata import crops it off)")
         tasks_used = sorted({int(reader.episode_task_index[e]) for e in episodes})
@@ -143,15 +144,14 @@ class LeRobotExporter:
         self.task_index = {t: i for i, t in enumerate(tasks_used)}
 
     # -- features --------------------------------------------------------------------------------
-    def _names(self, key: str) -> list[str] | None:
-        names = self.reader.info.get(key, {}).get("names")
-        return list(names) if names else None
+    def _action_names(self) -> list[str] | None:
+        return self.reader.info.action_names or None
 
     def features(self, video_infos: dict[str, dict[str, Any]]) -> dict[str, Any]:
         feats: dict[str, Any] = {}
         info = self.reader.info
         for cam in self.cameras:
-            c = info["cameras"][cam]
+            c = info.cameras[cam]
             h, w = self.sizes[cam]
             feats[IMAGE_PREFIX + cam] = {
                 "dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
@@ -160,17 +160,17 @@ class LeRobotExporter:
         if self.state_dim:
             names = []
             for key in self.state_keys:
-                given = info["state"][key].get("names")
+                given = info.state_names(key) or []
                 dim = self.state_slices[key][1] - self.state_slices[key][0]
                 named = bool(given) and len(given) == dim
                 names += [f"{key}.{n}" for n in given] if named else [f"{key}.{i}" for i in range(dim)]
             feats["observation.state"] = {"dtype": "float32", "shape": [self.state_dim], "names": names}
-        feats["action"] = {"dtype": "float32", "shape": [self.action_dim], "names": self._names("action")}
+        feats["action"] = {"dtype": "float32", "shape": [self.action_dim], "names": self._action_names()}
         for cam in self.cameras:
-            c = info["cameras"][cam]
-            if c.get("has_intrinsics"):
+            c = info.cameras[cam]
+            if c.has_intrinsics:
                 feats[INTRINSICS_PREFIX + cam] = {"dtype": "float32", "shape": [4], "names": INTRINSICS_NAMES}
-            if c.get("has_extrinsics"):
+            if c.has_extrinsics:
                 feats[EXTRINSICS_PREFIX + cam] = {"dtype": "float64", "shape": [7], "names": EXTRINSICS_NAMES}
         feats[TIMESTAMP_NS] = {"dtype": "int64", "shape": [1], "names": None}
         for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
@@ -179,18 +179,18 @@ class LeRobotExporter:
             ft["fps"] = self.fps
         return feats
 
-    def _camera_block(self, cam: str, c: dict[str, Any]) -> dict[str, Any]:
-        dist = c.get("distortion") or {}
+    def _camera_block(self, cam: str, c: CameraMeta) -> dict[str, Any]:
+        # The export's own "raydata.camera" block (docs/interop.md), read back by :class:`LeRobotImport`.
         return {
-            "height": c["height"], "width": c["width"],
-            "intrinsics_feature": INTRINSICS_PREFIX + cam if c.get("has_intrinsics") else None,
-            "extrinsics_feature": EXTRINSICS_PREFIX + cam if c.get("has_extrinsics") else None,
+            "height": c.height, "width": c.width,
+            "intrinsics_feature": INTRINSICS_PREFIX + cam if c.has_intrinsics else None,
+            "extrinsics_feature": EXTRINSICS_PREFIX + cam if c.has_extrinsics else None,
             "extrinsics": "cam_from_world [x, y, z, qx, qy, qz, qw], metres, OpenCV camera axes",
-            "world_frame": self.reader.info.get("world_frame"),
-            "distortion_model": c.get("distortion_model") or dist.get("model") or "none",
-            "distortion_coeffs": list(dist.get("coeffs") or []),
-            "frame_id": c.get("frame_id"), "mount": c.get("mount"), "calibration": c.get("calibration") or {},
-            "patch_size": c.get("patch_size"),
+            "world_frame": self.reader.info.world_frame,
+            "distortion_model": c.distortion.model if c.distortion else "none",
+            "distortion_coeffs": list(c.distortion.coeffs) if c.distortion else [],
+            "frame_id": c.frame_id, "mount": c.mount, "calibration": dict(c.calibration),
+            "patch_size": c.patch_size,
         }
 
     # -- writing ---------------------------------------------------------------------------------
@@ -220,7 +220,7 @@ class LeRobotExporter:
         agg = {k: lstats.aggregate([s[k] for s in st.stats]) for k in st.stats[0]}
         (self.out / STATS_PATH).write_text(json.dumps(lstats.jsonable(agg), indent=2))
         info = {
-            "codebase_version": CODEBASE_VERSION, "robot_type": self.reader.info.get("source", {}).get("robot"),
+            "codebase_version": CODEBASE_VERSION, "robot_type": self.reader.info.source.get("robot"),
             "total_episodes": len(self.selected), "total_frames": index, "total_tasks": len(self.tasks),
             "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILES_SIZE_MB,
             "video_files_size_in_mb": VIDEO_FILES_SIZE_MB, "fps": self.fps,
@@ -256,7 +256,7 @@ class LeRobotExporter:
         cols["action"] = np.asarray(r.lowdim(fmt.ACTION)[start:stop], dtype=np.float32)
         for cam in self.cameras:
             c = r.cameras[cam]
-            if c.get("has_intrinsics"):
+            if c.has_intrinsics:
                 K = r.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop]
                 fxfycxcy = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], 1)
                 cols[INTRINSICS_PREFIX + cam] = fxfycxcy.astype(np.float32)
@@ -264,7 +264,7 @@ class LeRobotExporter:
                 if skew > 0:
                     self.notes.append(f"camera {cam}: K has skew {skew:g} px, which [fx, fy, cx, cy] cannot hold "
                                       "(dropped)")
-            if c.get("has_extrinsics"):
+            if c.has_extrinsics:
                 xyz, quat = xyz_quat_from_transform(r.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop])
                 cols[EXTRINSICS_PREFIX + cam] = np.concatenate([xyz, quat], axis=1)
         cols[TIMESTAMP_NS] = np.asarray(r.lowdim(fmt.TIMESTAMP)[start:stop], dtype=np.int64)
@@ -381,12 +381,12 @@ class LeRobotExporter:
         doc = {
             "raydata_export": 1,
             "store": self.reader.url,
-            "attrs": self.reader.info,
+            "attrs": self.reader.info.to_attrs(),
             "episodes": self.selected,
             "state_slices": self.state_slices,
             "timestamp_ns_feature": TIMESTAMP_NS,
-            "cameras": {cam: {"video_feature": IMAGE_PREFIX + cam, "stored_height": self.reader.cameras[cam]["height"],
-                              "stored_width": self.reader.cameras[cam]["width"]} for cam in self.cameras},
+            "cameras": {cam: {"video_feature": IMAGE_PREFIX + cam, "stored_height": self.reader.cameras[cam].height,
+                              "stored_width": self.reader.cameras[cam].width} for cam in self.cameras},
             "notes": self.notes,
         }
         (self.out / RAYDATA_PATH).write_text(json.dumps(plain(doc), indent=2))

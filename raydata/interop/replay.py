@@ -53,9 +53,9 @@ def _episode_arrays(reader: StoreReader, e: int) -> tuple[dict[str, np.ndarray],
     images: dict[str, Any] = {}
     for cam, c in reader.cameras.items():
         images[f"{cam}_image"] = fmt.camera_array(cam, "rgb")
-        if c.get("has_intrinsics"):
+        if c.has_intrinsics:
             low[f"{cam}_intrinsics"] = np.asarray(reader.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop])
-        if c.get("has_extrinsics"):
+        if c.has_extrinsics:
             pose = reader.lowdim(fmt.camera_array(cam, "cam_from_world"))
             low[f"{cam}_cam_from_world"] = np.asarray(pose[start:stop])
     clash = set(low) & set(images)
@@ -119,13 +119,13 @@ def export_robomimic(url: str | os.PathLike[str], out: str | os.PathLike[str], *
                 if on_progress is not None:
                     on_progress(total, None)
             data.attrs["total"] = total
-            source = reader.info.get("source") or {}
+            source = reader.info.source
             # robomimic builds its rollout env from env_args (type 1 = robosuite): name the task of a
             # robosuite-made store so that works; other stores get a placeholder name.
             robosuite_task = source.get("task") if source.get("simulator") == "robosuite" else None
             env_name = source.get("env_name") or robosuite_task
             data.attrs["env_args"] = json.dumps({"env_name": env_name or "raydata", "type": 1, "env_kwargs": {}})
-            data.attrs["raydata"] = json.dumps(plain(reader.info))
+            data.attrs["raydata"] = json.dumps(plain(reader.info.to_attrs()))
             f.create_group("mask").create_dataset("train", data=np.array(names, dtype="S"))
         os.replace(tmp, out)
     except BaseException as exc:
@@ -178,7 +178,7 @@ def export_diffusion_policy(url: str | os.PathLike[str], out: str | os.PathLike[
                 on_progress(at, N)
         meta.create_array("episode_ends", data=np.cumsum(lengths).astype(np.int64), chunks=(max(len(lengths), 1),),
                           compressors=None)
-        root.attrs["raydata"] = plain(reader.info)
+        root.attrs["raydata"] = plain(reader.info.to_attrs())
         if out.exists():
             out.rmdir()
         os.replace(tmp, out)

@@ -48,8 +48,7 @@ EE_AXIS_M = 0.05  # end-effector axes arrows, metres
 AXIS_COLORS = [[230, 40, 40], [40, 200, 40], [40, 90, 230]]
 
 
-def _names(reader: StoreReader, section: dict[str, Any], dim: int) -> list[str]:
-    names = section.get("names")
+def _names(names: list[str] | None, dim: int) -> list[str]:
     return [str(n) for n in names] if names and len(names) == dim else [str(i) for i in range(dim)]
 
 
@@ -95,7 +94,7 @@ def _write_rrd(url: str | os.PathLike[str], out: Path, tmp: Path, episode: int,
     rec = rr.RecordingStream("raydata", recording_id=f"{Path(reader.url).name}#episode_{episode}")
     rec.save(str(tmp))
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    world_frame = str(reader.info.get("world_frame") or "world")
+    world_frame = str(reader.info.world_frame or "world")
     rec.log("world", rr.AnyValues(world_frame=world_frame), static=True)
     rec.log("world/axes", rr.Arrows3D(origins=np.zeros((3, 3)), vectors=np.eye(3) * AXIS_M, colors=AXIS_COLORS,
                                       labels=[f"{world_frame} {a}" for a in "xyz"]), static=True)
@@ -104,49 +103,23 @@ def _write_rrd(url: str | os.PathLike[str], out: Path, tmp: Path, episode: int,
     frame_col = rr.TimeColumn("frame", sequence=np.arange(n))
     time_col = rr.TimeColumn("time", duration=seconds)
     action = reader.lowdim(fmt.ACTION)[start:stop]
-    action_names = _names(reader, reader.info.get("action", {}), action.shape[1])
+    action_names = _names(reader.info.action_names, action.shape[1])
     series = {f"action/{_entity(nm)}": action[:, i] for i, nm in enumerate(action_names)}
     for key in reader.state_keys:
         values = reader.lowdim(fmt.state_array(key))[start:stop]
-        for i, nm in enumerate(_names(reader, reader.info["state"][key], values.shape[1])):
+        for i, nm in enumerate(_names(reader.info.state_names(key), values.shape[1])):
             series[f"state/{_entity(key)}/{_entity(nm)}"] = values[:, i]
     for path, values in series.items():
         rec.send_columns(path, indexes=[frame_col, time_col],
                          columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
     end_effector = _log_end_effector(rec, rr, reader, start, stop, [frame_col, time_col])
-    cams = {}
-    for cam, c in reader.cameras.items():
-        base = f"world/cameras/{_entity(cam)}"
-        cams[cam] = base
-        calibration = c.get("calibration") or {}
-        facts = {"frame_id": c.get("frame_id"), "mount": c.get("mount"),
-                 "intrinsics_source": calibration.get("intrinsics"), "extrinsics_source": calibration.get("extrinsics")}
-        known: dict[str, Any] = {k: str(v) for k, v in facts.items() if v}
-        if known:
-            rec.log(base, rr.AnyValues(drop_untyped_nones=True, **known), static=True)
-        if c.get("has_extrinsics"):
-            poses = reader.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop]
-            rec.send_columns(base, indexes=[frame_col, time_col], columns=rr.Transform3D.columns(
-                translation=poses[:, :3, 3], mat3x3=poses[:, :3, :3],
-                relation=[rr.TransformRelation.ChildFromParent] * n))
-        if c.get("has_intrinsics"):
-            K = reader.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop]
-            static = bool(np.all(K[0] == K))
-            if static:
-                rec.log(f"{base}/image", rr.Pinhole(image_from_camera=K[0], resolution=[c["width"], c["height"]],
-                                                    camera_xyz=rr.ViewCoordinates.RDF), static=True)
-            else:
-                for i in range(n):
-                    rec.set_time("frame", sequence=i)
-                    rec.set_time("time", duration=float(seconds[i]))
-                    rec.log(f"{base}/image", rr.Pinhole(image_from_camera=K[i], resolution=[c["width"], c["height"]],
-                                                        camera_xyz=rr.ViewCoordinates.RDF))
+    cams = _log_cameras(rec, rr, reader, (start, stop), [frame_col, time_col], seconds)
     done = 0
     for a in range(start, stop, BLOCK):
         b = min(a + BLOCK, stop)
         for cam, c in reader.cameras.items():
             rgb = reader.read(fmt.camera_array(cam, "rgb"), a, b)
-            rays = reader.rays(cam, a, b) if c.get("calibrated") else None
+            rays = reader.rays(cam, a, b) if c.calibrated else None
             for i in range(b - a):
                 f = a - start + i
                 rec.set_time("frame", sequence=f)
@@ -164,10 +137,45 @@ def _write_rrd(url: str | os.PathLike[str], out: Path, tmp: Path, episode: int,
             "series": sorted(series), "world_frame": world_frame, "end_effector": end_effector}
 
 
+def _log_cameras(rec: Any, rr: Any, reader: StoreReader, span: tuple[int, int], indexes: list[Any],
+                 seconds: np.ndarray) -> dict[str, str]:
+    """Each camera's facts, poses and pinhole over frames ``span``; returns its entity path by name."""
+    start, stop = span
+    n = stop - start
+    cams = {}
+    for cam, c in reader.cameras.items():
+        base = f"world/cameras/{_entity(cam)}"
+        cams[cam] = base
+        calibration = c.calibration
+        facts = {"frame_id": c.frame_id, "mount": c.mount,
+                 "intrinsics_source": calibration.get("intrinsics"), "extrinsics_source": calibration.get("extrinsics")}
+        known: dict[str, Any] = {k: str(v) for k, v in facts.items() if v}
+        if known:
+            rec.log(base, rr.AnyValues(drop_untyped_nones=True, **known), static=True)
+        if c.has_extrinsics:
+            poses = reader.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop]
+            rec.send_columns(base, indexes=indexes, columns=rr.Transform3D.columns(
+                translation=poses[:, :3, 3], mat3x3=poses[:, :3, :3],
+                relation=[rr.TransformRelation.ChildFromParent] * n))
+        if c.has_intrinsics:
+            K = reader.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop]
+            static = bool(np.all(K[0] == K))
+            if static:
+                rec.log(f"{base}/image", rr.Pinhole(image_from_camera=K[0], resolution=[c.width, c.height],
+                                                    camera_xyz=rr.ViewCoordinates.RDF), static=True)
+            else:
+                for i in range(n):
+                    rec.set_time("frame", sequence=i)
+                    rec.set_time("time", duration=float(seconds[i]))
+                    rec.log(f"{base}/image", rr.Pinhole(image_from_camera=K[i], resolution=[c.width, c.height],
+                                                        camera_xyz=rr.ViewCoordinates.RDF))
+    return cams
+
+
 def _log_end_effector(rec: Any, rr: Any, reader: StoreReader, start: int, stop: int, indexes: list[Any]) -> str | None:
     """The end effector, as far as the state names say: its pose (a Transform3D with axes), else its
     position (points); returns what was logged, or ``None`` when the store names neither."""
-    dims = {k: int(v.get("dim", 0)) for k, v in reader.info.get("state", {}).items()}
+    dims = {k: int(v or 0) for k, v in reader.info.state_dims().items()}
     keys = eef_pose_keys(dims)
     if keys is not None:
         state = {k: reader.lowdim(fmt.state_array(k))[start:stop] for k in keys}

@@ -70,12 +70,17 @@ class PickPlaceExpert:
         return action, float(np.linalg.norm(target - eef))
 
     def __call__(self, obs: dict[str, Any]) -> np.ndarray:
-        plan = self.plan
         if self.target_rot is None:
             self.target_rot = self._target_rotation(obs)
-        obj = np.asarray(obs[plan.object_key])
-        grasp = obj + [0.0, 0.0, plan.grasp_dz]
+        grasp = np.asarray(obs[self.plan.object_key]) + [0.0, 0.0, self.plan.grasp_dz]
         self.timer += 1
+        if self.phase in ("approach", "descend", "grasp", "lift"):
+            return self._pick(obs, grasp)
+        return self._place(obs)
+
+    def _pick(self, obs: dict[str, Any], grasp: np.ndarray) -> np.ndarray:
+        """The action of the phases up to holding the object lifted: approach, descend, grasp, lift."""
+        plan = self.plan
         if self.phase == "approach":
             action, err = self._move(obs, grasp + [0.0, 0.0, 0.08], OPEN)
             if err < 0.012:
@@ -88,29 +93,32 @@ class PickPlaceExpert:
             action, _ = self._move(obs, grasp, CLOSE)
             if self.timer >= 8:
                 self.phase, self.timer, self.grasp_at = "lift", 0, np.asarray(obs["robot0_eef_pos"]).copy()
-        elif self.phase == "lift":
+        else:
             assert self.grasp_at is not None  # set on leaving "grasp"
             above = self.grasp_at + [0.0, 0.0, plan.lift_height]
             action, err = self._move(obs, above, CLOSE)
             if err < 0.02 and (plan.place_key is not None or plan.place_target is not None):
                 self.phase, self.timer = "carry", 0
+        return action
+
+    def _place(self, obs: dict[str, Any]) -> np.ndarray:
+        """The action of the phases that put the object down: carry, lower, release, retreat."""
+        plan = self.plan
+        place = np.asarray(obs[plan.place_key]) if plan.place_key else np.asarray(plan.place_target)
+        carry = place + [0.0, 0.0, max(plan.lift_height, plan.release_dz + 0.05)]
+        if self.phase == "carry":
+            assert self.grasp_at is not None  # set on leaving "grasp"
+            action, _ = self._move(obs, np.array([carry[0], carry[1], self.grasp_at[2] + plan.lift_height]), CLOSE)
+            if np.linalg.norm((carry - obs["robot0_eef_pos"])[:2]) < plan.place_tol:
+                self.phase, self.timer = "lower", 0
+        elif self.phase == "lower":
+            action, err = self._move(obs, place + [0.0, 0.0, plan.release_dz], CLOSE)
+            if err < 0.008 or self.timer > 40:
+                self.phase, self.timer = "release", 0
+        elif self.phase == "release":
+            action, _ = self._move(obs, place + [0.0, 0.0, plan.release_dz], OPEN)
+            if self.timer >= 6:
+                self.phase, self.timer = "retreat", 0
         else:
-            place = np.asarray(obs[plan.place_key]) if plan.place_key else np.asarray(plan.place_target)
-            carry = place + [0.0, 0.0, max(plan.lift_height, plan.release_dz + 0.05)]
-            if self.phase == "carry":
-                assert self.grasp_at is not None  # set on leaving "grasp"
-                action, err = self._move(obs, np.array([carry[0], carry[1], self.grasp_at[2] + plan.lift_height]),
-                                         CLOSE)
-                if np.linalg.norm((carry - obs["robot0_eef_pos"])[:2]) < plan.place_tol:
-                    self.phase, self.timer = "lower", 0
-            elif self.phase == "lower":
-                action, err = self._move(obs, place + [0.0, 0.0, plan.release_dz], CLOSE)
-                if err < 0.008 or self.timer > 40:
-                    self.phase, self.timer = "release", 0
-            elif self.phase == "release":
-                action, _ = self._move(obs, place + [0.0, 0.0, plan.release_dz], OPEN)
-                if self.timer >= 6:
-                    self.phase, self.timer = "retreat", 0
-            else:
-                action, _ = self._move(obs, place + [0.0, 0.0, plan.release_dz + 0.1], OPEN)
+            action, _ = self._move(obs, place + [0.0, 0.0, plan.release_dz + 0.1], OPEN)
         return action

@@ -1,21 +1,71 @@
 """Simulator settings that the CLI and the converters name without importing MuJoCo.
 
 Camera perturbation ranges, one drawn perturbation, the seeded request a Variant conversion carries,
-and the render qualities. :mod:`raydata.sim.perturb` applies them to a model; this module holds
-only plain frozen values, so they pickle into worker processes and a core install can import them.
+the render qualities and size, and the store output of a collection. :mod:`raydata.sim.perturb`
+applies them to a model; this module holds only plain frozen values, so they pickle into worker
+processes and a core install can import them.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from raydata.sim.errors import SimError
 
+if TYPE_CHECKING:
+    from raydata.store.output import StoreOutput
+
 #: ``CameraRig`` qualities: "fast" skips multisampling, shadows and reflections; "full" keeps the model's.
 RENDER_QUALITIES = ("fast", "full")
+#: ``(height, width)`` a simulator renders at when no size is asked for (collection, demo, HDF5 replay).
+DEFAULT_RENDER_SIZE = (128, 128)
+
+
+def collection_output(output: StoreOutput | None, cameras: Sequence[str], *,
+                      size: tuple[int, int] = DEFAULT_RENDER_SIZE, patch_size: int | None = None,
+                      image_codec: str | None = None, jpeg_quality: int | None = None,
+                      avif_quality: int | None = None) -> StoreOutput:
+    """The store output of a simulator collection, checked before the simulator loads.
+
+    Args:
+        output: the spec; without a size it renders at :data:`DEFAULT_RENDER_SIZE`.
+        cameras: the cameras rendered: a codec override for another one is refused (a typo would
+            silently keep the default codec).
+        size, patch_size, image_codec, jpeg_quality, avif_quality: the keywords older callers
+            give instead of ``output`` (``None`` or :data:`DEFAULT_RENDER_SIZE`: the spec's default).
+
+    Returns:
+        The :class:`raydata.store.output.StoreOutput`, with a size.
+
+    Raises:
+        SimError: an image size the patches do not tile, both forms given, a codec for a camera not rendered.
+        StoreInputError: an unknown codec or a quality out of range.
+    """
+    from raydata.imageops import size_problem
+    from raydata.store.output import DEFAULT_PATCH_SIZE, StoreOutput
+
+    size = tuple(size) if isinstance(size, list) else size  # JSON-ish callers
+    spelled: dict[str, Any] = {k: v for k, v in (("patch_size", patch_size), ("image_codec", image_codec),
+                                 ("jpeg_quality", jpeg_quality), ("avif_quality", avif_quality)) if v is not None}
+    if output is not None and (spelled or size != DEFAULT_RENDER_SIZE):
+        raise SimError("give the store output as output= or as size/patch_size/codec keywords, not both")
+    if output is not None:
+        size = output.size or DEFAULT_RENDER_SIZE
+    patch = output.patch_size if output is not None else DEFAULT_PATCH_SIZE if patch_size is None else patch_size
+    # (a patch size that is no positive integer is StoreOutput's to refuse)
+    problem = size_problem(size, patch if isinstance(patch, int) and patch > 0 else None)
+    if problem:  # a SimError, as collections always raised: before the codec is checked
+        raise SimError(problem)
+    output = StoreOutput(size=size, **spelled) if output is None else replace(output, size=size)
+    unknown = output.unknown_cameras(tuple(cameras))
+    if unknown:
+        raise SimError(f"--camera-codec {unknown[0]}: not one of the cameras rendered ({', '.join(cameras)})")
+    return output
 
 
 @dataclass(frozen=True)

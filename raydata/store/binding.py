@@ -56,12 +56,11 @@ _CHUNK_KEY = re.compile(r"(data/.+)/(c(?:/\d+)+)")
 
 
 def new_binding() -> dict[str, str]:
-    """The ``attrs["raydata"]["binding"]`` of a new store."""
+    """The binding record of a new store (:attr:`raydata.store.spec.StoreInfo.binding`)."""
     return {"scheme": SCHEME, "store_id": uuid.uuid4().hex}
 
 
-def _store_id(info: dict[str, Any]) -> str | None:
-    record = info.get("binding")
+def _store_id(record: object) -> str | None:
     if isinstance(record, dict) and record.get("scheme") == SCHEME and isinstance(record.get("store_id"), str):
         return str(record["store_id"])
     return None
@@ -177,12 +176,12 @@ class _RecordingStore(WrapperStore[Store]):
         self.recorder.forget(prefix)
 
 
-def bind(root: zarr.Group, info: dict[str, Any], *, created: bool = False) -> zarr.Group:
+def bind(root: zarr.Group, record: object, *, created: bool = False) -> zarr.Group:
     """``root`` reopened on a store that records every chunk written below it, for a store whose
-    ``info`` (``attrs["raydata"]``) has a binding; ``root`` itself for a store without one (written
-    before bindings: it stays unbound, since its earlier chunks were never recorded). ``created``:
-    the caller just created the store, so it has no records yet."""
-    store_id = _store_id(info)
+    binding ``record`` (:attr:`raydata.store.spec.StoreInfo.binding`) is one; ``root`` itself for a
+    store without one (written before bindings: it stays unbound, since its earlier chunks were never
+    recorded). ``created``: the caller just created the store, so it has no records yet."""
+    store_id = _store_id(record)
     if store_id is None or isinstance(root.store, _RecordingStore):
         return root
     path = root.store_path.path
@@ -249,38 +248,30 @@ class Finding(NamedTuple):
     message: str
 
 
-def check(root: zarr.Group, info: dict[str, Any], arrays: dict[str, zarr.Array[Any]], keys: set[str], frames: int,
-          *, units: dict[str, list[int]] | None = None, scans: dict[str, integrity.ArrayScan] | None = None,
-          max_lines: int = 10) -> Iterator[Finding]:
-    """Compare the stored bytes of every committed chunk under ``data/`` with its binding record.
+# A chunk to check: array path, position along axis 0, chunk key relative to the array.
+_Todo = tuple[str, int, str]
 
-    Args:
-        arrays: the store's arrays by path (relative to ``root``); only ``data/`` ones are bound.
-        keys: the store's listing; chunks absent from it are the storage scan's to report.
-        frames: the committed frames.
-        units: stored objects (along axis 0) to read per array (``--quick``); all where not given.
-        scans: the storage scan's results: chunks holding frames it reported are not reported again.
-    """
-    record = info.get("binding")
+
+def _unbound(record: object) -> Finding:
+    """Why a store whose ``record`` gives no store id of :data:`SCHEME` has its chunks unchecked."""
     if record is None:
-        yield Finding("warning", "store", None,
-                      "chunks are not bound to their array and position (written before raydata recorded bindings): "
-                      "a chunk swapped between arrays or copied from another store would pass")
-        return
-    store_id = _store_id(info)
-    if store_id is None:
-        scheme = record.get("scheme") if isinstance(record, dict) else None
-        if isinstance(scheme, str) and scheme != SCHEME and isinstance(record.get("store_id"), str):
-            yield Finding("warning", "attrs binding", None,
-                          f"scheme {scheme!r} is unknown to this raydata ({SCHEME}); chunk bindings not checked")
-        else:
-            yield Finding("error", "attrs binding", None,
-                          f"is {json.dumps(record)[:80]}, not {{'scheme': '{SCHEME}', 'store_id': '...'}}")
-        return
-    store = root.store
-    prefix = f"{root.store_path.path}/" if root.store_path.path else ""
-    proto = default_buffer_prototype()
-    todo: list[tuple[str, int, str]] = []  # array path, position, chunk key relative to the array
+        return Finding("warning", "store", None,
+                       "chunks are not bound to their array and position (written before raydata recorded bindings): "
+                       "a chunk swapped between arrays or copied from another store would pass")
+    scheme = record.get("scheme") if isinstance(record, dict) else None
+    if isinstance(record, dict) and isinstance(scheme, str) and scheme != SCHEME and isinstance(
+            record.get("store_id"), str):
+        return Finding("warning", "attrs binding", None,
+                       f"scheme {scheme!r} is unknown to this raydata ({SCHEME}); chunk bindings not checked")
+    return Finding("error", "attrs binding", None,
+                   f"is {json.dumps(record)[:80]}, not {{'scheme': '{SCHEME}', 'store_id': '...'}}")
+
+
+def _chunks_to_check(arrays: dict[str, zarr.Array[Any]], keys: set[str], frames: int,
+                     units: dict[str, list[int]] | None,
+                     scans: dict[str, integrity.ArrayScan] | None) -> list[_Todo]:
+    """The listed chunks of the committed frames of every ``data/`` array, less those the scan found damaged."""
+    todo: list[_Todo] = []
     for path in sorted(p for p in arrays if p.startswith("data/")):
         array = arrays[path]
         length = min(array.shape[0], frames)
@@ -295,8 +286,15 @@ def check(root: zarr.Group, info: dict[str, Any], arrays: dict[str, zarr.Array[A
             for key in _chunk_keys(array, u):
                 if key in keys:
                     todo.append((path, u, key[len(array.store_path.path) + 1:]))
+    return todo
 
-    record_files = sorted({(path, u // BLOCK) for path, u, _ in todo})
+
+def _read_all(root: zarr.Group, store_id: str, todo: list[_Todo],
+              record_files: list[tuple[str, int]]) -> tuple[list[Buffer | None], list[str | None]]:
+    """The raw record files and the digest of every chunk of ``todo`` (None where it is gone), read concurrently."""
+    store = root.store
+    prefix = f"{root.store_path.path}/" if root.store_path.path else ""
+    proto = default_buffer_prototype()
 
     async def read_all() -> tuple[list[Buffer | None], list[str | None]]:
         limit = asyncio.Semaphore(READS_IN_FLIGHT)
@@ -311,14 +309,25 @@ def check(root: zarr.Group, info: dict[str, Any], arrays: dict[str, zarr.Array[A
         digests = await asyncio.gather(*(one(p, c) for p, _, c in todo))
         return list(tables), list(digests)
 
-    raw_tables, digests = sync(read_all())
+    return sync(read_all())
+
+
+def _parse_tables(record_files: list[tuple[str, int]], raw_tables: list[Buffer | None],
+                  lines: dict[str, list[Finding]]) -> dict[tuple[str, int], dict[str, str] | None]:
+    """The record tables by (array path, block); an unparsable file is None and a line in ``lines``."""
     tables: dict[tuple[str, int], dict[str, str] | None] = {}
-    lines: dict[str, list[Finding]] = {}
     for (path, block), raw in zip(record_files, raw_tables, strict=True):
         tables[(path, block)] = parsed = _parse_records(raw.to_bytes()) if raw is not None else {}
         if parsed is None:
             lines.setdefault(path, []).append(Finding("error", path, None, f"{DIR}/{block}.json is not a binding "
                                                       "record file; the chunks it covers are unchecked"))
+    return tables
+
+
+def _compare(arrays: dict[str, zarr.Array[Any]], frames: int, todo: list[_Todo], digests: list[str | None],
+             tables: dict[tuple[str, int], dict[str, str] | None], lines: dict[str, list[Finding]]) -> list[str]:
+    """Add a line to ``lines`` for every chunk whose digest is not its record; returns the partly
+    committed last chunks that differ (rewritten by a write that never committed), not errors."""
     interrupted: list[str] = []
     for (path, u, chunk), found in zip(todo, digests, strict=True):
         table = tables[(path, u // BLOCK)]
@@ -337,6 +346,11 @@ def check(root: zarr.Group, info: dict[str, Any], arrays: dict[str, zarr.Array[A
                f"chunk {chunk} was not written at this array and position by this store's writer (swapped with "
                "another array's or frame range's chunk, or copied from another store)")
         lines.setdefault(path, []).append(Finding("error", path, span, why))
+    return interrupted
+
+
+def _report(lines: dict[str, list[Finding]], interrupted: list[str], max_lines: int) -> Iterator[Finding]:
+    """At most ``max_lines`` lines per array, then one warning for every interrupted last chunk."""
     for path, found_lines in lines.items():
         yield from found_lines[:max_lines]
         if len(found_lines) > max_lines:
@@ -347,3 +361,29 @@ def check(root: zarr.Group, info: dict[str, Any], arrays: dict[str, zarr.Array[A
                       f"{len(interrupted)} partly committed last chunks differ from their binding records, rewritten "
                       f"by an interrupted write (the next writer records them again): {', '.join(interrupted[:3])}"
                       + (", ..." if len(interrupted) > 3 else ""))
+
+
+def check(root: zarr.Group, record: object, arrays: dict[str, zarr.Array[Any]], keys: set[str], frames: int,
+          *, units: dict[str, list[int]] | None = None, scans: dict[str, integrity.ArrayScan] | None = None,
+          max_lines: int = 10) -> Iterator[Finding]:
+    """Compare the stored bytes of every committed chunk under ``data/`` with its binding record.
+
+    Args:
+        record: the store's binding record (:attr:`raydata.store.spec.StoreInfo.binding`), None if unbound.
+        arrays: the store's arrays by path (relative to ``root``); only ``data/`` ones are bound.
+        keys: the store's listing; chunks absent from it are the storage scan's to report.
+        frames: the committed frames.
+        units: stored objects (along axis 0) to read per array (``--quick``); all where not given.
+        scans: the storage scan's results: chunks holding frames it reported are not reported again.
+    """
+    store_id = None if record is None else _store_id(record)
+    if store_id is None:
+        yield _unbound(record)
+        return
+    todo = _chunks_to_check(arrays, keys, frames, units, scans)
+    record_files = sorted({(path, u // BLOCK) for path, u, _ in todo})
+    raw_tables, digests = _read_all(root, store_id, todo, record_files)
+    lines: dict[str, list[Finding]] = {}
+    tables = _parse_tables(record_files, raw_tables, lines)
+    interrupted = _compare(arrays, frames, todo, digests, tables, lines)
+    yield from _report(lines, interrupted, max_lines)

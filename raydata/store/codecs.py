@@ -11,9 +11,13 @@ chunk's array-to-bytes codec is one of
 - zarr's own ``bytes`` codec followed by Blosc lz4 (``raw``: the exact pixels, today's default for
   non-camera sources).
 
+These four are the built-in rows (:data:`BUILTIN_CODECS`) of the image codec table,
+:mod:`raydata.store.codec_registry`, where another codec (a subclass of :class:`ImageCodec`) is added
+at run time or by another package's ``raydata.image_codecs`` entry point.
+
 Importing this module registers the image codecs with zarr, and raydata's package metadata declares
 them as ``zarr.codecs`` entry points, so plain ``zarr.open`` reads the arrays wherever raydata is
-installed. docs/format.md shows how to read them without raydata.
+installed. docs/format.md shows how to read them without raydata, and how to add a codec.
 
 :class:`FrameBatchReader` reads a sorted batch of frames of one sharded array with one index read
 per shard and one ranged read per frame, and decodes each frame straight into the caller's buffer:
@@ -27,7 +31,7 @@ import contextlib
 import os
 import struct
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import zarr
@@ -38,14 +42,19 @@ from zarr.core.common import JSON, parse_named_configuration
 
 from raydata.errors import StoreError, StoreInputError
 from raydata.limits import MAX_CHUNK_BYTES_ENV, max_chunk_bytes
+from raydata.store.codec_registry import (
+    ImageCodecOptions,
+    ImageCodecSpec,
+    image_codec_spec,
+    register_image_codec,
+    spec_of_codec,
+)
 
 if TYPE_CHECKING:
     from typing import Self
 
     from zarr.core.array_spec import ArraySpec
 
-#: ``--image-codec`` choices: the store codec of camera ``rgb`` arrays.
-IMAGE_CODECS = ("jpeg", "png", "avif", "raw")
 #: JPEG quality default: 256x256 corpus camera frames at q90 are 14x smaller than their pixels at
 #: 43 dB PSNR (docs/format.md); q85 saves 20 % more bytes for 1.4 dB.
 DEFAULT_JPEG_QUALITY = 90
@@ -55,20 +64,27 @@ PNG_CODEC = "raydata.png"
 _SUBSAMPLINGS = ("444", "422", "420")
 
 
-def check_image_codec(codec: str, quality: int | None = None, where: str = "") -> tuple[str, int]:
-    """``(codec, jpeg quality)`` validated, or one :class:`StoreInputError` line naming the problem.
-
-    Writers call it before any work: ``avif`` without its package raises :class:`MissingDependencyError` here.
-    """
-    prefix = f"{where}: " if where else ""
-    if codec not in IMAGE_CODECS:
-        raise StoreInputError(f"{prefix}unknown image codec {codec!r}; expected one of {', '.join(IMAGE_CODECS)}")
+def check_jpeg_quality(quality: int | None, where: str = "") -> int:
+    """JPEG quality (1..100, None: the default) validated, or one :class:`StoreInputError` line."""
     q = DEFAULT_JPEG_QUALITY if quality is None else quality
     if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or not 1 <= q <= 100:
+        prefix = f"{where}: " if where else ""
         raise StoreInputError(f"{prefix}JPEG quality must be an integer in 1..100, got {quality!r}")
-    if codec == "avif":
-        require_avif()
-    return codec, int(q)
+    return int(q)
+
+
+def check_image_codec(codec: str, quality: int | None = None, where: str = "",
+                      avif_quality: int | None = None) -> tuple[str, int]:
+    """``(codec, jpeg quality)`` validated, or one :class:`StoreInputError` line naming the problem.
+
+    ``codec`` is any name of the codec table (:func:`raydata.store.codec_registry.image_codec_names`);
+    ``--jpeg-quality`` exists whatever the codec, so its value is checked for every codec. Writers call
+    it before any work: ``avif`` without its package raises :class:`MissingDependencyError` here.
+    """
+    spec = image_codec_spec(codec, where)
+    q = check_jpeg_quality(quality, where)
+    spec.check(ImageCodecOptions(jpeg_quality=q, avif_quality=avif_quality), where)
+    return codec, q
 
 
 def _simplejpeg() -> Any:
@@ -206,8 +222,13 @@ class BoundedZstdCodec(ZstdCodec):
         return await super()._decode_single(chunk_bytes, chunk_spec)
 
 
-class _ImageCodec(ArrayBytesCodec):
-    """One uint8 frame per chunk <-> one image file."""
+class ImageCodec(ArrayBytesCodec):
+    """One uint8 frame per chunk <-> one image file: the base of every codec of the image codec table.
+
+    A subclass names its zarr codec (``codec_name``, e.g. ``"raydata.png"``), implements
+    :meth:`encode_frame`, :meth:`decode_into` and ``to_dict``, and is a frozen dataclass of its
+    configuration (``from_dict`` passes the configuration to ``__init__``).
+    """
 
     is_fixed_size = False
     codec_name = ""
@@ -249,7 +270,7 @@ class _ImageCodec(ArrayBytesCodec):
 
 
 @dataclass(frozen=True)
-class JpegCodec(_ImageCodec):
+class JpegCodec(ImageCodec):
     """``raydata.jpeg``: each chunk is one baseline JPEG file (RGB, or grey for C = 1)."""
 
     quality: int = DEFAULT_JPEG_QUALITY
@@ -257,7 +278,7 @@ class JpegCodec(_ImageCodec):
     codec_name = JPEG_CODEC
 
     def __init__(self, *, quality: int = DEFAULT_JPEG_QUALITY, subsampling: str = "444") -> None:
-        check_image_codec("jpeg", quality)
+        check_jpeg_quality(quality)
         if subsampling not in _SUBSAMPLINGS:
             raise ValueError(f"{JPEG_CODEC}: subsampling must be one of {_SUBSAMPLINGS}, got {subsampling!r}")
         object.__setattr__(self, "quality", int(quality))
@@ -268,12 +289,11 @@ class JpegCodec(_ImageCodec):
 
     def encode_frame(self, frame: np.ndarray) -> bytes:
         sj = _simplejpeg()
-        encoded: bytes
         if frame.shape[-1] == 1:
             encoded = sj.encode_jpeg(frame, quality=self.quality, colorspace="GRAY", colorsubsampling="Gray")
         else:
             encoded = sj.encode_jpeg(frame, quality=self.quality, colorspace="RGB", colorsubsampling=self.subsampling)
-        return encoded
+        return cast(bytes, encoded)  # simplejpeg ships no types
 
     def decode_into(self, data: bytes | memoryview | np.ndarray, out: np.ndarray) -> None:
         sj = _simplejpeg()
@@ -286,7 +306,7 @@ class JpegCodec(_ImageCodec):
 
 
 @dataclass(frozen=True)
-class PngCodec(_ImageCodec):
+class PngCodec(ImageCodec):
     """``raydata.png``: each chunk is one PNG file (lossless)."""
 
     level: int = DEFAULT_PNG_LEVEL
@@ -410,7 +430,7 @@ def _avif_header(data: bytes | memoryview | np.ndarray) -> tuple[int, int, int]:
 
 
 @dataclass(frozen=True)
-class AvifCodec(_ImageCodec):
+class AvifCodec(ImageCodec):
     """``raydata.avif``: each chunk is one AVIF file, a single AV1 intra frame (YUV 4:2:0 or 4:4:4),
     through imagecodecs' libavif (aom encoder, dav1d decoder).
 
@@ -462,13 +482,31 @@ class AvifCodec(_ImageCodec):
             out[..., 0] = rgb[..., 1]  # green carries most of the luma; the channels are equal up to rounding
 
 
+def _check_avif(options: ImageCodecOptions, where: str) -> None:
+    check_avif_quality(options.avif_quality, where)
+    require_avif()
+
+
+# The built-in rows of the codec table (raydata.store.codec_registry), registered like any other codec.
+BUILTIN_CODECS = (
+    ImageCodecSpec("jpeg", "lossy, ~10-15x smaller", zarr_codec=JpegCodec,
+                   make=lambda o: JpegCodec(quality=check_jpeg_quality(o.jpeg_quality)),
+                   describe=lambda c: {"jpeg_quality": c.quality}),
+    ImageCodecSpec("png", "lossless", zarr_codec=PngCodec, make=lambda o: PngCodec()),
+    ImageCodecSpec("avif", "AV1 intra, ~3x smaller than jpeg", zarr_codec=AvifCodec,
+                   make=lambda o: AvifCodec(quality=check_avif_quality(o.avif_quality)),
+                   check=_check_avif, describe=lambda c: {"avif_quality": c.quality}, extra="avif"),
+    ImageCodecSpec("raw", "exact pixels, Blosc", make=lambda o: None),
+)
+
+
 def register_codecs() -> None:
-    """Register ``raydata.jpeg``, ``raydata.png`` and ``raydata.avif`` with zarr (also done on import of
-    this module), and make zarr read ``blosc`` and ``zstd`` chunks through :class:`BoundedBloscCodec` and
-    :class:`BoundedZstdCodec` (the same formats; their declared sizes checked before inflating)."""
-    zarr.registry.register_codec(JPEG_CODEC, JpegCodec)
-    zarr.registry.register_codec(PNG_CODEC, PngCodec)
-    zarr.registry.register_codec(AVIF_CODEC, AvifCodec)
+    """Register the built-in image codecs (``raydata.jpeg``, ``raydata.png``, ``raydata.avif``, ``raw``)
+    in the codec table and with zarr (also done on import of this module), and make zarr read ``blosc``
+    and ``zstd`` chunks through :class:`BoundedBloscCodec` and :class:`BoundedZstdCodec` (the same
+    formats; their declared sizes checked before inflating)."""
+    for spec in BUILTIN_CODECS:
+        register_image_codec(spec, replace=True)
     for name, cls in (("blosc", BoundedBloscCodec), ("zstd", BoundedZstdCodec)):
         zarr.registry.register_codec(name, cls)
         zarr.config.set({f"codecs.{name}": f"{cls.__module__}.{cls.__qualname__}"})
@@ -479,18 +517,12 @@ register_codecs()
 
 def image_serializer(codec: str, quality: int | None = None,
                      avif_quality: int | None = None) -> ArrayBytesCodec | None:
-    """The inner-chunk array-to-bytes codec of ``codec``; None for ``raw`` (zarr's ``bytes``).
+    """The inner-chunk array-to-bytes codec of ``codec``; None for zarr's ``bytes`` (``raw``).
 
     ``quality`` is JPEG's, ``avif_quality`` AVIF's (their scales differ).
     """
-    codec, q = check_image_codec(codec, quality)
-    if codec == "jpeg":
-        return JpegCodec(quality=q)
-    if codec == "png":
-        return PngCodec()
-    if codec == "avif":
-        return AvifCodec(quality=check_avif_quality(avif_quality))
-    return None
+    codec, q = check_image_codec(codec, quality, avif_quality=avif_quality)
+    return image_codec_spec(codec).make(ImageCodecOptions(jpeg_quality=q, avif_quality=avif_quality))
 
 
 # -- describing arrays ------------------------------------------------------------------------------
@@ -511,20 +543,14 @@ def _inner_codecs(array: zarr.Array[Any]) -> tuple[Any, ...]:
 
 
 def array_codec(array: zarr.Array[Any]) -> dict[str, Any]:
-    """``{"image_codec": "jpeg"|"png"|"avif"|"raw", "jpeg_quality"|"avif_quality": q (jpeg / avif only)}``
-    from the array's metadata."""
+    """``{"image_codec": name, ...}`` from the array's metadata: the codec table's name of its inner
+    chunks' serializer and what that codec records (``jpeg_quality`` / ``avif_quality``); ``raw`` for bytes."""
     inner = _inner_codecs(array)
     first = next((c for c in inner if isinstance(c, ArrayBytesCodec)), None)
-    if isinstance(first, JpegCodec):
-        return {"image_codec": "jpeg", "jpeg_quality": first.quality}
-    if isinstance(first, PngCodec):
-        return {"image_codec": "png"}
-    if isinstance(first, AvifCodec):
-        return {"image_codec": "avif", "avif_quality": first.quality}
-    return {"image_codec": "raw"}
-
-
-_CODEC_PACKAGES = {JPEG_CODEC: "simplejpeg", PNG_CODEC: "opencv-python-headless", AVIF_CODEC: "imagecodecs"}
+    spec = spec_of_codec(first) if isinstance(first, ImageCodec) else None
+    if spec is None:
+        return {"image_codec": "raw"}
+    return {"image_codec": spec.name, **spec.describe(first)}
 
 
 def unknown_codec_message(exc: BaseException) -> str | None:
@@ -590,7 +616,7 @@ class FrameBatchReader:
                 or not isinstance(index_codecs[1], Crc32cCodec)):
             return
         inner = tuple(sharding.codecs)
-        if not inner or not isinstance(inner[0], (_ImageCodec, BytesCodec)):
+        if not inner or not isinstance(inner[0], (ImageCodec, BytesCodec)):
             return
         if isinstance(inner[0], BytesCodec) and self.dtype.itemsize > 1 and inner[0].endian is not None \
                 and inner[0].endian.value != ("little" if self.dtype.byteorder in "<=|" else "big"):
@@ -694,7 +720,7 @@ class FrameBatchReader:
 
     # decoding -------------------------------------------------------------------------------
     def _decode(self, data: bytes | memoryview, out: np.ndarray) -> None:
-        image = isinstance(self._serializer, _ImageCodec)
+        image = isinstance(self._serializer, ImageCodec)
         steps = self._bytes_codecs[::-1]  # undo the last-applied codec first
         for n, step in enumerate(steps):
             if step == "crc32c":
@@ -711,7 +737,7 @@ class FrameBatchReader:
                     return
                 check_blosc_header(data, min(max_chunk_bytes(StoreInputError), out.nbytes + out.nbytes // 16 + 4096))
                 data = blosc.decompress(data)
-        if isinstance(self._serializer, _ImageCodec):
+        if isinstance(self._serializer, ImageCodec):
             self._serializer.decode_into(data, out)
         else:
             out[...] = np.frombuffer(data, dtype=self.dtype).reshape(out.shape)
@@ -803,16 +829,18 @@ class FrameBatchReader:
 
 __all__ = [
     "DEFAULT_AVIF_QUALITY",
+    "BUILTIN_CODECS",
     "DEFAULT_JPEG_QUALITY",
-    "IMAGE_CODECS",
     "AvifCodec",
     "FrameBatchReader",
+    "ImageCodec",
     "JpegCodec",
     "PngCodec",
     "array_codec",
     "check_avif_quality",
     "require_avif",
     "check_image_codec",
+    "check_jpeg_quality",
     "image_serializer",
     "register_codecs",
     "unknown_codec_message",

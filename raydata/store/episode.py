@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from raydata.geometry import Distortion
+from raydata.geometry import DEFAULT_PATCH_SIZE, Distortion
 
 
 @dataclass
@@ -22,7 +22,7 @@ class CameraInfo:
 
     height: int
     width: int
-    patch_size: int = 16
+    patch_size: int = DEFAULT_PATCH_SIZE
     distortion: Distortion | None = None
     calibration: dict[str, Any] = field(default_factory=dict)
     frame_id: str | None = None

@@ -6,12 +6,16 @@ The layout is documented for readers without raydata in docs/format.md; keep bot
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from zarr.abc.codec import BytesBytesCodec
 from zarr.codecs import BloscCname, BloscCodec, Crc32cCodec, ZstdCodec
+
+from raydata.store.codecs import DEFAULT_AVIF_QUALITY, DEFAULT_JPEG_QUALITY
+from raydata.store.output import DEFAULT_FRAMES_PER_SHARD, StoreOutput
 
 FORMAT_NAME = "raydata"
 FORMAT_VERSION = 1
@@ -46,6 +50,23 @@ CONVENTIONS = {
 #: rays array's own attributes (``attributes["raydata"]["quantum"]``); absent there: exact rays.
 RAY_QUANTUM = 2.0**-14
 RAY_ATTRS_KEY = "raydata"
+#: Largest ray component a compact rays array holds: its frames are stored as int32 multiples of
+#: RAY_QUANTUM (2^31 q = 131,072; float32 itself keeps q's precision only below 2^17).
+RAY_LIMIT = 2.0**31 * RAY_QUANTUM
+
+# Compact rays use numcodecs' Delta and FixedScaleOffset inside the zarr v3 pipeline on purpose (a
+# moving camera's rays then cost about half); zarr warns on every such array that other zarr
+# implementations may lack them. docs/format.md says which readers can read them.
+warnings.filterwarnings("ignore", message="Numcodecs codecs are not in the Zarr version 3 specification")
+
+
+def ray_range_problem(rays: np.ndarray) -> str | None:
+    """Why ``rays`` do not fit a compact rays array (a component beyond :data:`RAY_LIMIT`), or None."""
+    top = float(np.max(np.abs(rays))) if np.size(rays) else 0.0
+    if top < RAY_LIMIT:
+        return None
+    return (f"ray components up to {top:.3g} exceed the stored range ±{RAY_LIMIT:.0f} (the camera is "
+            f"{top:.3g} m from the world origin); choose a world frame near the scene")
 
 
 def quantize_rays(rays: np.ndarray, quantum: float | None) -> np.ndarray:
@@ -102,41 +123,6 @@ def uncalibrated_reason(has_intrinsics: bool, has_extrinsics: bool) -> str | Non
     return f"uncalibrated ({', '.join(missing)})" if missing else None
 
 
-def camera_uncalibrated(camera: dict[str, Any]) -> str | None:
-    """:func:`uncalibrated_reason` of a camera's entry of the store attrs (``has_intrinsics``,
-    ``has_extrinsics``; a store without those flags falls back to its ``calibrated`` flag).
-
-    >>> camera_uncalibrated({"calibrated": True}), camera_uncalibrated({"has_intrinsics": True})
-    (None, 'uncalibrated (no pose)')
-    """
-    flag = bool(camera.get("calibrated"))
-    has_k, has_pose = camera.get("has_intrinsics"), camera.get("has_extrinsics")
-    return uncalibrated_reason(flag if has_k is None else bool(has_k), flag if has_pose is None else bool(has_pose))
-
-
-def calibration_label(camera: dict[str, Any]) -> str:
-    """A stored camera's calibration in a few words: ``uncalibrated (no pose)``, else its method and
-    residual from the provenance (``apriltag 0.31px``), else ``calibrated``.
-
-    ``camera`` is the camera's entry of the store attrs (``has_intrinsics``, ``has_extrinsics``,
-    ``calibration``); a store without the ``has_*`` flags falls back to its ``calibrated`` flag.
-
-    >>> calibration_label({"has_intrinsics": True, "has_extrinsics": False, "calibration": {"intrinsics": "x"}})
-    'uncalibrated (no pose)'
-    >>> calibration_label({"has_intrinsics": True, "has_extrinsics": True,
-    ...                    "calibration": {"method": "apriltag", "reprojection_rms_px": 0.314}})
-    'apriltag 0.31px'
-    """
-    reason = camera_uncalibrated(camera)
-    if reason:
-        return reason
-    calib = camera.get("calibration")
-    calib = calib if isinstance(calib, dict) else {}
-    rms = calib.get("reprojection_rms_px")
-    rms_text = f" {rms:.2g}px" if isinstance(rms, (int, float)) and not isinstance(rms, bool) else ""
-    return str(calib.get("method", "calibrated")) + rms_text
-
-
 @dataclass(frozen=True)
 class StoreLayout:
     """Chunking and compression. Chosen so that one training sample reads one chunk per camera array.
@@ -146,15 +132,15 @@ class StoreLayout:
     arrays are small enough to live in one large chunk each; readers keep them in memory.
     """
 
-    frames_per_shard: int = 64
+    frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD
     lowdim_chunk_frames: int = 65536
     meta_chunk: int = 4096
-    #: Codec of camera ``rgb`` arrays (raydata.store.codecs.IMAGE_CODECS): ``raw`` keeps exact
-    #: pixels (Blosc); converters of camera recordings pass ``jpeg``. Rays never change codec.
+    #: Codec of camera ``rgb`` arrays (raydata.store.codec_registry): ``raw`` keeps exact
+    #: pixels (Blosc); writers of camera recordings pass a :class:`StoreOutput`'s (``jpeg``). Rays never change codec.
     rgb_codec: str = "raw"
-    jpeg_quality: int = 90
+    jpeg_quality: int = DEFAULT_JPEG_QUALITY
     #: Quality of ``avif`` camera arrays (libavif's 0..100; its scale is not JPEG's).
-    avif_quality: int = 60
+    avif_quality: int = DEFAULT_AVIF_QUALITY
     #: Per-camera overrides of ``rgb_codec``: ``(("wrist", "png"), ...)``.
     camera_codecs: tuple[tuple[str, str], ...] = ()
     blosc_cname: str = "lz4"
@@ -166,6 +152,13 @@ class StoreLayout:
     compact_rays: bool = True
     #: A crc32c after every chunk's codecs, so `raydata validate` tells a flipped bit from data.
     checksum: bool = True
+
+    @classmethod
+    def from_output(cls, output: StoreOutput) -> StoreLayout:
+        """The layout of a store written to ``output``'s spec: its image codecs and shard length, the rest default."""
+        return cls(frames_per_shard=output.frames_per_shard, rgb_codec=output.image_codec,
+                   jpeg_quality=output.jpeg_quality, avif_quality=output.avif_quality,
+                   camera_codecs=output.camera_codecs)
 
     def with_checksum(self, *codecs: BytesBytesCodec) -> tuple[BytesBytesCodec, ...]:
         """The ``compressors`` of every array the writer creates: ``codecs``, then a crc32c of their output.
@@ -204,12 +197,31 @@ class StoreLayout:
     def ray_frames_per_chunk(self) -> int:
         return self.frames_per_shard if self.compact_rays else 1
 
-    def ray_codecs(self) -> dict[str, Any]:
-        """``serializer`` and ``compressors`` of the inner chunks of ``rays`` arrays."""
+    def ray_codecs(self, frame_shape: tuple[int, ...]) -> dict[str, Any]:
+        """``filters``, ``serializer`` and ``compressors`` of the inner chunks of ``rays`` arrays of
+        frames of ``frame_shape`` (``(rows, cols, 6)``).
+
+        Compact rays (docs/format.md): frames made the fastest axis, stored as int32 multiples of
+        :data:`RAY_QUANTUM` (exact: the writer has rounded them to it), differenced frame to frame
+        within the 64-frame chunk, byte-shuffled and zstd'd. A static camera's chunk is then one map
+        and zeros; a moving camera's, small steps.
+        """
         if not self.compact_rays:
             return {"serializer": "auto", "compressors": self.with_checksum(self.image_compressor())}
-        return {"serializer": "auto",
-                "compressors": self.with_checksum(BloscCodec(cname="zstd", clevel=9, shuffle="shuffle"))}
+        compressors = self.with_checksum(BloscCodec(cname="zstd", clevel=9, shuffle="shuffle"))
+        if frame_shape[0] * frame_shape[1] == 1:
+            # One patch per frame: the transposed (1, 1, 6, 64) chunk is a Fortran-contiguous view, which
+            # numcodecs flattens in memory order (order="A") and zarr reshapes as C: scrambled rays. Such
+            # tiny maps cost little anyway, so they keep the unfiltered compact layout.
+            return {"serializer": "auto", "compressors": compressors}
+        from zarr.codecs import TransposeCodec
+        from zarr.codecs.numcodecs import Delta, FixedScaleOffset
+
+        # (frames, rows, cols, 6): frames last, so the delta runs along time
+        filters = [TransposeCodec(order=(1, 2, 3, 0)),
+                   FixedScaleOffset(offset=0, scale=1 / RAY_QUANTUM, dtype="<f4", astype="<i4"),
+                   Delta(dtype="<i4")]
+        return {"filters": filters, "serializer": "auto", "compressors": compressors}
 
     def float_compressor(self) -> BloscCodec:
         return BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")

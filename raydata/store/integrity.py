@@ -60,6 +60,12 @@ def open_node(group: zarr.Group, path: str) -> zarr.Array[Any] | zarr.Group:
             raise
         raise ValueError(f"unreadable zarr.json ({describe_error(exc)})") from None
     except Exception as exc:  # zarr raises JSONDecodeError, ValueError, TypeError... for bad metadata
+        from raydata.store.codec_registry import load_codec_plugins
+        from raydata.store.codecs import unknown_codec_message
+
+        # a plugin image codec whose package declares no zarr.codecs entry point registers it on loading
+        if unknown_codec_message(exc) and load_codec_plugins():
+            return open_node(group, path)
         why = codec_problem(group, path) or describe_error(exc)
         raise ValueError(f"unreadable zarr.json ({why})") from None
 

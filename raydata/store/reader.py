@@ -9,17 +9,18 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 import zarr
 
 from raydata.errors import StoreError
-from raydata.geometry import Distortion
 from raydata.store import format as fmt
 from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
 from raydata.store.group import open_group
 from raydata.store.integrity import describe_error, list_keys, node_paths, open_node
+from raydata.store.spec import CameraMeta, StoreInfo
 from raydata.store.stats import RunningStats
 
 
@@ -42,10 +43,11 @@ class StoreReader:
     What it offers: :attr:`num_episodes` / :attr:`num_frames`, :meth:`episode_range` (the global
     frame range ``[start, stop)`` of an episode) and :meth:`load_episode`; :meth:`frames` (a
     :class:`Frames` batch of any committed range, in the form :class:`StoreWriter` takes);
-    :attr:`cameras` (per-camera attrs: size, patch size, calibration record, codec) and
-    :meth:`camera_info`; :meth:`rays`, :meth:`read` and :meth:`lowdim` for single arrays;
+    :attr:`cameras` (per-camera :class:`raydata.store.spec.CameraMeta`: size, patch size, calibration
+    flags and record, codec), :meth:`camera` and :meth:`camera_info`; :meth:`rays`, :meth:`read` and
+    :meth:`lowdim` for single arrays;
     :meth:`stats` and :meth:`window_indices` for training; :attr:`info`, the store's
-    ``attrs["raydata"]`` document (docs/format.md).
+    ``attrs["raydata"]`` document as a :class:`raydata.store.spec.StoreInfo` (docs/format.md).
 
     Raises:
         StoreError: one line naming the store and the array: not a raydata store, an unsupported
@@ -74,17 +76,7 @@ class StoreReader:
         self.url = str(url)
         self.storage_options = storage_options  # for workers that reopen the store (DataLoader processes)
         self.root = open_group(self.url, "r", storage_options)
-        info = self.root.attrs.get(fmt.ATTRS_KEY)
-        if not isinstance(info, dict) or info.get("format") != fmt.FORMAT_NAME:
-            raise StoreError(f"{self.url}: not a raydata store (no attrs['raydata'] with format 'raydata')")
-        if info.get("version") != fmt.FORMAT_VERSION:
-            raise StoreError(f"{self.url}: format version {info.get('version')} is not supported (expected "
-                             f"{fmt.FORMAT_VERSION})")
-        for key, kind in (("cameras", dict), ("tasks", list)):
-            if not isinstance(info.get(key), kind):
-                raise StoreError(f"{self.url}: attrs['raydata'][{key!r}] is {type(info.get(key)).__name__}, "
-                                 f"not a {kind.__name__}")
-        self.info: dict[str, Any] = info
+        self.info = StoreInfo.from_attrs(self.root.attrs.get(fmt.ATTRS_KEY), self.url)
         self._lowdim: dict[str, np.ndarray] = {}
         ends = self._read(self.array(fmt.EPISODE_ENDS), slice(None))
         if ends.ndim != 1 or ends.dtype.kind not in "iu":
@@ -102,31 +94,31 @@ class StoreReader:
         return int(self.episode_ends[-1]) if self.num_episodes else 0
 
     @property
-    def cameras(self) -> dict[str, dict[str, Any]]:
-        cameras: dict[str, dict[str, Any]] = self.info["cameras"]
-        return cameras
+    def cameras(self) -> Mapping[str, CameraMeta]:
+        """Each camera's record of the attrs (size, patch size, lens, calibration flags and provenance, codec)."""
+        return self.info.cameras
 
     @property
     def tasks(self) -> list[str]:
-        return list(self.info["tasks"])
+        return list(self.info.tasks)
 
     @property
     def fps(self) -> float | None:
-        return self.info.get("fps")
+        return self.info.fps
 
     @property
     def state_keys(self) -> list[str]:
-        return sorted(self.info.get("state", {}))
+        return self.info.state_keys
 
     def camera_info(self, camera: str) -> CameraInfo:
-        c = self._camera(camera)
+        c = self.camera(camera)
         return CameraInfo(
-            height=c["height"], width=c["width"], patch_size=c["patch_size"],
-            distortion=Distortion.from_dict(c.get("distortion")), calibration=c.get("calibration") or {},
-            frame_id=c.get("frame_id"), mount=c.get("mount"),
+            height=c.height, width=c.width, patch_size=c.patch_size, distortion=c.distortion,
+            calibration=dict(c.calibration), frame_id=c.frame_id, mount=c.mount,
         )
 
-    def _camera(self, camera: str) -> dict[str, Any]:
+    def camera(self, camera: str) -> CameraMeta:
+        """The record of ``camera``; raises :class:`StoreError` naming the store's cameras if it has none such."""
         if camera not in self.cameras:
             raise StoreError(f"{self.url}: no camera {camera!r}; cameras are {sorted(self.cameras)}")
         return self.cameras[camera]
@@ -216,9 +208,9 @@ class StoreReader:
             cams[cam] = CameraFrames(
                 rgb=self.read(fmt.camera_array(cam, "rgb"), start, stop),
                 intrinsics=(self.lowdim(fmt.camera_array(cam, "intrinsics"))[start:stop]
-                            if c["has_intrinsics"] else None),
+                            if c.has_intrinsics else None),
                 cam_from_world=(self.lowdim(fmt.camera_array(cam, "cam_from_world"))[start:stop]
-                                if c["has_extrinsics"] else None),
+                                if c.has_extrinsics else None),
             )
         return Frames(
             timestamp=self.lowdim(fmt.TIMESTAMP)[start:stop],
@@ -250,9 +242,9 @@ class StoreReader:
         The attrs copy is used when it covers exactly the committed episodes; otherwise (a writer was
         killed between writing stats and committing) they are recomputed from the data.
         """
-        stored = self.info.get("stats", {})
-        if stored.get("episodes") == self.num_episodes and key in stored.get("arrays", {}):
-            return RunningStats.from_dict(stored["arrays"][key])
+        stored = self.info.stats_of(key, self.num_episodes)
+        if stored is not None:
+            return RunningStats.from_dict(dict(stored))
         path = fmt.ACTION if key == "action" else f"data/{key}"
         return RunningStats.of(self.lowdim(path))
 

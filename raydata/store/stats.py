@@ -33,7 +33,7 @@ class RunningStats:
 
     @property
     def std(self) -> np.ndarray:
-        return np.sqrt(self.m2 / max(self.count, 1))
+        return np.asarray(np.sqrt(self.m2 / max(self.count, 1)))
 
     def to_dict(self) -> dict[str, Any]:
         return {

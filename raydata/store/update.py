@@ -44,6 +44,7 @@ from raydata.store import binding
 from raydata.store import format as fmt
 from raydata.store.group import array_at, open_group
 from raydata.store.lock import resolved_store_path
+from raydata.store.spec import CameraMeta
 from raydata.store.target import previous_path
 from raydata.store.writer import StoreWriter
 from raydata.urls import is_local
@@ -116,7 +117,7 @@ def _swapped(writer: StoreWriter) -> Iterator[None]:
         return
     live_root, live_info = writer.root, copy.deepcopy(writer.info)
     try:
-        writer.root = binding.bind(open_group(str(shadow), "r+"), writer.info)
+        writer.root = binding.bind(open_group(str(shadow), "r+"), writer.binding_record)
         yield
     except BaseException:
         writer.root, writer.info = live_root, live_info
@@ -128,7 +129,7 @@ def _swapped(writer: StoreWriter) -> Iterator[None]:
         os.rename(real, old)
         os.rename(shadow, real)  # a kill before this line: recover_interrupted_swap puts `old` back
         os.rename(old, shadow)
-    writer.root = binding.bind(open_group(writer.url, "r+", writer.storage_options), writer.info)
+    writer.root = binding.bind(open_group(writer.url, "r+", writer.storage_options), writer.binding_record)
     shutil.rmtree(shadow, ignore_errors=True)  # the previous version now
 
 
@@ -158,36 +159,35 @@ def recompute_rays(
     url = str(url)
     _check_patch_size(url, patch_size)
     with StoreWriter(url, storage_options=storage_options, create=False) as writer:
-        known = writer.info["cameras"]
-        names = list(dict.fromkeys(cameras)) if cameras else sorted(c for c in known if known[c]["calibrated"])
+        known = writer.stored_cameras()
+        names = list(dict.fromkeys(cameras)) if cameras else sorted(c for c in known if known[c].calibrated)
         plan: list[tuple[str, int]] = []
         for cam in names:  # every check before the first write
             c = known.get(cam)
             if c is None:
                 raise StoreInputError(f"{url}: no camera {cam!r}; cameras are {sorted(known)}")
-            if not c["calibrated"]:
+            if not c.calibrated:
                 raise StoreInputError(f"{url}: camera {cam!r} is uncalibrated, so it has no rays (run `raydata "
                                       "calibrate`)")
-            p = int(patch_size or c["patch_size"])
-            if c["height"] % p or c["width"] % p:
-                raise StoreInputError(f"{url}: camera {cam} is {c['width']}x{c['height']}, not divisible by patch size "
-                                      f"{p}")
+            p = int(patch_size or c.patch_size)
+            if c.height % p or c.width % p:
+                raise StoreInputError(f"{url}: camera {cam} is {c.width}x{c.height}, not divisible by patch size {p}")
             plan.append((cam, p))
         with _swapped(writer):
             for cam, p in plan:
-                c = writer.info["cameras"][cam]
+                c = known[cam]
                 path = fmt.camera_array(cam, "rays")
                 if path in writer.root:
                     del writer.root[path]  # a new array (in the shadow: only its links go)
-                writer.ensure_array(path, (c["height"] // p, c["width"] // p, 6), np.float32, "image")
-                _fill_rays(writer, cam, p, Distortion.from_dict(c.get("distortion")), progress)
-                c["patch_size"] = p
+                writer.ensure_array(path, (c.height // p, c.width // p, 6), np.float32, "image")
+                _fill_rays(writer, cam, c.replace(patch_size=p), progress)
+                writer.set_camera(cam, c.replace(patch_size=p))
             writer._write_info()  # last: in place (no shadow), a rerun still sees the old patch sizes
         return {cam: writer.num_frames for cam, _ in plan}
 
 
-def _fill_rays(writer: StoreWriter, cam: str, patch_size: int, distortion: Distortion | None, progress: Any) -> None:
-    c = writer.info["cameras"][cam]
+def _fill_rays(writer: StoreWriter, cam: str, c: CameraMeta, progress: Any) -> None:
+    """Write ``cam``'s rays array from its stored K and poses with the camera model ``c``."""
     K_all = array_at(writer.root, fmt.camera_array(cam, "intrinsics"))
     T_all = array_at(writer.root, fmt.camera_array(cam, "cam_from_world"))
     rays = array_at(writer.root, fmt.camera_array(cam, "rays"))
@@ -196,9 +196,12 @@ def _fill_rays(writer: StoreWriter, cam: str, patch_size: int, distortion: Disto
     with zarr.config.set({"array.write_empty_chunks": True}):
         for start in range(0, n, RAY_BLOCK_FRAMES):
             stop = min(n, start + RAY_BLOCK_FRAMES)
-            rays[start:stop] = fmt.quantize_rays(
-                patch_rays(np.asarray(K_all[start:stop]), np.asarray(T_all[start:stop]), c["height"], c["width"],
-                           patch_size, distortion), fmt.ray_quantum(rays))
+            block = patch_rays(np.asarray(K_all[start:stop]), np.asarray(T_all[start:stop]), c.height, c.width,
+                               c.patch_size, c.distortion)
+            problem = fmt.ray_range_problem(block) if fmt.ray_quantum(rays) else None
+            if problem:
+                raise StoreInputError(f"{writer.url}: camera {cam}: {problem}")
+            rays[start:stop] = fmt.quantize_rays(block, fmt.ray_quantum(rays))
             if progress is not None:
                 progress(stop - start)
 
@@ -221,9 +224,9 @@ def set_camera_geometry(
     """
     url = str(url)
     with StoreWriter(url, storage_options=storage_options, create=False) as writer:
-        c = writer.info["cameras"].get(camera)
+        c = writer.stored_camera(camera)
         if c is None:
-            raise StoreInputError(f"{url}: no camera {camera!r}; cameras are {sorted(writer.info['cameras'])}")
+            raise StoreInputError(f"{url}: no camera {camera!r}; cameras are {sorted(writer.stored_cameras())}")
         n = writer.num_frames
         try:
             K = np.broadcast_to(np.asarray(intrinsics, dtype=np.float64), (n, 3, 3))
@@ -235,22 +238,17 @@ def set_camera_geometry(
             validate_intrinsics(K.astype(np.float32).astype(np.float64), f"camera {camera} intrinsics")
             validate_transform(T, f"camera {camera} cam_from_world")
             if n:  # what only ray making checks (skew with distortion), before anything is written
-                patch_rays(K[:1], T[:1], c["height"], c["width"], c["patch_size"], distortion)
+                patch_rays(K[:1], T[:1], c.height, c.width, c.patch_size, distortion)
         except GeometryError as exc:
             raise StoreInputError(f"{url}: {exc}") from None
         with _swapped(writer), zarr.config.set({"array.write_empty_chunks": True}):
-            c = writer.info["cameras"][camera]
             writer.ensure_array(fmt.camera_array(camera, "intrinsics"), (3, 3), np.float32,
                                 "lowdim")[:] = K.astype(np.float32)
             writer.ensure_array(fmt.camera_array(camera, "cam_from_world"), (4, 4), np.float64, "lowdim")[:] = T
-            p = c["patch_size"]
-            writer.ensure_array(fmt.camera_array(camera, "rays"), (c["height"] // p, c["width"] // p, 6), np.float32,
+            p = c.patch_size
+            writer.ensure_array(fmt.camera_array(camera, "rays"), (c.height // p, c.width // p, 6), np.float32,
                                 "image")
-            _fill_rays(writer, camera, p, distortion, None)
-            c.update(
-                has_intrinsics=True, has_extrinsics=True, calibrated=True,
-                distortion=distortion.to_dict() if distortion else None,
-                distortion_model=distortion.model if distortion else "none",
-                calibration=calibration,
-            )
+            c = c.replace(has_intrinsics=True, has_extrinsics=True, distortion=distortion, calibration=calibration)
+            _fill_rays(writer, camera, c, None)
+            writer.set_camera(camera, c)
             writer._write_info()  # last: in place (no shadow), the attrs never claim rays not yet written

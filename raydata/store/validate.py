@@ -19,8 +19,8 @@ import numpy as np
 import zarr
 
 from raydata.errors import StoreError
-from raydata.geometry import Distortion, GeometryError, intrinsics_faults, patch_rays, transform_faults
-from raydata.store import binding, integrity
+from raydata.geometry import Distortion, intrinsics_faults, patch_rays, transform_faults
+from raydata.store import binding, integrity, spec
 from raydata.store import format as fmt
 from raydata.store.reader import StoreReader
 
@@ -60,6 +60,8 @@ def validate_store(url: str | os.PathLike[str], storage_options: dict[str, Any] 
     """
     try:
         reader = StoreReader(url, storage_options)
+    except spec.AttrsError as exc:  # camera entries no reader can use: each is its own line
+        return [Problem("error", where, message) for where, message in exc.problems]
     except StoreError as exc:
         return [Problem("error", str(url), str(exc).removeprefix(f"{url}: "))]
     return list(_Validator(reader, check_rays, quick, progress).run())
@@ -127,27 +129,10 @@ class _Validator:
             yield from self.check_camera(cam)
 
     def check_attrs(self) -> Iterator[Problem]:
-        r = self.r
-        info = r.info
-        for key in ("fps", "world_frame", "tasks", "cameras", "conventions"):
-            if key not in info:
-                yield Problem("error", "attrs", f"attrs['raydata'] lacks {key!r}")
-        for cam, c in r.cameras.items():
-            if not isinstance(c, dict):
-                yield Problem("error", f"attrs cameras.{cam}", f"is {type(c).__name__}, not a mapping")
-                continue
-            missing = [k for k in ("height", "width", "patch_size", "has_intrinsics", "has_extrinsics") if k not in c]
-            if missing:
-                yield Problem("error", f"attrs cameras.{cam}", f"lacks {missing}")
-                continue
-            sizes = [c[k] for k in ("height", "width", "patch_size")]
-            if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in sizes):
-                yield Problem("error", f"attrs cameras.{cam}",
-                              f"height, width, patch_size {sizes} must be positive integers")
-            elif (c["has_intrinsics"] and c["has_extrinsics"]  # only ray maps need whole patches
-                  and (c["height"] % c["patch_size"] or c["width"] % c["patch_size"])):
-                yield Problem("error", f"attrs cameras.{cam}",
-                              f"{c['height']}x{c['width']} is not divisible by patch size {c['patch_size']}")
+        # The document as stored: what the reader filled in with defaults is still reported missing.
+        stored = self.r.root.attrs.get(fmt.ATTRS_KEY)
+        for where, message in spec.attrs_problems(stored if isinstance(stored, dict) else {}):
+            yield Problem("error", where, message)
 
     def check_ends(self) -> Iterator[Problem]:
         ends = self.r.episode_ends
@@ -202,11 +187,11 @@ class _Validator:
             required += [fmt.TIMESTAMP, fmt.ACTION] + [fmt.state_array(k) for k in r.state_keys]
             for cam, c in r.cameras.items():
                 required.append(fmt.camera_array(cam, "rgb"))
-                if c.get("has_intrinsics"):
+                if c.has_intrinsics:
                     required.append(fmt.camera_array(cam, "intrinsics"))
-                if c.get("has_extrinsics"):
+                if c.has_extrinsics:
                     required.append(fmt.camera_array(cam, "cam_from_world"))
-                if c.get("has_intrinsics") and c.get("has_extrinsics"):
+                if c.calibrated:
                     required.append(fmt.camera_array(cam, "rays"))
         for path in required:
             if path not in self.arrays and path not in self.broken:
@@ -242,7 +227,7 @@ class _Validator:
     def check_binding(self) -> Iterator[Problem]:
         """Every committed chunk under data/ holds the bytes its writer recorded for that array and position."""
         assert self.keys is not None
-        for f in binding.check(self.r.root, self.r.info, self.arrays, self.keys, self.r.num_frames,
+        for f in binding.check(self.r.root, self.r.info.binding, self.arrays, self.keys, self.r.num_frames,
                                units=self.sampled, scans=self.scans, max_lines=MAX_LINES_PER_ARRAY):
             yield Problem(f.severity, self.locate_range(f.path, *f.span) if f.span else f.path, f.message)
 
@@ -312,27 +297,23 @@ class _Validator:
         rgb_path = fmt.camera_array(cam, "rgb")
         if rgb_path in self.arrays and n:
             shape = self.arrays[rgb_path].shape[1:]
-            if shape != (c["height"], c["width"], 3):
-                yield Problem("error", rgb_path, f"frames are {shape}, attrs say {(c['height'], c['width'], 3)}")
-        try:
-            distortion = Distortion.from_dict(c.get("distortion"))
-        except GeometryError as exc:
-            yield Problem("error", f"attrs cameras.{cam}.distortion", str(exc))
-            return
+            if shape != (c.height, c.width, 3):
+                yield Problem("error", rgb_path, f"frames are {shape}, attrs say {(c.height, c.width, 3)}")
+        distortion = c.distortion
         k_path, t_path = fmt.camera_array(cam, "intrinsics"), fmt.camera_array(cam, "cam_from_world")
         K = T = None
         bad = np.zeros(n, dtype=bool)  # frames whose K or pose is unusable (each reported once)
-        if c.get("has_intrinsics") and self._readable(k_path) and n:
+        if c.has_intrinsics and self._readable(k_path) and n:
             K = r.lowdim(k_path).astype(np.float64)
             bad |= (yield from self.check_matrices(k_path, intrinsics_faults(K), K, "bad K"))
-        if c.get("has_extrinsics") and self._readable(t_path) and n:
+        if c.has_extrinsics and self._readable(t_path) and n:
             T = r.lowdim(t_path)
             bad |= (yield from self.check_matrices(t_path, transform_faults(T), T, "bad cam_from_world"))
         ray_path = fmt.camera_array(cam, "rays")
         if K is None or T is None or ray_path not in self.arrays or not self.check_rays or self._length(ray_path) < n:
             return
-        p = c["patch_size"]
-        expected_shape = (c["height"] // p, c["width"] // p, 6)
+        p = c.patch_size
+        expected_shape = (c.height // p, c.width // p, 6)
         if self.arrays[ray_path].shape[1:] != expected_shape:
             yield Problem("error", ray_path,
                           f"ray maps are {self.arrays[ray_path].shape[1:]}, expected {expected_shape} for patch {p}")
@@ -354,7 +335,7 @@ class _Validator:
             yield Problem("error", self.locate(path, f, frames.size), f"{what}: {reason}: {np.round(M[f], 6).tolist()}")
         return bad
 
-    def check_rays_agree(self, ray_path: str, K: np.ndarray, T: np.ndarray, skip: np.ndarray, c: dict[str, Any],
+    def check_rays_agree(self, ray_path: str, K: np.ndarray, T: np.ndarray, skip: np.ndarray, c: spec.CameraMeta,
                          distortion: Distortion | None) -> Iterator[Problem]:
         r, n = self.r, self.r.num_frames
         wanted = ~skip
@@ -379,7 +360,7 @@ class _Validator:
                     yield Problem("error", self.locate_range(ray_path, start, stop), "chunk does not decode")
                 continue
             expected = np.zeros_like(stored)
-            expected[ok] = patch_rays(K[start:stop][ok], T[start:stop][ok], c["height"], c["width"], c["patch_size"],
+            expected[ok] = patch_rays(K[start:stop][ok], T[start:stop][ok], c.height, c.width, c.patch_size,
                                       distortion)
             err = np.abs(stored.astype(np.float64) - expected).reshape(stop - start, -1).max(axis=1)
             err = np.where(ok, err, 0.0)

@@ -21,13 +21,14 @@ import zarr
 
 from raydata import __version__
 from raydata.errors import StoreError, StoreInputError
-from raydata.geometry import Distortion, GeometryError, patch_rays, validate_intrinsics, validate_transform
+from raydata.geometry import GeometryError, patch_rays, validate_intrinsics, validate_transform
 from raydata.store import binding
 from raydata.store import format as fmt
 from raydata.store.codecs import array_codec
 from raydata.store.episode import CameraFrames, CameraInfo, Episode, Frames
 from raydata.store.group import array_at, create_group, open_group, walk_arrays
 from raydata.store.lock import acquire_store_lock
+from raydata.store.spec import CameraMeta, StoreInfo, apply_info, format_version, provenance_record, set_camera_entry
 from raydata.store.stats import RunningStats, merge_optional
 from raydata.store.target import (
     STORE,
@@ -40,9 +41,6 @@ from raydata.store.target import (
 )
 from raydata.store.writerlock import WriterLock
 from raydata.store.zarr_compat import append_then_grow, grow_and_write
-
-#: Keys of ``attrs["raydata"]`` that committing an episode may change.
-_COMMIT_KEYS = ("tasks", "cameras", "action", "state", "stats", "world_frame", "fps")
 
 
 class StoreWriter:
@@ -101,32 +99,21 @@ class StoreWriter:
         if state == STORE:
             self.root = open_group(self.url, "r+", self.storage_options)
             info = dict(self.root.attrs.get(fmt.ATTRS_KEY, {}))  # type: ignore[arg-type]  # checked: a raydata store
-            if info.get("version") != fmt.FORMAT_VERSION:
-                raise StoreError(f"{self.url}: store format version {info.get('version')}, this raydata writes "
+            if (version := format_version(info)) != fmt.FORMAT_VERSION:
+                raise StoreError(f"{self.url}: store format version {version}, this raydata writes "
                                  f"{fmt.FORMAT_VERSION}")
         else:
-            info = {
-                "format": fmt.FORMAT_NAME,
-                "version": fmt.FORMAT_VERSION,
-                "fps": fps,
-                "world_frame": world_frame,
-                "tasks": [],
-                "cameras": {},
-                "action": {},
-                "state": {},
-                "conventions": fmt.CONVENTIONS,
-                "stats": {},
-                "source": source or {},
-                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                "writer": f"raydata {__version__}",
-                "binding": binding.new_binding(),
-            }
+            info = StoreInfo.new(
+                fps=fps, world_frame=world_frame, source=source or {}, writer=f"raydata {__version__}",
+                created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                binding=binding.new_binding(),
+            ).to_attrs()
             self._created = state
             # The group and its attrs in one write: a kill right after still leaves a raydata store.
             self.root = create_group(self.url, {fmt.ATTRS_KEY: info}, self.storage_options)
         self.info = info
         # Records every chunk written from here on (stores created before bindings stay unbound).
-        self.root = binding.bind(self.root, info, created=self._created is not None)
+        self.root = binding.bind(self.root, self.binding_record, created=self._created is not None)
         self._ensure_meta_arrays()
         self._ends = np.asarray(array_at(self.root, fmt.EPISODE_ENDS)[:], dtype=np.int64)
         self._sources = set(self.committed_sources())
@@ -134,10 +121,10 @@ class StoreWriter:
         if not self.num_episodes:
             # A first commit killed after its attrs write left a schema no episode backs; the next
             # first episode defines it afresh.
-            info.update(cameras={}, action={}, state={}, stats={})
-            if "binding" not in info:  # nothing committed, so nothing unrecorded: bound from here on
-                info["binding"] = binding.new_binding()
-                self.root = binding.bind(self.root, info, created=True)
+            self.update_info(self.store_info.replace(cameras={}, action={}, state={}, stats={}))
+            if self.binding_record is None:  # nothing committed, so nothing unrecorded: bound from here on
+                self.update_info(self.store_info.replace(binding=binding.new_binding()))
+                self.root = binding.bind(self.root, self.binding_record, created=True)
 
     def _ensure_meta_arrays(self) -> None:
         """Create the meta arrays a store needs; after a kill during creation, the missing ones."""
@@ -199,9 +186,9 @@ class StoreWriter:
     def _committed_stats(self, keys: Iterable[str]) -> dict[str, RunningStats]:
         """Stats of the committed frames per key: the attrs copy if it covers exactly the committed
         episodes, else recomputed from the data (a commit died after writing its stats)."""
-        stored = self.info.get("stats") or {}
-        if stored.get("episodes") == self.num_episodes:
-            return {key: RunningStats.from_dict(v) for key, v in stored.get("arrays", {}).items()}
+        stored = self.store_info.stats_arrays(self.num_episodes)
+        if stored is not None:
+            return {key: RunningStats.from_dict(v) for key, v in stored.items()}
         if not self.num_episodes:
             return {}
         n = self.num_frames
@@ -252,7 +239,7 @@ class StoreWriter:
         """
         if self.has_source(source_id):
             raise StoreInputError(f"{self.url}: source {source_id!r} is already in the store")
-        stored = self.info.get("world_frame")
+        stored = self.store_info.world_frame
         if world_frame and stored and world_frame != stored:
             raise StoreInputError(
                 f"{self.url}: episode {self.num_episodes} ({source_id}) has poses in frame {world_frame!r}, "
@@ -263,16 +250,17 @@ class StoreWriter:
                 raise StoreInputError(f"{self.url}: episode {self.num_episodes} ({source_id}), camera name: {problem}")
         ep = EpisodeWriter(self, source_id, task, dict(cameras or {}), world_frame)
         ep.fps = fps
-        # What a commit changes in the attrs. ``source`` is the caller's (it may record the failure) and
-        # ``info`` stays the same dict, since callers hold references into it.
-        committed = copy.deepcopy({key: self.info.get(key) for key in _COMMIT_KEYS})
+        # What a commit changes in the attrs; ``source`` is the caller's (it may record the failure).
+        committed = copy.deepcopy(self.store_info)
         try:
             yield ep
             ep._commit()
         except BaseException:
             # The attrs on storage may already describe the dropped episode (tasks, stats); stats
             # carry their episode count, so readers and the next commit detect and ignore them.
-            self.info.update(committed)
+            self.update_info(self.store_info.replace(
+                tasks=committed.tasks, cameras=committed.cameras, action=committed.action, state=committed.state,
+                stats=committed.stats, world_frame=committed.world_frame, fps=committed.fps))
             self._truncate_to_committed()
             raise
 
@@ -283,15 +271,15 @@ class StoreWriter:
             for batch in batches:
                 ep.append(batch)
             # Names already in the store stay (the first episode that has them defines them).
-            have = self.info.get("state", {})
-            ep.set_names(episode.action_names if "names" not in self.info.get("action", {}) else None,
-                         {k: v for k, v in episode.state_names.items() if "names" not in have.get(k, {})})
+            have = self.store_info
+            ep.set_names(episode.action_names if have.action_names is None else None,
+                         {k: v for k, v in episode.state_names.items() if have.state_names(k) is None})
         return self.num_episodes - 1
 
     def write_attrs(self) -> None:
         """Persist :attr:`info` (``attrs["raydata"]``) now, in one atomic write.
 
-        For provenance a caller records under ``info["source"]`` between episodes (e.g. failed
+        For provenance a caller records into :attr:`provenance` between episodes (e.g. failed
         simulator attempts); the format's own keys are maintained by the writer.
         """
         self._keep = True
@@ -300,6 +288,40 @@ class StoreWriter:
     def _write_info(self) -> None:
         binding.flush(self.root)  # the chunks' records first: they must cover whatever a commit publishes
         self.root.attrs[fmt.ATTRS_KEY] = self.info
+
+    @property
+    def store_info(self) -> StoreInfo:
+        """:attr:`info` as a typed record (a snapshot: change it with :meth:`update_info`)."""
+        return StoreInfo.from_attrs(self.info, self.url)
+
+    def update_info(self, info: StoreInfo) -> None:
+        """Make :attr:`info` hold ``info`` (persisted by the next attrs write), changing in place only
+        what differs (:func:`raydata.store.spec.apply_info`): :attr:`info` stays the same dict and its
+        unchanged values the same objects, since callers hold references into them."""
+        apply_info(self.info, info)
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        """The live ``source`` record of :attr:`info` (what produced the store): what a caller adds to it
+        in place, :meth:`write_attrs` or the next commit persists."""
+        return provenance_record(self.info)
+
+    def stored_camera(self, camera: str) -> CameraMeta | None:
+        """The attrs record of ``camera`` (set by the first committed episode), None before it has one."""
+        return self.store_info.cameras.get(camera)
+
+    def stored_cameras(self) -> dict[str, CameraMeta]:
+        """Every camera's attrs record (empty before the first commit)."""
+        return dict(self.store_info.cameras)
+
+    def set_camera(self, camera: str, meta: CameraMeta) -> None:
+        """Replace ``camera``'s attrs record in :attr:`info` (persisted by the next attrs write)."""
+        set_camera_entry(self.info, camera, meta)
+
+    @property
+    def binding_record(self) -> Any:
+        """The store's chunk binding record (None: a store written before bindings)."""
+        return self.store_info.binding
 
     def ensure_array(self, path: str, tail: tuple[int, ...], dtype: Any, kind: str) -> zarr.Array[Any]:
         """The per-frame array ``path`` with frames of shape ``tail``, created at the committed length
@@ -316,7 +338,7 @@ class StoreWriter:
             # Many frames per inner chunk: a static camera's repeated map then compresses to nothing.
             chunks = (self.layout.ray_frames_per_chunk(),) + tail
             shards = (self.layout.frames_per_shard,) + tail
-            codecs = self.layout.ray_codecs()
+            codecs = self.layout.ray_codecs(tail)
             if self.layout.compact_rays:
                 attributes = {fmt.RAY_ATTRS_KEY: {"quantum": fmt.RAY_QUANTUM}}
         elif kind == "image":
@@ -437,13 +459,14 @@ class EpisodeWriter:
             for name in names:
                 if problem := fmt.name_problem(name):
                     raise StoreInputError(self._where(what) + f": {problem}")
-        known_state = set(w.info["state"]) if w.num_episodes else None
+        stored = w.store_info
+        known_state = set(stored.state) if w.num_episodes else None
         if known_state is not None and known_state != set(frames.state):
             raise StoreInputError(self._where("state") + f": keys {sorted(frames.state)} differ from the store's "
                                                          f"{sorted(known_state)}")
         for key, value in frames.state.items():
             out.append((fmt.state_array(key), self._finite_2d(value, f"state/{key}", T), "lowdim"))
-        known_cams = set(w.info["cameras"]) if w.num_episodes else None
+        known_cams = set(stored.cameras) if w.num_episodes else None
         if known_cams is not None and known_cams != set(frames.cameras):
             # A folder mixing camera rigs fails here once per recording: say what to do about it.
             raise StoreInputError(self._where("cameras") + f": {sorted(frames.cameras)} differ from the store's "
@@ -467,21 +490,17 @@ class EpisodeWriter:
 
     def _camera_info(self, cam: str, rgb: np.ndarray) -> CameraInfo:
         info = self.cameras.get(cam)
-        stored = self.writer.info["cameras"].get(cam)
+        stored = self.writer.stored_camera(cam)
         if info is None:
             info = CameraInfo(
-                height=stored["height"] if stored else rgb.shape[1], width=stored["width"] if stored else rgb.shape[2],
-                patch_size=stored["patch_size"] if stored else 16,
-                distortion=Distortion.from_dict(stored.get("distortion")) if stored else None,
+                height=stored.height if stored else rgb.shape[1], width=stored.width if stored else rgb.shape[2],
+                patch_size=stored.patch_size if stored else 16, distortion=stored.distortion if stored else None,
             )
         elif stored is not None:
             # The attrs hold one camera model per camera: rays made with another could not be checked.
-            given = {"height": info.height, "width": info.width, "patch_size": info.patch_size,
-                     "distortion": info.distortion.to_dict() if info.distortion else None}
-            for key, value in given.items():
-                if value != stored[key]:
-                    raise StoreInputError(self._where(f"camera {cam}") + f": {key} {value}, but the store's is "
-                                                                         f"{stored[key]}")
+            differs = CameraMeta(info.height, info.width, info.patch_size, info.distortion).model_differs(stored)
+            if differs:
+                raise StoreInputError(self._where(f"camera {cam}") + f": {differs}")
         self.cameras[cam] = info
         return info
 
@@ -496,12 +515,12 @@ class EpisodeWriter:
                 self._where(f"camera {cam} rgb") + f": images are {rgb.shape[2]}x{rgb.shape[1]} (WxH), camera info "
                                                    f"says {info.width}x{info.height}"
             )
-        stored = self.writer.info["cameras"].get(cam)
+        stored = self.writer.stored_camera(cam)
         calibrated = (data.intrinsics is not None, data.cam_from_world is not None)
-        if stored is not None and (stored["has_intrinsics"], stored["has_extrinsics"]) != calibrated:
+        if stored is not None and (stored.has_intrinsics, stored.has_extrinsics) != calibrated:
             raise StoreInputError(
                 self._where(f"camera {cam}") + f": intrinsics/extrinsics given = {calibrated}, "
-                f"but earlier episodes have {(stored['has_intrinsics'], stored['has_extrinsics'])}; "
+                f"but earlier episodes have {(stored.has_intrinsics, stored.has_extrinsics)}; "
                 "calibrate all episodes alike"
             )
         out = [(fmt.camera_array(cam, "rgb"), rgb, "image")]
@@ -524,6 +543,9 @@ class EpisodeWriter:
         w = self.writer
         quantum = fmt.ray_quantum(array_at(w.root, path)) if path in w.root else (
             fmt.RAY_QUANTUM if w.layout.compact_rays else None)
+        problem = fmt.ray_range_problem(rays) if quantum else None
+        if problem:
+            raise StoreInputError(f"camera {cam}: {problem}")
         return fmt.quantize_rays(rays, quantum)
 
     def _checked(self, cam: str, field: str, value: np.ndarray | None, shape: tuple[int, ...], check: Any,
@@ -548,24 +570,24 @@ class EpisodeWriter:
         if self.length == 0:
             raise StoreInputError(self._where("frames") + ": episode has no frames")
         self._flush(final=True)
-        info = w.info
-        if self.task not in info["tasks"]:
-            info["tasks"].append(self.task)
-        task_index = info["tasks"].index(self.task)
+        info = w.store_info
+        if self.task not in info.tasks:
+            info = info.replace(tasks=(*info.tasks, self.task))
+        task_index = info.tasks.index(self.task)
         if w.num_episodes == 0:
-            self._describe_first_episode(info)
-        if self.world_frame and not info.get("world_frame"):
-            info["world_frame"] = self.world_frame
+            info = self._describe_first_episode(info)
+        if self.world_frame and not info.world_frame:
+            info = info.replace(world_frame=self.world_frame)
         if self.fps:
             # The first episode tells a store opened without fps its rate; a store holding two rates has none.
-            if w.num_episodes == 0 and info.get("fps") is None:
-                info["fps"] = float(self.fps)
-            elif info.get("fps") is not None and not math.isclose(float(info["fps"]), float(self.fps), rel_tol=1e-9):
-                info["fps"] = None
+            if w.num_episodes == 0 and info.fps is None:
+                info = info.replace(fps=float(self.fps))
+            elif info.fps is not None and not math.isclose(float(info.fps), float(self.fps), rel_tol=1e-9):
+                info = info.replace(fps=None)
         stats = w._committed_stats(self._stats)
         for key, s in self._stats.items():
             stats[key] = merge_optional(stats.get(key), s)
-        info["stats"] = {"episodes": w.num_episodes + 1, "arrays": {k: s.to_dict() for k, s in stats.items()}}
+        w.update_info(info.with_stats(w.num_episodes + 1, {k: s.to_dict() for k, s in stats.items()}))
         w._write_info()
         e = w.num_episodes
         new_end = w.num_frames + self.length
@@ -582,36 +604,26 @@ class EpisodeWriter:
         w._ends = np.append(w._ends, new_end)
         w._sources.add(self.source_id)
 
-    def _describe_first_episode(self, info: dict[str, Any]) -> None:
+    def _describe_first_episode(self, info: StoreInfo) -> StoreInfo:
+        """``info`` with the schema the store's first episode defines: dimensions and camera records."""
         w = self.writer
-        info["action"] = {**info.get("action", {}), "dim": int(array_at(w.root, fmt.ACTION).shape[1])}
-        for path in sorted(self._paths or ()):
-            if path.startswith(fmt.STATE_GROUP + "/"):
-                key = path.removeprefix(fmt.STATE_GROUP + "/")
-                info["state"].setdefault(key, {})["dim"] = int(array_at(w.root, path).shape[1])
+        state_dims = {path.removeprefix(fmt.STATE_GROUP + "/"): int(array_at(w.root, path).shape[1])
+                      for path in sorted(self._paths or ()) if path.startswith(fmt.STATE_GROUP + "/")}
+        info = info.with_dims(int(array_at(w.root, fmt.ACTION).shape[1]), state_dims)
+        cameras = dict(info.cameras)
         for cam, cinfo in self.cameras.items():
             has_k = fmt.camera_array(cam, "intrinsics") in w.root
             has_pose = fmt.camera_array(cam, "cam_from_world") in w.root
-            info["cameras"][cam] = {
-                "height": cinfo.height,
-                "width": cinfo.width,
-                "patch_size": cinfo.patch_size,
-                "distortion": cinfo.distortion.to_dict() if cinfo.distortion else None,
-                "distortion_model": cinfo.distortion.model if cinfo.distortion else "none",
-                "has_intrinsics": has_k,
-                "has_extrinsics": has_pose,
-                "calibrated": has_k and has_pose,
-                "calibration": cinfo.calibration,
-                "frame_id": cinfo.frame_id,
-                "mount": cinfo.mount,
+            cameras[cam] = CameraMeta(
+                height=cinfo.height, width=cinfo.width, patch_size=cinfo.patch_size, distortion=cinfo.distortion,
+                has_intrinsics=has_k, has_extrinsics=has_pose, calibration=cinfo.calibration,
+                frame_id=cinfo.frame_id, mount=cinfo.mount,
                 # read back from the array's metadata, the authority (e.g. a resumed store keeps its codec)
-                **array_codec(array_at(w.root, fmt.camera_array(cam, "rgb"))),
-            }
+                codec=array_codec(array_at(w.root, fmt.camera_array(cam, "rgb"))),
+            )
+        return info.replace(cameras=cameras)
 
     def set_names(self, action_names: list[str] | None = None, state_names: dict[str, list[str]] | None = None) -> None:
         """Record human-readable names of action and state dimensions in the attrs."""
-        info = self.writer.info
-        if action_names is not None:
-            info["action"]["names"] = list(action_names)
-        for key, names in (state_names or {}).items():
-            info["state"].setdefault(key, {})["names"] = list(names)
+        w = self.writer
+        w.update_info(w.store_info.with_names(action_names, state_names))

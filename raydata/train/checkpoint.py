@@ -2,10 +2,10 @@
 
 A checkpoint is a ``torch.save`` of tensors and plain containers only (dicts, lists, tuples, str,
 int, float, bool, None): model / EMA / optimiser state dicts, the step, RNG states and the resolved
-config and rollout metadata as plain data. It is loaded with ``torch.load(weights_only=True)``,
-whose unpickler refuses every other object, so a crafted ``.pt`` file (``__reduce__`` payloads) is
-rejected instead of executed. NumPy arrays (the task-embedding table, NumPy's RNG state) are stored
-as tensors and turned back on load.
+config and rollout metadata (:meth:`raydata.train.meta.CheckpointMeta.to_plain`) as plain data. It is
+loaded with ``torch.load(weights_only=True)``, whose unpickler refuses every other object, so a
+crafted ``.pt`` file (``__reduce__`` payloads) is rejected instead of executed. NumPy arrays (the
+task-embedding table, NumPy's RNG state) are stored as tensors and turned back on load.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from raydata.train.errors import CheckpointError as CheckpointError
+from raydata.train.meta import CheckpointMeta, field_error
 
 FORMAT = "raydata-checkpoint"
 VERSION = 1
@@ -106,32 +107,56 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     rng = data.get("rng")
     if isinstance(rng, dict) and isinstance(rng.get("numpy"), dict):
         data["rng"] = {**rng, "numpy": _numpy_state(rng["numpy"])}
-    meta = data["meta"]
-    if isinstance(meta, dict) and isinstance(meta.get("task_embedding"), torch.Tensor):
-        meta["task_embedding"] = meta["task_embedding"].numpy()
+    data["meta"] = _numpy_arrays(data["meta"])
     return data
 
 
-def _fail(path: str | Path, field: str, what: str, value: Any) -> CheckpointError:
-    shown = type(value).__name__ if isinstance(value, (dict, list, tuple, torch.Tensor, np.ndarray)) else repr(value)
-    return CheckpointError(f"{path}: checkpoint field {field} must be {what}, got {shown[:80]}")
+def _numpy_arrays(value: Any) -> Any:
+    """The inverse of :func:`_saveable` for the metadata: its tensors (the task-embedding table) back
+    to the NumPy arrays it was given as."""
+    if isinstance(value, torch.Tensor):
+        return value.numpy()
+    if isinstance(value, dict):
+        return {k: _numpy_arrays(v) for k, v in value.items()}
+    return value
 
 
-def policy_fields(data: dict[str, Any], path: str | Path, weights: str = "ema") -> tuple[Any, dict[str, Any]]:
-    """The config (a :class:`~raydata.train.config.TrainConfig`) and rollout metadata of a loaded
-    checkpoint, every field a policy is rebuilt from checked for presence and type.
+def policy_fields(data: dict[str, Any], path: str | Path, weights: str = "ema") -> tuple[Any, CheckpointMeta]:
+    """The config and rollout metadata of a loaded checkpoint, every field a policy is rebuilt from
+    checked for presence and type.
 
     A plain-data checkpoint passes :func:`load_checkpoint` whatever its fields hold; without this a
     missing ``meta.cameras`` or a string ``image_size`` became a KeyError or TypeError traceback deep
-    in model set-up. Raises :class:`CheckpointError` naming the file and the field.
+    in model set-up.
+
+    Args:
+        data: what :func:`load_checkpoint` returned.
+        path: the checkpoint file, which starts every error.
+        weights: the state dict to check, ``"ema"`` or ``"model"``.
+
+    Returns:
+        ``(config, meta)``: a :class:`~raydata.train.config.TrainConfig` and a :class:`CheckpointMeta`.
+
+    Raises:
+        CheckpointError: one line naming the file and the field.
     """
+    cfg = _checked_config(data["config"], path)
+    meta = CheckpointMeta.from_plain(data["meta"], path)
+    state = data.get(weights)
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in state.items()):
+        raise field_error(path, weights, "a state dict of tensors", state)
+    return cfg, meta
+
+
+def _checked_config(raw: Any, path: str | Path) -> Any:
+    """``raw`` as a :class:`~raydata.train.config.TrainConfig`, each field checked against its type."""
     import dataclasses
 
     from raydata.train.config import ConfigError, TrainConfig, set_field
 
-    raw = data["config"]
     if not isinstance(raw, dict) or not all(isinstance(v, dict) for k, v in raw.items() if k != "preset"):
-        raise _fail(path, "config", "a mapping of sections", raw)
+        raise field_error(path, "config", "a mapping of sections", raw)
     try:
         cfg = TrainConfig.from_dict(raw)
         for section in dataclasses.fields(cfg):  # from_dict keeps any value: check each against its field type
@@ -141,45 +166,4 @@ def policy_fields(data: dict[str, Any], path: str | Path, weights: str = "ema") 
                 set_field(cfg, f"{section.name}.{f.name}", getattr(getattr(cfg, section.name), f.name))
     except (ConfigError, TypeError) as exc:
         raise CheckpointError(f"{path}: checkpoint config: {exc}") from None
-    meta = data["meta"]
-    if not isinstance(meta, dict):
-        raise _fail(path, "meta", "a mapping", meta)
-
-    def field(name: str, ok: Any, what: str) -> Any:
-        if name not in meta:
-            raise CheckpointError(f"{path}: checkpoint lacks meta.{name}")
-        if not ok(meta[name]):
-            raise _fail(path, f"meta.{name}", what, meta[name])
-        return meta[name]
-
-    def count(v: Any) -> bool:
-        return isinstance(v, int) and not isinstance(v, bool) and v > 0
-
-    cameras = field("cameras", lambda v: isinstance(v, (list, tuple)) and v and all(isinstance(c, str) for c in v),
-                    "a non-empty list of camera names")
-    field("image_size", lambda v: isinstance(v, (list, tuple)) and len(v) == 2 and all(map(count, v)),
-          "[height, width]")
-    field("action_dim", count, "a positive integer")
-    field("anchor", lambda v: v is None or v in cameras, f"null or one of {list(cameras)}")
-    tasks = field("tasks", lambda v: isinstance(v, (list, tuple)) and all(isinstance(t, str) for t in v),
-                  "a list of task strings")
-    field("task_embedding", lambda v: isinstance(v, (np.ndarray, torch.Tensor)) and v.ndim == 2
-          and v.shape[0] == len(tasks), f"a ({len(tasks)}, D) array, one row per task")
-    info = field("camera_info", lambda v: isinstance(v, dict) and all(c in v for c in cameras),
-                 f"a mapping with an entry for each of {list(cameras)}")
-    for cam in cameras:
-        entry = info[cam]
-        if not isinstance(entry, dict) or not count(entry.get("patch_size")):
-            raise _fail(path, f"meta.camera_info.{cam}", "a mapping with a positive patch_size", entry)
-        if not (entry.get("distortion") is None or isinstance(entry["distortion"], dict)):
-            raise _fail(path, f"meta.camera_info.{cam}.distortion", "null or a mapping", entry["distortion"])
-        q = entry.get("ray_quantum")
-        if not (q is None or (isinstance(q, float) and 0 < q < 1)):
-            raise _fail(path, f"meta.camera_info.{cam}.ray_quantum", "null or a rounding step in (0, 1)", q)
-    if not (meta.get("world_frame") is None or isinstance(meta["world_frame"], str)):
-        raise _fail(path, "meta.world_frame", "null or a frame name", meta["world_frame"])
-    state = data.get(weights)
-    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
-                                              for k, v in state.items()):
-        raise _fail(path, weights, "a state dict of tensors", state)
-    return cfg, meta
+    return cfg

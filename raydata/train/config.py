@@ -19,6 +19,41 @@ from raydata.errors import RaydataError
 from raydata.train.errors import ConfigError as ConfigError
 
 
+@dataclass(frozen=True)
+class Flag:
+    """The ``raydata train rayvit`` option of one config field: the CLI builds its click option from the
+    field's type and this (raydata.cli.train_cmd), and sets the field when the option is given.
+
+    ``option``: the option name ("": ``--`` and the field name with dashes); ``dest``: the command's
+    parameter ("": the field name); ``choices``: allowed values; ``minimum``: the smallest number
+    allowed; ``negatable``: a bool as ``--x/--no-x`` (unset when neither), else a bool only turns on;
+    ``kind``: ``encoder`` (a registered encoder name), ``path`` (a file), ``epochs`` (comma-separated
+    whole epochs), "" (from the type: numbers, text, comma-separated names); ``clears``: a field of
+    the same section set to None when this flag is given; ``unless``: the flag is ignored when that
+    field's flag is given too (``--epochs`` yields to ``--steps``).
+    """
+
+    help: str = ""
+    option: str = ""
+    dest: str = ""
+    choices: tuple[str, ...] = ()
+    metavar: str | None = None
+    minimum: float | None = None
+    negatable: bool = False
+    required: bool = False
+    kind: str = ""
+    clears: str = ""
+    unless: str = ""
+
+
+def flag(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING, **flag_kw: Any) -> Any:
+    """A dataclass field with a :class:`Flag` (its keyword arguments) in its metadata."""
+    meta = {"flag": Flag(**flag_kw)}
+    if default_factory is not dataclasses.MISSING:
+        return field(default_factory=default_factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
 @dataclass
 class EncoderConfig:
     """``encoder``: the per-view image encoder (timm backbone + ray modules) and the cross-view loss.
@@ -35,29 +70,38 @@ class EncoderConfig:
     after block 10, anchored on the eye-in-hand camera.
     """
 
-    name: str = "rayvit"                            # a registered encoder: rayvit | rayvit-cls | rgb | campose | ...
-    backbone: str = "vit_small_patch16_dinov3"      # any timm Eva or VisionTransformer name
+    name: str = flag("rayvit", option="--encoder", dest="encoder", kind="encoder")  # raydata.train.registry
+    backbone: str = flag("vit_small_patch16_dinov3",  # any timm Eva or VisionTransformer name
+                         help="timm model name [default: vit_small_patch16_dinov3].")
     backbone_kwargs: dict[str, Any] = field(default_factory=dict)  # e.g. depth/embed_dim for tiny
-    weights: str | None = None                      # safetensors / .pt state dict; None: hub cache or random
-    allow_random_init: bool = False                 # train without pretrained weights (the paper's "scratch" ablation)
+    weights: str | None = flag(None, kind="path",  # None: hub cache or random
+                               help="Backbone state dict (.safetensors/.pt).")
+    allow_random_init: bool = flag(False, help="Train without pretrained backbone weights (the paper's scratch "
+                                               "ablation).")
     ray_heads: int = 4                              # gated cross-attention heads
     ray_blocks: int = 2                             # gated cross-attention blocks
     ray_mlp_ratio: float = 4.0
     shared_backbone: bool = True                    # one backbone for all views
-    cos_layer: int = 10                             # 1-based block whose class tokens the cosine loss aligns
-    cos_weight: float | None = None                 # lambda in L = L_IL + lambda L_cos; 0 disables; None: see below
-    anchor_camera: str | None = None                # None: the store's eye-in-hand camera
+    cos_layer: int = flag(10, help="1-based block for the cosine loss [default: 10].")
+    cos_weight: float | None = flag(None,  # lambda in L = L_IL + lambda L_cos; None: resolved_cos_weight
+                                    help="Cross-view cosine loss weight (0 disables) [default: paper preset 0.01, "
+                                         "but 0 for rgb (the paper's recipe, not a matched comparison); tiny "
+                                         "preset 0 for every encoder].")
+    anchor_camera: str | None = flag(None, help="Cross-view loss anchor [default: the eye-in-hand camera].")
 
     def resolved_cos_weight(self) -> float:
-        """``cos_weight``, or its default: 0.01 for the ray encoders, 0 for ``rgb`` (the paper's RGB row
-        trains without the cross-view loss; with it the paper reports 41.9/27.8 instead of 42.5/24.0).
+        """``cos_weight``, or the encoder's registered default (``EncoderSpec.default_cos_weight``): 0.01 for
+        the ray encoders, 0 for ``rgb`` (the paper's RGB row trains without the cross-view loss; with it the
+        paper reports 41.9/27.8 instead of 42.5/24.0).
 
         The default is the paper's per-encoder recipe, so it is *not* a matched comparison: to compare
         encoders, give every run the same ``cos_weight`` and ``cos_layer``. The ``tiny`` preset sets 0
         for every encoder."""
         if self.cos_weight is not None:
             return float(self.cos_weight)
-        return 0.0 if self.name == "rgb" else 0.01
+        from raydata.train.registry import get_encoder_spec
+
+        return get_encoder_spec(self.name).default_cos_weight
 
 
 @dataclass
@@ -74,7 +118,8 @@ class PolicyConfig:
     only with ``--allow-placeholder-language``).
     """
 
-    decoder: str = "xlstm-large"                    # xlstm-large (the paper's X-IL block) | mlstm (original block)
+    decoder: str = flag("xlstm-large", choices=("xlstm-large", "mlstm"),
+                        help="xLSTM decoder block [default: xlstm-large, the paper's; mlstm: the original block].")
     embed_dim: int = 768
     num_blocks: int = 8
     num_heads: int = 8
@@ -86,7 +131,8 @@ class PolicyConfig:
     sigma_scale: float = 0.5
     sampling_steps: int = 4
     lang_dim: int = 512
-    allow_placeholder_language: bool = False        # train on hash-seeded placeholder task embeddings, not CLIP
+    allow_placeholder_language: bool = flag(False, help="Train on placeholder task embeddings instead of CLIP's "
+                                                        "(see `raydata embed-tasks --clip`).")
 
 
 @dataclass
@@ -104,15 +150,22 @@ class DataConfig:
     free disk, and streams them from the store otherwise (docs/train.md, "Data loading").
     """
 
-    store: str = ""
-    cameras: list[str] | None = None                # None: every camera of the store, sorted
-    cache: str = "auto"                             # auto | off (stream from the store) | a folder (always cache)
-    cache_budget_gb: float = 32.0                   # auto caches only decoded frames that fit this (and free disk)
-    cache_dir: str | None = None                    # where cache=auto puts the decoded memmaps; None: <out>/cache
-    num_workers: int = 2
-    augment: bool = False                           # colour jitter (geometry-preserving)
+    store: str = flag("", required=True, help="Store URL (local path or fsspec URL).")
+    cameras: list[str] | None = flag(None, help="Comma-separated cameras [default: all].")  # None: all, sorted
+    cache: str = flag("auto", metavar="auto|off|DIR",
+                      help="Decoded frame cache: auto (only when it fits --cache-budget and the free disk), off "
+                           "(decode JPEG/PNG frames from the store in the DataLoader workers), or a folder (always) "
+                           "[default: auto].")
+    cache_budget_gb: float = flag(32.0, option="--cache-budget", dest="cache_budget", minimum=0, metavar="GB",
+                                  help="Largest decoded cache --cache auto builds [default: 32].")
+    cache_dir: str | None = flag(None,  # None: <out>/cache
+                                 help="Where --cache auto puts the decoded cache [default: OUT/cache].")
+    num_workers: int = flag(2, option="--workers", dest="workers", help="DataLoader workers.")
+    augment: bool = flag(False, negatable=True, help="Colour jitter.")  # geometry-preserving
     storage_options: dict[str, Any] = field(default_factory=dict)  # fsspec options of an s3:// store (saved redacted)
-    split: str | None = None                        # train | val: one side of a dataset's `raydata split`; None: all
+    split: str | None = flag(None, dest="data_split", choices=("train", "val"),  # None: all episodes
+                             help="Train on one side of the dataset's recorded split (`raydata split DATASET --val "
+                                  "0.1`) [default: all episodes].")
 
 
 @dataclass
@@ -129,16 +182,16 @@ class OptimConfig:
     0.999, gradient-norm clip 1.0.
     """
 
-    lr: float = 1e-4
+    lr: float = flag(1e-4, help="AdamW learning rate [default: 1e-4; tiny preset 1e-3].")
     betas: tuple[float, float] = (0.9, 0.95)
     weight_decay: float = 0.05
-    batch_size: int = 256                           # global batch (all ranks, all accumulation steps)
-    grad_accum: int = 1
-    steps: int | None = None
-    epochs: float | None = 50
+    batch_size: int = flag(256, help="Global batch per optimiser step.")  # all ranks, all accumulation steps
+    grad_accum: int = flag(1, help="Micro-batches per optimiser step.")
+    steps: int | None = flag(None, clears="epochs", help="Optimiser steps (overrides --epochs).")
+    epochs: float | None = flag(50, clears="steps", unless="steps", help="Epochs over the store's frames.")
     ema_decay: float = 0.999
     grad_clip: float | None = 1.0
-    seed: int = 0
+    seed: int = flag(0, help="Random seed [default: 0].")
 
 
 @dataclass
@@ -153,14 +206,17 @@ class RunConfig:
     best of them, docs/eval.md), uses bfloat16 autocast on CUDA only, and writes TensorBoard logs.
     """
 
-    out: str = "runs/rayvit"
-    log_every: int = 10
-    ckpt_every: int = 1000
-    compile: bool = False
-    bf16: bool | None = None                        # bfloat16 autocast; None: on CUDA only, True: on CPU too
+    out: str = flag("runs/rayvit", help="Run folder [default: runs/rayvit].")
+    log_every: int = flag(10, help="Steps between metrics rows.")
+    ckpt_every: int = flag(1000, help="Steps between checkpoints.")
+    compile: bool = flag(False, negatable=True, dest="compile_", help="torch.compile the model.")
+    bf16: bool | None = flag(None, negatable=True,  # None: on CUDA only, True: on CPU too
+                             help="bfloat16 autocast [default: on CUDA only; --bf16 also on CPU].")
     tensorboard: bool = True
-    device: str | None = None                       # None: cuda when available
-    keep_epochs: list[int] = field(default_factory=lambda: [30, 40, 50])  # checkpoints/epoch_NNN.pt kept (best-of)
+    device: str | None = flag(None, help="cpu, cuda, cuda:1 [default: cuda when available].")
+    keep_epochs: list[int] = flag(default_factory=lambda: [30, 40, 50], kind="epochs",  # epoch_NNN.pt kept (best-of)
+                                  help="Also keep checkpoints/epoch_NNN.pt at these epochs [default: 30,40,50 "
+                                       "(paper), none (tiny)].")
 
 
 @dataclass
@@ -265,6 +321,18 @@ _SECTIONS = {"encoder": EncoderConfig, "policy": PolicyConfig, "data": DataConfi
              "run": RunConfig}
 
 
+def flags() -> list[tuple[str, str, Any, Flag]]:
+    """``(section, field, type hint, Flag)`` of every config field that has a ``raydata train rayvit`` option,
+    in section order: the one definition the CLI builds its options from."""
+    out = []
+    for section, cls in _SECTIONS.items():
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if "flag" in f.metadata:
+                out.append((section, f.name, hints[f.name], f.metadata["flag"]))
+    return out
+
+
 def _section(name: str, values: dict[str, Any]) -> Any:
     cls = _SECTIONS[name]
     known = {f.name for f in dataclasses.fields(cls)}
@@ -305,28 +373,30 @@ def _field_hints(section: str) -> dict[str, Any]:
     return typing.get_type_hints(_SECTIONS[section])
 
 
-def _coerce(value: Any, hint: Any, where: str) -> Any:
-    """``value`` checked against the dataclass field type ``hint`` (ints are accepted as floats)."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in (a for a in args if a is not type(None)):
-            try:
-                return _coerce(value, arg, where)
-            except ConfigError as exc:
-                errors.append(str(exc))
-        raise ConfigError(errors[0] if errors else f"{where}: {value!r} is not allowed")
-    if hint is Any:
-        return value
+# What a step of :func:`_coerce` returns for a value that does not fit its hint.
+_NO_MATCH = object()
+
+
+def _coerce_union(value: Any, args: tuple[Any, ...], where: str) -> Any:
+    """``value`` as the first member of ``Optional``/``Union`` ``args`` it fits, else the first member's error."""
+    if value is None and type(None) in args:
+        return None
+    errors = []
+    for arg in (a for a in args if a is not type(None)):
+        try:
+            return _coerce(value, arg, where)
+        except ConfigError as exc:
+            errors.append(str(exc))
+    raise ConfigError(errors[0] if errors else f"{where}: {value!r} is not allowed")
+
+
+def _coerce_scalar(value: Any, hint: Any) -> Any:
+    """``value`` as ``bool``, ``int``, ``float`` or ``str`` (``hint``), else :data:`_NO_MATCH`."""
     if hint is bool:
-        if isinstance(value, bool):
-            return value
-    elif hint is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif hint is float:
+        return value if isinstance(value, bool) else _NO_MATCH
+    if hint is int:
+        return value if isinstance(value, int) and not isinstance(value, bool) else _NO_MATCH
+    if hint is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
         if isinstance(value, str):  # YAML 1.1 reads "2e-4" (no dot) as a string
@@ -334,20 +404,39 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
                 return float(value)
             except ValueError:
                 pass
-    elif hint is str:
-        if isinstance(value, str):
-            return value
-    elif origin in (list, tuple):
-        if isinstance(value, (list, tuple)):
-            if origin is tuple and args and args[-1] is not Ellipsis:
-                if len(value) != len(args):
-                    raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
-                return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
-            item = args[0] if args else Any
-            out = [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
-            return tuple(out) if origin is tuple else out
+        return _NO_MATCH
+    if hint is str:
+        return value if isinstance(value, str) else _NO_MATCH
+    return _NO_MATCH
+
+
+def _coerce_sequence(value: list[Any] | tuple[Any, ...], origin: Any, args: tuple[Any, ...], where: str) -> Any:
+    """``value`` as ``list[X]``, ``tuple[X, ...]`` or a fixed-length ``tuple[X, Y]``, item by item."""
+    if origin is tuple and args and args[-1] is not Ellipsis:
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
+    item = args[0] if args else Any
+    out = [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+    return tuple(out) if origin is tuple else out
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """``value`` checked against the dataclass field type ``hint`` (ints are accepted as floats)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        return _coerce_union(value, args, where)
+    if hint is Any:
+        return value
+    out: Any = _NO_MATCH
+    if hint is bool or hint is int or hint is float or hint is str:
+        out = _coerce_scalar(value, hint)
+    elif origin in (list, tuple) and isinstance(value, (list, tuple)):
+        out = _coerce_sequence(value, origin, args, where)
     elif origin is dict and isinstance(value, dict):
-        return dict(value)
+        out = dict(value)
+    if out is not _NO_MATCH:
+        return out
     name = getattr(hint, "__name__", str(hint))
     raise ConfigError(f"{where}: expected {name}, got {value!r}")
 

@@ -34,7 +34,7 @@ from torch.utils.data import Dataset, Sampler, get_worker_info
 
 from raydata.dataset import DatasetReader, streamed_frames
 from raydata.errors import StoreError
-from raydata.geometry import Distortion, pooled_camera_directions, rays_from_camera_directions
+from raydata.geometry import pooled_camera_directions, rays_from_camera_directions
 from raydata.store import StoreReader
 from raydata.store import format as fmt
 from raydata.store.codecs import FrameBatchReader, IndexedFrames
@@ -57,7 +57,7 @@ class DecodedCache:
     def __init__(self, reader: StoreReader, cache_dir: str | os.PathLike[str], block_frames: int = 256) -> None:
         url = reader.url if is_url(reader.url) else os.path.abspath(local_path(reader.url))
         # attrs change when geometry is edited (set_camera_geometry / recompute_rays), ends when episodes land
-        attrs = json.dumps(reader.info, sort_keys=True, default=str)
+        attrs = json.dumps(reader.info.to_attrs(), sort_keys=True, default=str)
         digest = hashlib.sha256(url.encode() + attrs.encode() + reader.episode_ends.tobytes())
         for cam in sorted(reader.cameras):  # rays follow K and poses: hash them too (small, in memory)
             for name in ("intrinsics", "cam_from_world"):
@@ -179,7 +179,7 @@ class GeometryRays:
     def __init__(self, reader: StoreReader, camera: str, patch_size: int, quantum: float | None = None) -> None:
         c = reader.cameras[camera]
         self.quantum = quantum
-        self.height, self.width, self.patch_size = int(c["height"]), int(c["width"]), int(patch_size)
+        self.height, self.width, self.patch_size = c.height, c.width, int(patch_size)
         if self.height % self.patch_size or self.width % self.patch_size:
             raise StoreError(f"{reader.url}: camera {camera} is {self.width}x{self.height}, not divisible by the "
                              f"backbone's patch size {self.patch_size}")
@@ -187,7 +187,7 @@ class GeometryRays:
         # float32 K, as the writer pools them, so the rays equal a store written at this patch size
         K = np.asarray(reader.lowdim(fmt.camera_array(camera, "intrinsics"))[:n], dtype=np.float32)
         self.T = np.ascontiguousarray(reader.lowdim(fmt.camera_array(camera, "cam_from_world"))[:n], dtype=np.float64)
-        self.distortion = Distortion.from_dict(c.get("distortion"))
+        self.distortion = c.distortion
         self.shape = (n, self.height // self.patch_size, self.width // self.patch_size, 6)
         self.dtype = np.dtype(np.float32)
         # The stored K and poses were validated when written: per batch only the pooling is left.
@@ -239,7 +239,7 @@ def streamed_rays(reader: StoreReader, path: str) -> StreamedFrames | GeometryRa
     if tuple(array.chunks)[0] == 1:
         return StreamedFrames(reader, path)
     camera = path.split("/")[-2]
-    return GeometryRays(reader, camera, int(reader.cameras[camera]["patch_size"]), fmt.ray_quantum(array))
+    return GeometryRays(reader, camera, reader.cameras[camera].patch_size, fmt.ray_quantum(array))
 
 
 class LowdimFrames(IndexedFrames):
@@ -334,7 +334,7 @@ def pick_cameras(reader: StoreReader, cameras: list[str] | None) -> list[str]:
     missing = [c for c in names if c not in reader.cameras]
     if missing:
         raise StoreError(f"{reader.url}: no camera(s) {missing}; cameras are {sorted(reader.cameras)}")
-    sizes = {(reader.cameras[c]["height"], reader.cameras[c]["width"]) for c in names}
+    sizes = {(reader.cameras[c].height, reader.cameras[c].width) for c in names}
     if len(sizes) != 1:
         raise StoreError(f"{reader.url}: cameras {names} have different image sizes {sorted(sizes)}; the encoder needs "
                          "one size")
@@ -347,7 +347,7 @@ def anchor_camera(reader: StoreReader, cameras: list[str], requested: str | None
         if requested not in cameras:
             raise StoreError(f"{reader.url}: anchor camera {requested!r} is not among the training cameras {cameras}")
         return requested
-    by_mount = [c for c in cameras if reader.cameras[c].get("mount") == "eye_in_hand"]
+    by_mount = [c for c in cameras if reader.cameras[c].mount == "eye_in_hand"]
     by_name = [c for c in cameras if any(w in c.lower() for w in ("hand", "gripper", "wrist"))]
     found = by_mount or by_name
     return found[0] if found else None
@@ -390,7 +390,7 @@ def load_arrays(reader: StoreReader, cameras: list[str], horizon: int, with_rays
         get = cache.open
 
     def rays(cam: str) -> Any:
-        stored = int(reader.cameras[cam]["patch_size"])
+        stored = reader.cameras[cam].patch_size
         if patch_size is None or stored == patch_size:
             if stream:
                 return streamed_frames(reader, fmt.camera_array(cam, "rays"), streamed_rays)
@@ -403,7 +403,7 @@ def load_arrays(reader: StoreReader, cameras: list[str], horizon: int, with_rays
         return cache.open(f"{fmt.camera_array(cam, 'rays')}_patch{patch_size}", source)
 
     if with_rays and patch_size is not None:
-        other = {c: reader.cameras[c]["patch_size"] for c in cameras if reader.cameras[c]["patch_size"] != patch_size}
+        other = {c: reader.cameras[c].patch_size for c in cameras if reader.cameras[c].patch_size != patch_size}
         if other:
             log.info("%s: rays of %s were pooled at patch size %s, the backbone's is %d: pooling them from the "
                      "stored K and poses", reader.url, ", ".join(other), sorted(set(other.values())), patch_size)

@@ -72,11 +72,13 @@ def write_task_embeddings(url: str, embeddings: np.ndarray, provenance: dict[str
     from raydata.store import format as fmt
 
     with StoreWriter(url, storage_options=storage_options) as writer:
-        tasks = writer.info["tasks"]
+        info = writer.store_info
+        tasks = list(info.tasks)
         if embeddings.shape[0] != len(tasks):
             raise LanguageError(f"{url}: {embeddings.shape[0]} embeddings for {len(tasks)} tasks")
         if fmt.TASK_EMBEDDING in writer.root:
             del writer.root[fmt.TASK_EMBEDDING]
         writer.root.create_array(fmt.TASK_EMBEDDING, data=np.asarray(embeddings, dtype=np.float32))
-        writer.info["task_embedding"] = {**provenance, "dim": int(embeddings.shape[1]), "tasks": list(tasks)}
+        writer.update_info(info.replace(task_embedding={**provenance, "dim": int(embeddings.shape[1]),
+                                                        "tasks": tasks}))
         writer.root.attrs[fmt.ATTRS_KEY] = writer.info

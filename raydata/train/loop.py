@@ -20,7 +20,7 @@ import math
 import os
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,6 +48,7 @@ from raydata.train.data import (
 from raydata.train.device import resolve_device
 from raydata.train.diffusion import sample_training_sigmas
 from raydata.train.errors import TrainingError as TrainingError
+from raydata.train.meta import CheckpointCamera, CheckpointMeta
 from raydata.train.policy import RayViTPolicy
 from raydata.train.preflight import check_store
 
@@ -91,33 +92,32 @@ def _ray_quantum(reader: StoreReader, camera: str) -> float | None:
     return fmt.ray_quantum(reader.array(path)) if reader.has_array(path) else None
 
 
-def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, dict[str, Any]]:
-    """The policy for a store, and the metadata a rollout needs to rebuild it without the store."""
+def build_model(cfg: TrainConfig, reader: StoreReader) -> tuple[RayViTPolicy, CheckpointMeta]:
+    """The policy for a store, and the metadata a rollout needs to rebuild it without the store.
+
+    Args:
+        cfg: the validated training config.
+        reader: the training store (or dataset).
+
+    Returns:
+        ``(model, meta)``; ``meta.task_embedding`` is None until the training data is loaded.
+    """
     cameras = pick_cameras(reader, cfg.data.cameras)
     anchor = anchor_camera(reader, cameras, cfg.encoder.anchor_camera)
     if anchor is None and cfg.encoder.resolved_cos_weight() > 0 and len(cameras) > 1:
         log.warning("no eye-in-hand camera among %s: cross-view cosine loss disabled (pass --anchor-camera)", cameras)
     stats = reader.stats("action")
     first = reader.cameras[cameras[0]]
-    meta: dict[str, Any] = {
-        "cameras": cameras, "anchor": anchor, "image_size": [first["height"], first["width"]],
-        "action_dim": int(np.asarray(stats.mean).size),
-        # ray_quantum: the stored rays' rounding (compact rays), so a rollout feeds bit-identical rays
-        "camera_info": {c: {"patch_size": reader.cameras[c]["patch_size"],
-                            "distortion": reader.cameras[c].get("distortion"),
-                            "ray_quantum": _ray_quantum(reader, c)}
-                        for c in cameras},
-        "tasks": reader.tasks, "store": reader.url,
-        # Rollouts must express camera poses in the frame the rays were trained in.
-        "world_frame": reader.info.get("world_frame"),
-    }
-    model = RayViTPolicy(cfg, tuple(meta["image_size"]), cameras, meta["action_dim"], anchor,
+    image_size, action_dim = (first.height, first.width), int(np.asarray(stats.mean).size)
+    model = RayViTPolicy(cfg, image_size, cameras, action_dim, anchor,
                          torch.as_tensor(np.asarray(stats.mean)), torch.as_tensor(np.asarray(stats.std)))
-    meta["weights_info"] = model.encoder.weights_info
-    patch = getattr(model.encoder, "patch_size", None)
-    if patch is not None:  # rays are fed at the backbone's patch size, whatever the store pooled them at
-        for info in meta["camera_info"].values():
-            info["patch_size"] = patch
+    patch = getattr(model.encoder, "patch_size", None)  # rays are fed at the backbone's, whatever the store pooled
+    camera_info = {c: CheckpointCamera(patch_size=reader.cameras[c].patch_size if patch is None else patch,
+                                       distortion=reader.cameras[c].distortion, ray_quantum=_ray_quantum(reader, c))
+                   for c in cameras}
+    meta = CheckpointMeta(cameras=tuple(cameras), anchor=anchor, image_size=image_size, action_dim=action_dim,
+                          camera_info=camera_info, tasks=tuple(reader.tasks), store=reader.url,
+                          world_frame=reader.info.world_frame, weights_info=model.encoder.weights_info)
     check_language(cfg, reader)
     return model, meta
 
@@ -127,7 +127,7 @@ def check_language(cfg: TrainConfig, reader: StoreReader) -> None:
     unless ``allow_placeholder_language``: the paper conditions on frozen CLIP text embeddings."""
     if cfg.policy.allow_placeholder_language:
         return
-    stored = reader.info.get("task_embedding") or {}
+    stored = reader.info.task_embedding or {}
     if reader.task_embeddings() is None or stored.get("placeholder", False):
         what = "placeholder task embeddings" if stored.get("placeholder") else "no meta/task_embedding"
         raise ConfigError(f"{reader.url}: {what}; run `raydata embed-tasks {reader.url} --clip WEIGHTS` for CLIP "
@@ -203,14 +203,10 @@ def train(cfg: TrainConfig, resume: bool = False,
     every optimiser step (the CLI draws a bar with it; the library never imports the CLI)."""
     cfg.validate()
     # -- devices and processes ---------------------------------------------------------------------
-    device = resolve_device(cfg.run.device)
-    ddp = setup_distributed(device)
-    if device.type == "cuda":
-        device = torch.device("cuda", ddp.local_rank)
-        torch.cuda.set_device(device)
+    device, ddp = setup_devices(cfg)
     torch.manual_seed(cfg.optim.seed)  # same init on every rank, so each rank's EMA copy starts equal too
     out = Path(cfg.run.out)
-    ckpt_dir = out / CHECKPOINT_DIR
+    ckpt_dir, last = out / CHECKPOINT_DIR, out / CHECKPOINT_DIR / LAST
     if ddp.main:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
         cfg.save(out / "config.json")
@@ -224,81 +220,30 @@ def train(cfg: TrainConfig, resume: bool = False,
     if micro_global % ddp.world:
         raise ConfigError(f"batch {o.batch_size} / grad_accum {o.grad_accum} is not divisible by {ddp.world} ranks")
     local = micro_global // ddp.world
-    with_rays = model.encoder.uses_rays
-    # None: stream frames from the store (--cache off, or auto when the decoded frames exceed the budget)
-    cache_dir = resolve_cache(reader, meta["cameras"], with_rays, cfg.data.cache,
-                              cfg.data.cache_dir or str(out / "cache"), cfg.data.cache_budget_gb)
-
-    def arrays() -> Any:
-        return load_arrays(reader, meta["cameras"], p.horizon, with_rays, p.lang_dim, cache_dir,
-                           model.action_mean.numpy(), model.action_std.numpy(), stream=cache_dir is None,
-                           patch_size=getattr(model.encoder, "patch_size", None))
-
-    if ddp.world > 1 and cache_dir is not None:
-        # The cache is per node (local disk): each node's LOCAL_RANK 0 decodes it, the node's other
-        # ranks then open it. Every rank reaches the barrier, so no rank waits on another node's disk.
-        if ddp.local_rank == 0:
-            data = arrays()
-        dist.barrier()
-        if ddp.local_rank != 0:
-            data = arrays()
-    else:
-        data = arrays()
+    data = load_training_data(cfg, reader, model, meta.cameras, out, ddp)
     dataset = StoreDataset(data)
-    meta["task_embedding"] = data.lang
+    meta = meta.replace(task_embedding=data.lang)
 
     # -- model, optimiser, EMA ---------------------------------------------------------------------
     model.to(device)
     ema = copy.deepcopy(model).requires_grad_(False).eval()
     optimizer = make_optimizer(model, cfg)
-    step = 0
-    last = ckpt_dir / LAST
-    if resume and last.exists():
-        ckpt = load_checkpoint(last)
-        if _model_sections(TrainConfig.from_dict(ckpt["config"])) != _model_sections(cfg):
-            raise ConfigError(f"{last}: checkpoint was trained with a different model config; use another --out")
-        model.load_state_dict(ckpt["model"])
-        ema.load_state_dict(ckpt["ema"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step = int(ckpt["step"])
-        set_rng_state(ckpt["rng"])
-        log.info("resumed from %s at step %d", last, step)
-    elif resume:
-        log.warning("--resume: no checkpoint at %s, starting from scratch", last)
-
+    step = resume_from(last, cfg, model, ema, optimizer) if resume else 0
     sampler = BatchIndexSampler(len(dataset), micro_global, o.seed, ddp.rank, ddp.world, start=step * o.grad_accum)
     steps_per_epoch = max(1, sampler.batches_per_epoch // o.grad_accum)
-    if o.steps is not None:
-        total_steps = o.steps
-    elif o.epochs is not None:
-        total_steps = math.ceil(o.epochs * steps_per_epoch)
-    else:
-        raise ConfigError("give --steps or --epochs")
+    total_steps = count_steps(cfg, steps_per_epoch)
     loader = DataLoader(dataset, batch_size=None, sampler=sampler, num_workers=cfg.data.num_workers,
                         pin_memory=device.type == "cuda", persistent_workers=cfg.data.num_workers > 0,
                         prefetch_factor=4 if cfg.data.num_workers > 0 else None)
-    # torch.compile's stubs return a plain callable (an OptimizedModule, at run time)
-    train_model: torch.nn.Module | Callable[..., Any] = model
-    if ddp.world > 1:
-        train_model = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
-    if cfg.run.compile:
-        train_model = torch.compile(train_model)
+    train_model = wrap_model(model, cfg, ddp, device)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16(cfg, device))
 
     # -- logging -----------------------------------------------------------------------------------
-    metrics_path = out / "metrics.csv"
-    tb = None
-    if ddp.main:
-        _truncate_metrics(metrics_path, step)
-        if cfg.run.tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-            tb = SummaryWriter(str(out / "tensorboard"))
+    metrics = MetricsLog(out, step, cfg.run.tensorboard) if ddp.main else None
     report = progress if callable(progress) and ddp.main else None
     if report is not None:
         report(step, total_steps, None)
-    # checkpoints/epoch_NNN.pt at the end of each kept epoch (the paper evaluates the best of 30/40/50)
-    keep = {round(e * steps_per_epoch): int(e) for e in cfg.run.keep_epochs
-            if 0 < round(e * steps_per_epoch) <= total_steps}
+    keep = kept_epochs(cfg, steps_per_epoch, total_steps)
 
     # -- the loop ----------------------------------------------------------------------------------
     result = TrainResult(out=out, step=step)
@@ -310,7 +255,7 @@ def train(cfg: TrainConfig, resume: bool = False,
         for micro in range(o.grad_accum):
             batch = {k: v.to(device, non_blocking=True) for k, v in next(batches).items()}
             noise = step_noise(o.seed, step, micro, micro_global, p.horizon, model.action_mean.numel(),
-                               len(meta["cameras"]), cfg)
+                               len(meta.cameras), cfg)
             noise = {k: v[ddp.rank * local : (ddp.rank + 1) * local].to(device) for k, v in noise.items()}
             images = color_jitter(batch["images"], noise["jitter"]) if cfg.data.augment else batch["images"]
             sync = micro == o.grad_accum - 1 or ddp.world == 1
@@ -328,48 +273,151 @@ def train(cfg: TrainConfig, resume: bool = False,
         update_ema(ema, model, o.ema_decay, step)
         step += 1
 
-        if ddp.world > 1:
-            dist.all_reduce(sums)                # NCCL needs the tensor on the GPU, gloo takes either
-            sums /= ddp.world
-        loss_, loss_il, loss_cos = sums.tolist()
-        if not math.isfinite(loss_):
-            # NaN/inf in the data (a damaged store: rays, K, poses, actions) or a diverged run. Stop
-            # before the checkpoint is overwritten with non-finite weights.
-            raise TrainingError(f"step {step}: loss is {loss_} (L_IL {loss_il}, L_cos {loss_cos}); check the store "
-                                f"with `raydata validate {cfg.data.store}` or lower --lr")
+        loss_, loss_il, loss_cos = mean_losses(sums, ddp, step, cfg.data.store)
         result.losses.append(loss_)
         if report is not None:
             report(step, total_steps, loss_)
-        if ddp.main and (step % cfg.run.log_every == 0 or step == total_steps):
+        if metrics is not None and (step % cfg.run.log_every == 0 or step == total_steps):
             rate = samples / max(time.perf_counter() - t0, 1e-9)
-            row = {"step": step, "epoch": step / steps_per_epoch, "loss": loss_, "loss_il": loss_il,
-                   "loss_cos": loss_cos, "lr": optimizer.param_groups[0]["lr"], "samples_per_s": rate}
-            _append_metrics(metrics_path, row)
-            if tb is not None:
-                for k, v in row.items():
-                    if k != "step":
-                        tb.add_scalar(f"train/{k}", v, step)
+            metrics.write({"step": step, "epoch": step / steps_per_epoch, "loss": loss_, "loss_il": loss_il,
+                           "loss_cos": loss_cos, "lr": optimizer.param_groups[0]["lr"], "samples_per_s": rate})
             t0, samples = time.perf_counter(), 0
-        if ddp.main and (step % cfg.run.ckpt_every == 0 or step == total_steps or step in keep):
+        latest = step % cfg.run.ckpt_every == 0 or step == total_steps
+        if ddp.main and (latest or step in keep):
             payload = {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
                        "step": step, "epoch": step / steps_per_epoch, "rng": rng_state(), "config": cfg.to_dict(),
-                       "meta": meta}
+                       "meta": meta.to_plain()}
             if step in keep:
                 save_checkpoint(ckpt_dir / epoch_checkpoint_name(keep[step]), payload)
-            if step % cfg.run.ckpt_every == 0 or step == total_steps:
+            if latest:
                 save_checkpoint(last, payload)
-                result.checkpoint = last
         if ddp.world > 1 and step % cfg.run.ckpt_every == 0:
             dist.barrier()
 
-    if tb is not None:
-        tb.close()
+    if metrics is not None:
+        metrics.close()
     result.step = step
     result.checkpoint = last if last.exists() else None
     if ddp.world > 1:
         dist.barrier()
         dist.destroy_process_group()
     return result
+
+
+# -- the steps of train(), in the order it takes them ------------------------------------------------
+def setup_devices(cfg: TrainConfig) -> tuple[torch.device, Dist]:
+    """The device of this rank and the process group (a CUDA rank uses its ``LOCAL_RANK``'s GPU)."""
+    device = resolve_device(cfg.run.device)
+    ddp = setup_distributed(device)
+    if device.type == "cuda":
+        device = torch.device("cuda", ddp.local_rank)
+        torch.cuda.set_device(device)
+    return device, ddp
+
+
+def load_training_data(cfg: TrainConfig, reader: StoreReader, model: RayViTPolicy, cameras: Sequence[str],
+                       out: Path, ddp: Dist) -> Any:
+    """The frames, rays, language and normalised actions of ``cameras``, from a decoded cache or
+    streamed from the store (``--cache off``, or auto when the decoded frames exceed the budget)."""
+    with_rays = model.encoder.uses_rays
+    cache_dir = resolve_cache(reader, list(cameras), with_rays, cfg.data.cache,
+                              cfg.data.cache_dir or str(out / "cache"), cfg.data.cache_budget_gb)
+
+    def arrays() -> Any:
+        return load_arrays(reader, list(cameras), cfg.policy.horizon, with_rays, cfg.policy.lang_dim, cache_dir,
+                           model.action_mean.numpy(), model.action_std.numpy(), stream=cache_dir is None,
+                           patch_size=getattr(model.encoder, "patch_size", None))
+
+    if ddp.world == 1 or cache_dir is None:
+        return arrays()
+    # The cache is per node (local disk): each node's LOCAL_RANK 0 decodes it, the node's other
+    # ranks then open it. Every rank reaches the barrier, so no rank waits on another node's disk.
+    data = arrays() if ddp.local_rank == 0 else None
+    dist.barrier()
+    return data if ddp.local_rank == 0 else arrays()
+
+
+def resume_from(last: Path, cfg: TrainConfig, model: torch.nn.Module, ema: torch.nn.Module,
+                optimizer: torch.optim.Optimizer) -> int:
+    """Load model, EMA, optimiser and RNG states from ``last``; returns its step (0 with no checkpoint)."""
+    if not last.exists():
+        log.warning("--resume: no checkpoint at %s, starting from scratch", last)
+        return 0
+    ckpt = load_checkpoint(last)
+    if _model_sections(TrainConfig.from_dict(ckpt["config"])) != _model_sections(cfg):
+        raise ConfigError(f"{last}: checkpoint was trained with a different model config; use another --out")
+    model.load_state_dict(ckpt["model"])
+    ema.load_state_dict(ckpt["ema"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    step = int(ckpt["step"])
+    set_rng_state(ckpt["rng"])
+    log.info("resumed from %s at step %d", last, step)
+    return step
+
+
+def count_steps(cfg: TrainConfig, steps_per_epoch: int) -> int:
+    """The optimiser steps of the run: ``--steps``, else ``--epochs`` rounded up to whole steps."""
+    if cfg.optim.steps is not None:
+        return cfg.optim.steps
+    if cfg.optim.epochs is not None:
+        return math.ceil(cfg.optim.epochs * steps_per_epoch)
+    raise ConfigError("give --steps or --epochs")
+
+
+def wrap_model(model: RayViTPolicy, cfg: TrainConfig, ddp: Dist,
+               device: torch.device) -> torch.nn.Module | Callable[..., Any]:
+    """``model`` as the loop calls it: under DDP with several ranks, compiled with ``run.compile``."""
+    # torch.compile's stubs return a plain callable (an OptimizedModule, at run time)
+    train_model: torch.nn.Module | Callable[..., Any] = model
+    if ddp.world > 1:
+        train_model = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
+    if cfg.run.compile:
+        train_model = torch.compile(train_model)
+    return train_model
+
+
+def kept_epochs(cfg: TrainConfig, steps_per_epoch: int, total_steps: int) -> dict[int, int]:
+    """``{step: epoch}`` of ``run.keep_epochs``: checkpoints/epoch_NNN.pt is written at the end of
+    each (the paper evaluates the best of 30/40/50)."""
+    return {round(e * steps_per_epoch): int(e) for e in cfg.run.keep_epochs
+            if 0 < round(e * steps_per_epoch) <= total_steps}
+
+
+def mean_losses(sums: torch.Tensor, ddp: Dist, step: int, store: str) -> tuple[float, float, float]:
+    """The step's loss, L_IL and L_cos averaged over ranks; a non-finite loss stops the run."""
+    if ddp.world > 1:
+        dist.all_reduce(sums)                # NCCL needs the tensor on the GPU, gloo takes either
+        sums /= ddp.world
+    loss, loss_il, loss_cos = sums.tolist()
+    if not math.isfinite(loss):
+        # NaN/inf in the data (a damaged store: rays, K, poses, actions) or a diverged run. Stop
+        # before the checkpoint is overwritten with non-finite weights.
+        raise TrainingError(f"step {step}: loss is {loss} (L_IL {loss_il}, L_cos {loss_cos}); check the store "
+                            f"with `raydata validate {store}` or lower --lr")
+    return loss, loss_il, loss_cos
+
+
+class MetricsLog:
+    """``metrics.csv`` (rows after the resumed step dropped) and, with ``run.tensorboard``, TensorBoard scalars."""
+
+    def __init__(self, out: Path, step: int, tensorboard: bool) -> None:
+        self.path = out / "metrics.csv"
+        _truncate_metrics(self.path, step)
+        self.tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            self.tb = SummaryWriter(str(out / "tensorboard"))
+
+    def write(self, row: dict[str, float]) -> None:
+        _append_metrics(self.path, row)
+        if self.tb is not None:
+            for k, v in row.items():
+                if k != "step":
+                    self.tb.add_scalar(f"train/{k}", v, row["step"])
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
 
 
 def _append_metrics(path: Path, row: dict[str, float]) -> None:

@@ -31,7 +31,7 @@ def check_store(cfg: TrainConfig, reader: StoreReader) -> None:
     cameras = pick_cameras(reader, cfg.data.cameras)
     uses_rays = get_encoder_spec(cfg.encoder.name).uses_rays
     if uses_rays:
-        uncalibrated = [c for c in cameras if fmt.camera_uncalibrated(reader.cameras[c])]
+        uncalibrated = [c for c in cameras if reader.cameras[c].uncalibrated()]
         if uncalibrated:
             raise StoreError(f"{url}: camera(s) {uncalibrated} are uncalibrated (no K or pose, so no rays); "
                              f"calibrate them, pick others with --cameras, or train --encoder rgb")
@@ -47,12 +47,8 @@ def check_store(cfg: TrainConfig, reader: StoreReader) -> None:
     if len(action.shape) != 2 or action.shape[1] < 1:
         raise StoreError(f"{url}: {fmt.ACTION} is {tuple(action.shape)}, expected (frames, action_dim); {_VALIDATE}")
     for cam in cameras:
-        c = reader.cameras[cam]
-        h, w, p = c.get("height"), c.get("width"), c.get("patch_size")
-        if not (isinstance(h, int) and isinstance(w, int) and isinstance(p, int)
-                and all(not isinstance(v, bool) and v > 0 for v in (h, w, p))):
-            raise StoreError(f"{url}: attrs cameras.{cam}: height, width, patch_size {[h, w, p]} must be positive "
-                             f"integers; {_VALIDATE}")
+        c = reader.cameras[cam]  # sizes are positive integers: the reader refuses others (spec.camera_problems)
+        h, w, p = c.height, c.width, c.patch_size
         _shape(reader, fmt.camera_array(cam, "rgb"), n, (h, w, 3))
         if uses_rays:
             _shape(reader, fmt.camera_array(cam, "intrinsics"), n, (3, 3))

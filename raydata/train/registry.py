@@ -44,21 +44,38 @@ class EncoderSpec:
     description: str = ""
     build: Callable[..., Any] | None = None
     custom_uses_rays: bool = False
+    #: The cross-view cosine loss weight when the config leaves ``cos_weight`` unset (the paper's
+    #: per-encoder recipe: 0.01, but 0 for ``rgb``).
+    default_cos_weight: float = 0.01
 
     @property
     def uses_rays(self) -> bool:
         return self.ray_cls or self.ray_patches or self.late_rays or self.custom_uses_rays
 
 
+#: Entry point group of encoders from other packages (each registers itself when imported).
+ENTRY_POINT_GROUP = "raydata.encoders"
 _REGISTRY: dict[str, EncoderSpec] = {}
 _plugins_loaded = False
+#: One line per ``raydata.encoders`` entry point that did not import (named when a choice is refused).
+_PLUGIN_ERRORS: list[str] = []
 
 
 def register_encoder(name: str, spec: EncoderSpec | None = None, *, uses_rays: bool = False,
-                     description: str = "") -> Any:
+                     description: str = "", default_cos_weight: float = 0.01) -> Any:
     """Register ``spec`` under ``name``; without ``spec``, a decorator registering a builder function.
 
-    Re-registering a name replaces it (a plugin may override a built-in deliberately).
+    The built-ins are registered here the same way. Re-registering a name replaces it (a plugin may
+    override a built-in deliberately).
+
+    Args:
+        name: the ``--encoder`` / ``encoder.name`` value.
+        spec: the encoder's switches (or its own builder); None: decorate a builder
+            ``build(cfg, image_size, num_views) -> nn.Module``.
+        uses_rays, description, default_cos_weight: the decorated builder's :class:`EncoderSpec` fields.
+
+    Returns:
+        ``spec``, or the decorator.
     """
     if spec is not None:
         _REGISTRY[name] = spec
@@ -66,7 +83,7 @@ def register_encoder(name: str, spec: EncoderSpec | None = None, *, uses_rays: b
 
     def decorator(build: Callable[..., Any]) -> Callable[..., Any]:
         _REGISTRY[name] = EncoderSpec(description=description or (build.__doc__ or "").strip().split("\n")[0],
-                                      build=build, custom_uses_rays=uses_rays)
+                                      build=build, custom_uses_rays=uses_rays, default_cos_weight=default_cos_weight)
         return build
 
     return decorator
@@ -77,8 +94,13 @@ def _load_plugins() -> None:
     if _plugins_loaded:
         return
     _plugins_loaded = True
-    for ep in entry_points(group="raydata.encoders"):
-        ep.load()
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            ep.load()
+        except Exception as exc:  # anything a third-party import raises: one line, the other encoders still work
+            text = str(exc).splitlines()[0][:160] if str(exc) else ""
+            _PLUGIN_ERRORS.append(f"encoder plugin {ep.name!r} (entry point {ENTRY_POINT_GROUP}: {ep.value}) does "
+                                  f"not load: {type(exc).__name__}" + (f": {text}" if text else ""))
 
 
 def list_encoders() -> list[str]:
@@ -88,17 +110,23 @@ def list_encoders() -> list[str]:
 
 
 def get_encoder_spec(name: str) -> EncoderSpec:
+    """The spec registered as ``name``.
+
+    Raises:
+        ConfigError: one line listing the registered names (and a plugin that did not load, if any).
+    """
     _load_plugins()
     if name not in _REGISTRY:
-        raise ConfigError(f"encoder {name!r}: choose one of {', '.join(_REGISTRY)}")
+        broken = f"; {_PLUGIN_ERRORS[0]}" if _PLUGIN_ERRORS else ""
+        raise ConfigError(f"encoder {name!r}: choose one of {', '.join(_REGISTRY)}{broken}")
     return _REGISTRY[name]
 
 
 register_encoder("rayvit", EncoderSpec(ray_cls=True, ray_patches=True,
                                        description="ray class token + ray patch features added before block 1"))
 register_encoder("rayvit-cls", EncoderSpec(ray_cls=True, description="ray-conditioned class token only"))
-register_encoder("rgb", EncoderSpec(description="plain backbone, no rays"))
+register_encoder("rgb", EncoderSpec(description="plain backbone, no rays", default_cos_weight=0.0))
 register_encoder("campose", EncoderSpec(late_rays=True, description=(
     "CamPose baseline (Jiang et al. 2025): plain backbone; a ray token fused late with its class token")))
 
-__all__ = ["EncoderSpec", "get_encoder_spec", "list_encoders", "register_encoder"]
+__all__ = ["ENTRY_POINT_GROUP", "EncoderSpec", "get_encoder_spec", "list_encoders", "register_encoder"]

@@ -9,16 +9,16 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
 from raydata.errors import RaydataError
-from raydata.geometry import Distortion, patch_rays
+from raydata.geometry import patch_rays
 from raydata.store.format import quantize_rays
 from raydata.train.checkpoint import CheckpointError, load_checkpoint, policy_fields
 from raydata.train.device import resolve_device
+from raydata.train.meta import CheckpointMeta
 from raydata.train.policy import RayViTPolicy
 
 
@@ -30,14 +30,13 @@ class Policy:
     Returns actions in the store's units (un-normalised), executed open-loop then re-planned.
     """
 
-    def __init__(self, model: RayViTPolicy, meta: dict[str, Any], device: torch.device | str = "cpu") -> None:
+    def __init__(self, model: RayViTPolicy, meta: CheckpointMeta, device: torch.device | str = "cpu") -> None:
         self.model = model.to(device).eval()
         self.meta = meta
         self.device = torch.device(device)
-        self.cameras: list[str] = list(meta["cameras"])
-        self.tasks: list[str] = list(meta["tasks"])
-        self.task_embedding = np.asarray(meta["task_embedding"], dtype=np.float32)
-        self._distortion = {c: Distortion.from_dict(i.get("distortion")) for c, i in meta["camera_info"].items()}
+        self.cameras: list[str] = list(meta.cameras)
+        self.tasks: list[str] = list(meta.tasks)
+        self.task_embedding = np.asarray(meta.task_embedding, dtype=np.float32)
 
     @classmethod
     def load(cls, checkpoint: str | Path, device: torch.device | str | None = None, ema: bool = True) -> Policy:
@@ -46,7 +45,7 @@ class Policy:
         weights = "ema" if ema else "model"
         cfg, meta = policy_fields(ckpt, checkpoint, weights)
         cfg.encoder.weights = None  # the checkpoint holds the trained backbone
-        model = RayViTPolicy(cfg, tuple(meta["image_size"]), meta["cameras"], meta["action_dim"], meta["anchor"])
+        model = RayViTPolicy(cfg, meta.image_size, list(meta.cameras), meta.action_dim, meta.anchor)
         try:
             model.load_state_dict(ckpt[weights])
         except RuntimeError as exc:  # torch lists every missing / unexpected key over many lines
@@ -64,12 +63,12 @@ class Policy:
 
     def rays(self, intrinsics: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray]) -> np.ndarray:
         """Patch rays (V, [B,] h, w, 6) float32 for the given cameras."""
-        H, W = self.meta["image_size"]
-        info = self.meta["camera_info"]
+        H, W = self.meta.image_size
+        info = self.meta.camera_info
         return np.stack([
             # rounded as the training store's compact rays were (absent in older checkpoints: exact)
-            quantize_rays(patch_rays(intrinsics[c], cam_from_world[c], H, W, info[c]["patch_size"],
-                                     self._distortion[c]), info[c].get("ray_quantum"))
+            quantize_rays(patch_rays(intrinsics[c], cam_from_world[c], H, W, info[c].patch_size, info[c].distortion),
+                          info[c].ray_quantum)
             for c in self.cameras
         ])
 

@@ -12,11 +12,15 @@ import os
 
 import numpy as np
 
+from raydata.errors import StoreInputError
 from raydata.geometry import intrinsics_from_fovy, look_at, project_points
 from raydata.store import CameraFrames, CameraInfo, Episode, Frames, StoreLayout, StoreWriter
+from raydata.store.output import DEFAULT_PATCH_SIZE, StoreOutput
 
 STATIC_CAMERAS = {"agentview": (1.0, 0.0, 0.8), "sideview": (0.1, 1.0, 0.7), "frontview": (-0.9, 0.3, 0.9)}
 HAND_CAMERA = "robot0_eye_in_hand"
+#: Side of the square synthetic images.
+DEFAULT_SIZE = 64
 
 
 def render(K: np.ndarray, cam_from_world: np.ndarray, ball: np.ndarray, size: int, tint: np.ndarray) -> np.ndarray:
@@ -35,11 +39,34 @@ def render(K: np.ndarray, cam_from_world: np.ndarray, ball: np.ndarray, size: in
     return img.clip(0, 255).astype(np.uint8)
 
 
-def make_store(url: str | os.PathLike[str], episodes: int = 4, frames: int = 32, size: int = 64,
-               patch_size: int = 16, cameras: tuple[str, ...] = ("agentview", "sideview", HAND_CAMERA),
+def make_store(url: str | os.PathLike[str], episodes: int = 4, frames: int = 32, size: int | None = None,
+               patch_size: int | None = None, cameras: tuple[str, ...] = ("agentview", "sideview", HAND_CAMERA),
                tasks: tuple[str, ...] = ("lift the ball", "push the ball"), seed: int = 0,
-               layout: StoreLayout | None = None) -> str:
-    """Write a synthetic store and return its URL (``layout`` picks e.g. the image codec)."""
+               layout: StoreLayout | None = None, output: StoreOutput | None = None) -> str:
+    """Write a synthetic store and return its URL.
+
+    Args:
+        url: where the store goes.
+        episodes, frames: episodes, and frames in each.
+        size: side of the square images (default :data:`DEFAULT_SIZE`).
+        patch_size: ray-map patch size (default :data:`raydata.store.output.DEFAULT_PATCH_SIZE`).
+        cameras, tasks, seed: the cameras rendered, the episodes' instructions (in turn), the seed.
+        layout: the store layout (default the writer's: ``raw`` images).
+        output: instead of ``size``, ``patch_size`` and ``layout``: a square size (default :data:`DEFAULT_SIZE`), the
+            patch size and the codecs, as the writing commands take them.
+
+    Returns:
+        ``url`` as a string.
+    """
+    if output is not None:
+        if size is not None or patch_size is not None or layout is not None:
+            raise StoreInputError("make_store: give output= or size/patch_size/layout, not both")
+        height, width = output.size or (DEFAULT_SIZE, DEFAULT_SIZE)
+        if height != width:
+            raise StoreInputError(f"make_store: synthetic images are square, got size {height}x{width}")
+        size, patch_size, layout = height, output.patch_size, StoreLayout.from_output(output)
+    size = DEFAULT_SIZE if size is None else size
+    patch_size = DEFAULT_PATCH_SIZE if patch_size is None else patch_size
     rng = np.random.default_rng(seed)
     K = intrinsics_from_fovy(60.0, size, size)
     target = np.array([0.0, 0.0, 0.1])
