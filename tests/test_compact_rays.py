@@ -108,8 +108,8 @@ def test_compact_rays_round_trip_for_every_patch_grid(tmp_path: Path, height: in
     with StoreWriter(url, fps=20, world_frame="base", layout=StoreLayout(frames_per_shard=64)) as w:
         w.append_episode(Episode("e0", Frames(
             timestamp=(50_000_000 * np.arange(frames)).astype(np.int64), action=np.zeros((frames, 2), np.float32),
-            state={}, cameras={"cam": CameraFrames(rgb, K, poses)}), {"cam": CameraInfo(height, width, patch_size=patch)},
-            task="t"))
+            state={}, cameras={"cam": CameraFrames(rgb, K, poses)}),
+            {"cam": CameraInfo(height, width, patch_size=patch)}, task="t"))
     reader = StoreReader(url)
     stored = reader.array(fmt.camera_array("cam", "rays"))[:]
     expected = fmt.quantize_rays(patch_rays(K.astype(np.float32), poses, height, width, patch), fmt.RAY_QUANTUM)
