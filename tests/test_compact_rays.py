@@ -116,3 +116,30 @@ def test_compact_rays_round_trip_for_every_patch_grid(tmp_path: Path, height: in
     assert stored.shape == (frames, height // patch, width // patch, 6)
     np.testing.assert_array_equal(stored, expected)
     assert [p for p in validate_store(url) if p.severity == "error"] == []
+
+
+@pytest.mark.parametrize("compact", [True, False])
+def test_a_camera_beyond_the_compact_range_is_one_line(tmp_path: Path, compact: bool) -> None:
+    """Compact rays hold int32 steps of 2^-14: a camera 200 km from the world origin (ray moments ~2e5)
+    would wrap around, so the writer refuses it and writes nothing; exact float32 rays take it."""
+    from raydata.errors import StoreInputError
+    from raydata.geometry import intrinsics_from_fovy, invert_transform, make_transform
+    from raydata.store import CameraFrames, CameraInfo, Episode, Frames, StoreWriter
+
+    K = intrinsics_from_fovy(60, 32, 32)
+    pose = invert_transform(make_transform(np.diag([1.0, -1.0, -1.0]), [2e5, 0.0, 1.0]))
+    episode = Episode("far", Frames(timestamp=np.arange(3, dtype=np.int64) * 50_000_000,
+                                    action=np.zeros((3, 2), np.float32), state={},
+                                    cameras={"cam": CameraFrames(np.zeros((3, 32, 32, 3), np.uint8), K, pose)}),
+                      {"cam": CameraInfo(32, 32)}, task="t")
+    url = str(tmp_path / "s.zarr")
+    with StoreWriter(url, fps=20, world_frame="base", layout=StoreLayout(compact_rays=compact)) as w:
+        if compact:
+            with pytest.raises(StoreInputError, match="camera cam: ray components up to .* choose a world frame"):
+                w.append_episode(episode)
+        else:
+            w.append_episode(episode)
+    if compact:
+        assert not (tmp_path / "s.zarr").exists()  # a refused first episode leaves no store behind
+    else:
+        assert StoreReader(url).num_episodes == 1

@@ -254,14 +254,19 @@ def test_garbage_episode_ends_metadata_is_one_line(store: Path) -> None:
     ("data/action", (9, 0)),
     ("data/state/eef", (9, 1)),
 ])
-def test_nan_in_any_float_array(store: Path, path: str, index: tuple[int, ...]) -> None:
+def _write_nan(store: Path, path: str, index: tuple[int, ...]) -> str:
+    """Write a NaN at ``index`` of ``path`` behind the writer's back; returns the location validate names."""
     array = zarr.open_group(store, mode="r+")[path]
     data = array[:]
     data[index] = np.nan
     array[:] = data
     frame = index[0]
     episode, local = (0, frame) if frame < 13 else (2, frame - 22)
-    _assert_reported(store, [f"{path}: episode {episode}, frame {local} (global frame {frame}): NaN or inf"])
+    return f"{path}: episode {episode}, frame {local} (global frame {frame}): "
+
+
+def test_nan_in_any_float_array(store: Path, path: str, index: tuple[int, ...]) -> None:
+    _assert_reported(store, [_write_nan(store, path, index) + "NaN or inf"])
 
 
 @pytest.mark.parametrize(("camera", "index"), [("front", (9, 1, 1, 2)), ("wrist", (30, 0, 0, 0))])
@@ -272,14 +277,7 @@ def test_nan_written_into_rays_is_reported(tmp_path: Path, camera: str, index: t
     longer match K and the pose, and the chunk whose bytes the store never wrote."""
     url = tmp_path / "store.zarr"
     _write(str(url), StoreLayout(frames_per_shard=8, compact_rays=compact))
-    path = f"data/cameras/{camera}/rays"
-    array = zarr.open_group(url, mode="r+")[path]
-    data = array[:]
-    data[index] = np.nan
-    array[:] = data
-    frame = index[0]
-    episode, local = (0, frame) if frame < 13 else (2, frame - 22)
-    where = f"{path}: episode {episode}, frame {local} (global frame {frame}): "
+    where = _write_nan(url, f"data/cameras/{camera}/rays", index)
     errors = _errors(url)
     if not compact:
         assert errors == [f"error: {where}NaN or inf"]

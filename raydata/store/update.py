@@ -191,6 +191,7 @@ def _fill_rays(writer: StoreWriter, cam: str, c: CameraMeta, progress: Any) -> N
     K_all = array_at(writer.root, fmt.camera_array(cam, "intrinsics"))
     T_all = array_at(writer.root, fmt.camera_array(cam, "cam_from_world"))
     rays = array_at(writer.root, fmt.camera_array(cam, "rays"))
+    quantum = fmt.ray_quantum(rays)
     n = writer.num_frames
     # Every chunk is written, zeros included: a missing chunk is damage to `raydata validate`.
     with zarr.config.set({"array.write_empty_chunks": True}):
@@ -198,10 +199,10 @@ def _fill_rays(writer: StoreWriter, cam: str, c: CameraMeta, progress: Any) -> N
             stop = min(n, start + RAY_BLOCK_FRAMES)
             block = patch_rays(np.asarray(K_all[start:stop]), np.asarray(T_all[start:stop]), c.height, c.width,
                                c.patch_size, c.distortion)
-            problem = fmt.ray_range_problem(block) if fmt.ray_quantum(rays) else None
+            problem = fmt.ray_range_problem(block) if quantum else None
             if problem:
                 raise StoreInputError(f"{writer.url}: camera {cam}: {problem}")
-            rays[start:stop] = fmt.quantize_rays(block, fmt.ray_quantum(rays))
+            rays[start:stop] = fmt.quantize_rays(block, quantum)
             if progress is not None:
                 progress(stop - start)
 
