@@ -248,12 +248,6 @@ def test_garbage_episode_ends_metadata_is_one_line(store: Path) -> None:
 # ---------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("path", "index"), [
-    ("data/cameras/front/intrinsics", (9, 0, 0)),
-    ("data/cameras/wrist/cam_from_world", (9, 2, 3)),
-    ("data/action", (9, 0)),
-    ("data/state/eef", (9, 1)),
-])
 def _write_nan(store: Path, path: str, index: tuple[int, ...]) -> str:
     """Write a NaN at ``index`` of ``path`` behind the writer's back; returns the location validate names."""
     array = zarr.open_group(store, mode="r+")[path]
@@ -265,6 +259,12 @@ def _write_nan(store: Path, path: str, index: tuple[int, ...]) -> str:
     return f"{path}: episode {episode}, frame {local} (global frame {frame}): "
 
 
+@pytest.mark.parametrize(("path", "index"), [
+    ("data/cameras/front/intrinsics", (9, 0, 0)),
+    ("data/cameras/wrist/cam_from_world", (9, 2, 3)),
+    ("data/action", (9, 0)),
+    ("data/state/eef", (9, 1)),
+])
 def test_nan_in_any_float_array(store: Path, path: str, index: tuple[int, ...]) -> None:
     _assert_reported(store, [_write_nan(store, path, index) + "NaN or inf"])
 
