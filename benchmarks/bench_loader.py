@@ -14,12 +14,22 @@ for 3 cameras, action chunk 10, batch 32, at 128x128 and 256x256, with 0 and 2 w
 and cached samples include the rays (Blosc float32), as training the RayViT encoder reads them.
 
     python benchmarks/bench_loader.py [--frames 640] [--sizes 128 256] [--codec jpeg|avif] [--batches 60] [--store URL]
+                                      [--lerobot-python PY [--lerobot-source URL]]
+
+``--lerobot-python PY`` (a Python with ``lerobot`` installed, e.g. its own virtual environment) also
+measures LeRobotDataset on the same frames in the same run: the store (or ``--lerobot-source``, e.g.
+the raw store the measured one was re-encoded from) is exported with ``raydata export --format
+lerobot-v3`` (LeRobot's AV1 defaults), and ``benchmarks/lerobot_loader.py`` reads it in that Python
+with the same cameras, action chunk, batch and worker counts (``lerobot_pyav`` lines, with the
+``stream_*`` line's ratio to them).
 
 The ``stream_*`` lines are named by the store's codec (``stream_jpeg``, ``stream_avif``).
 
 Without ``--store`` a synthetic JPEG store is generated per size (simple images decode faster than
 camera frames; ``--store`` measures a given store, e.g. a ``raydata sim collect`` one, at its size).
 The machine's cores may be shared: compare each line with its ``decode_limit`` of the same run.
+Each worker count is measured in ``--repeats`` rounds (default 3), each with its own decode limit
+measured just before it; a line reports the median round, and the per-round ratios.
 Besides wall-clock samples/s, each line has ``samples_per_cpu_s``: samples per CPU second of the
 process that produced them (the worker's own ``__getitem__`` CPU time with workers), which other
 jobs on the machine disturb much less than wall time.
@@ -30,6 +40,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -128,8 +139,9 @@ def image_chunks(reader: StoreReader, camera: str, frames: np.ndarray
 
 def decode_limit(reader: StoreReader, cameras: list[str], n: int, seconds: float = 1.5) -> tuple[float, float]:
     """Samples/s of decoding the cameras' stored image bytes (in RAM) on this core, one frame per camera
-    per sample."""
-    frames = np.arange(min(n, reader.num_frames))
+    per sample, for ``n`` frames drawn across the store as the loader draws them (frames differ in how
+    fast they decode: a store's first episodes are not its average)."""
+    frames = np.sort(np.random.default_rng(0).choice(reader.num_frames, min(n, reader.num_frames), replace=False))
     chunks, frame_shape, codec = [], None, None
     for cam in cameras:
         data, codec, frame_shape = image_chunks(reader, cam, frames)
@@ -150,10 +162,13 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--batches", type=int, default=60)
     ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--repeats", type=int, default=3, help="rounds per worker count (median reported)")
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     ap.add_argument("--codec", default="jpeg", help="image codec of the generated stores (jpeg, avif)")
     ap.add_argument("--store", help="measure this store (jpeg or avif cameras) instead of generated ones")
     ap.add_argument("--naive", action="store_true", help="also time a per-sample zarr loop (slow)")
+    ap.add_argument("--lerobot-python", help="a Python with lerobot installed: also time LeRobotDataset (pyav)")
+    ap.add_argument("--lerobot-source", help="the store to export for LeRobot (default: the measured one)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -170,41 +185,82 @@ def main() -> None:
             streamed = load_arrays(reader, cams, 10, True, 512, None, zeros, ones, stream=True)
             streamed_rgb = load_arrays(reader, cams, 10, False, 512, None, zeros, ones, stream=True)
             cached = load_arrays(reader, cams, 10, True, 512, Path(tmp) / "cache", zeros, ones)
-            in_process: dict[str, float] = {}  # samples per CPU second with 0 workers, this run
+            in_process: dict[str, float] = {}  # 0 workers: samples per CPU second / decode limit, this run
+            streaming: dict[int, tuple[float, float]] = {}  # workers -> the stream_* line's rates
             for workers in args.workers:
                 def loader(ds: Dataset, w: int = workers, n: int = reader.num_frames) -> DataLoader:
                     return DataLoader(ds, batch_size=None, num_workers=w, persistent_workers=False,
                                       sampler=BatchIndexSampler(n, args.batch, seed=0))
-                limit_run = decode_limit(reader, cams, 256)
-                limit = limit_run[0]
                 # the stored codec's zarr name, "raydata.jpeg" -> "jpeg"
                 codec = image_chunks(reader, cams[0], np.arange(1))[1].to_dict()["name"].rsplit(".", 1)[-1]
-                results = {f"stream_{codec}": rate(loader(CpuTimed(StoreDataset(streamed))), args.batches,
-                                                   args.batch),
-                           f"stream_{codec}_no_rays": rate(loader(CpuTimed(StoreDataset(streamed_rgb))), args.batches,
+                # Rounds, each with its own decode limit measured just before: the machine's speed drifts
+                # (+-15 % between minutes on shared cores), so a ratio is taken within a round and the
+                # line reports the median round.
+                rounds: dict[str, list[tuple[float, float, float, float]]] = {}
+                for _ in range(args.repeats):
+                    limit_run = decode_limit(reader, cams, 256)
+                    results = {f"stream_{codec}": rate(loader(CpuTimed(StoreDataset(streamed))), args.batches,
                                                        args.batch),
-                           "cached": rate(loader(CpuTimed(StoreDataset(cached))), args.batches, args.batch),
-                           "decode_limit": limit_run}
-                if args.naive and workers == 0:
-                    naive = DataLoader(ZarrPerSample(url, cams, 10), batch_size=args.batch, shuffle=True, num_workers=0)
-                    results["zarr_per_sample"] = rate(naive, max(5, args.batches // 6), args.batch)
+                               f"stream_{codec}_no_rays": rate(loader(CpuTimed(StoreDataset(streamed_rgb))),
+                                                           args.batches, args.batch),
+                               "cached": rate(loader(CpuTimed(StoreDataset(cached))), args.batches, args.batch),
+                               "decode_limit": limit_run}
+                    if args.naive and workers == 0:
+                        naive = DataLoader(ZarrPerSample(url, cams, 10), batch_size=args.batch, shuffle=True,
+                                           num_workers=0)
+                        results["zarr_per_sample"] = rate(naive, max(5, args.batches // 6), args.batch)
+                    for name, (value, per_cpu) in results.items():
+                        rounds.setdefault(name, []).append((value, per_cpu, *limit_run))
                 per = max(workers, 1)
-                for name, (value, per_cpu) in results.items():
+                for name, runs in rounds.items():
+                    value, per_cpu = (float(np.median([r[k] for r in runs])) for k in (0, 1))
+                    limit = float(np.median([r[2] for r in runs]))
+                    vs_limit = [r[1] / r[3] for r in runs]  # per CPU second, each round against its own limit
+                    if name == f"stream_{codec}":
+                        streaming[workers] = (value, per_cpu)
                     per_worker = value if name == "decode_limit" else value / per
                     cpu = {} if name == "zarr_per_sample" else {  # per CPU second of the loading process
                         "samples_per_cpu_s": round(per_cpu, 1),
-                        "ratio_per_cpu_s_vs_decode_limit": round(per_cpu / limit_run[1], 3)}
+                        "ratio_per_cpu_s_vs_decode_limit": round(float(np.median(vs_limit)), 3),
+                        "ratio_per_cpu_s_vs_decode_limit_rounds": [round(x, 3) for x in vs_limit]}
+                    # workers vs in-process, each as a share of its own rounds' decode limit (the drift again)
                     if workers == 0:
-                        in_process[name] = per_cpu
+                        in_process[name] = float(np.median(vs_limit))
                     elif name in in_process and name != "decode_limit":
-                        cpu["ratio_per_cpu_s_vs_in_process"] = round(per_cpu / in_process[name], 3)
+                        cpu["ratio_per_cpu_s_vs_in_process"] = round(float(np.median(vs_limit)) / in_process[name], 3)
                     print(json.dumps({
                         "bench": "loader", "impl": name, "store": "synthetic" if not args.store else args.store,
                         "size": size, "cameras": len(cams), "chunk": 10, "batch": args.batch, "workers": workers,
-                        "samples_per_s": round(value, 1), "samples_per_s_per_worker": round(per_worker, 1),
-                        "baseline": "decode_limit", "ratio_per_worker_vs_decode_limit": round(per_worker / limit, 3),
+                        "rounds": len(runs), "samples_per_s": round(value, 1),
+                        "samples_per_s_per_worker": round(per_worker, 1), "baseline": "decode_limit",
+                        "ratio_per_worker_vs_decode_limit": round(per_worker / limit, 3),
                         **cpu, "loadavg_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count(),
                     }), flush=True)
+            if args.lerobot_python:
+                lerobot_lines(args, args.lerobot_source or url, Path(tmp) / f"lerobot{size}", streaming, codec)
+
+
+def lerobot_lines(args: argparse.Namespace, source: str, out: Path, streaming: dict[int, tuple[float, float]],
+                  codec: str) -> None:
+    """LeRobotDataset (pyav) on a LeRobot v3 export of ``source``, run in ``--lerobot-python``; each line
+    with raydata's ``stream_<codec>`` rates of the same worker count as the ratio's numerator."""
+    from raydata.interop.lerobot import export_lerobot
+
+    fps = StoreReader(source).fps
+    export_lerobot(source, out, fps=int(round(fps)) if fps else 30)
+    script = Path(__file__).with_name("lerobot_loader.py")
+    cmd = [args.lerobot_python, str(script), str(out), "--batch", str(args.batch),
+           "--batches", str(max(10, args.batches // 2)), "--workers", *map(str, args.workers)]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"{script.name} failed ({done.returncode}): {done.stderr.strip().splitlines()[-1:]}")
+    for line in done.stdout.splitlines():
+        row = json.loads(line)
+        ours = streaming.get(row["workers"])
+        if ours:
+            row[f"ratio_stream_{codec}_vs_this"] = round(ours[0] / row["samples_per_s"], 2)
+            row[f"ratio_stream_{codec}_vs_this_per_cpu_s"] = round(ours[1] / row["samples_per_cpu_s"], 2)
+        print(json.dumps({**row, "store": source}), flush=True)
 
 
 if __name__ == "__main__":

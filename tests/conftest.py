@@ -17,6 +17,10 @@ from s3_fixtures import s3_server, s3_url  # noqa: F401  (the local S3 server fi
 # Headless rendering for every MuJoCo test, set before any test module imports mujoco; a run that
 # chose another backend (osmesa, glfw) keeps it.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# pytest-xdist's workers export COLUMNS=80 and LINES=24; without them every worker sees what a plain
+# run sees (commands whose output is a pipe print tables at full width; tests that want 80 set it).
+for _name in ("COLUMNS", "LINES"):
+    os.environ.pop(_name, None)
 
 REPO = Path(__file__).resolve().parents[1]
 CORPUS = (REPO / ".." / "shared" / "corpus").resolve()

@@ -138,10 +138,11 @@ def test_narrow_terminal_and_pipes_name_a_failed_file_whole(tmp_path: Path) -> N
     deep.mkdir(parents=True)
     bad = deep / "broken_recording.mcap"
     bad.write_bytes(b"not an mcap")
-    for env in ({"COLUMNS": "80"}, {}):  # a narrow terminal, and a pipe (no terminal width at all)
+    # a narrow terminal, and a pipe (no terminal width at all: COLUMNS unset, which pytest-xdist sets to 80)
+    for env in ({"COLUMNS": "80"}, {"COLUMNS": None}):
         result = CliRunner(env=env).invoke(main, ["convert", str(deep), "-o", str(tmp_path / "o.zarr")])
         assert result.exit_code == 1
         failed = [line for line in result.output.splitlines() if line.startswith("failed ")]
         assert failed and failed[0].startswith(f"failed {bad.resolve()}: "), result.output
-        if not env:
+        if env["COLUMNS"] is None:
             assert any(str(bad.resolve()) in line and "│ failed" in line for line in result.output.splitlines())

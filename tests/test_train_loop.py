@@ -19,13 +19,14 @@ from train_fixtures import read_metrics, tiny_cfg
 from raydata.cli import main
 from raydata.store import StoreReader
 from raydata.store import format as fmt
+from raydata.train import data as train_data
 from raydata.train.data import BatchIndexSampler, DecodedCache, StoreDataset, gather_views, load_arrays
 from raydata.train.loop import train
 from raydata.train.rollout import Policy
 from raydata.train.synthetic import HAND_CAMERA
 
 
-def test_batches_come_from_the_store(store: str, tmp_path: Path) -> None:
+def test_batches_come_from_the_store(store: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     reader = StoreReader(store)
     cams = sorted(reader.cameras)
     mean, std = np.zeros(4, np.float32), np.ones(4, np.float32)
@@ -49,6 +50,11 @@ def test_batches_come_from_the_store(store: str, tmp_path: Path) -> None:
     loader = DataLoader(StoreDataset(arrays), batch_size=None, sampler=[[0, last - 2, 30]], num_workers=1)
     from_worker = next(iter(loader))
     assert from_worker.keys() == batch.keys() and all(torch.equal(from_worker[k], batch[k]) for k in batch)
+    # ... every tensor of a worker's batch a view of one shared block, so sending it passes one descriptor
+    monkeypatch.setattr(train_data, "get_worker_info", lambda: object())
+    in_worker = StoreDataset(arrays)[[0, last - 2, 30]]
+    assert all(torch.equal(in_worker[k], batch[k]) for k in batch) and all(t.is_shared() for t in in_worker.values())
+    assert len({t.untyped_storage().data_ptr() for t in in_worker.values()}) == 1
     # the cache is reused, not rebuilt, and keyed by the store contents
     cache = DecodedCache(reader, tmp_path / "cache")
     stamp = cache.path(fmt.camera_array(cams[0], "rgb")).stat().st_mtime_ns
@@ -56,6 +62,22 @@ def test_batches_come_from_the_store(store: str, tmp_path: Path) -> None:
     assert cache.path(fmt.camera_array(cams[0], "rgb")).stat().st_mtime_ns == stamp
     ram = load_arrays(reader, cams, 10, False, 512, None, mean, std)
     assert ram.rays is None and not isinstance(ram.rgb[0], np.memmap)
+
+
+@pytest.mark.parametrize("specs", [
+    {"a": ((3, 5), np.uint8), "b": ((7,), np.float32), "c": ((2, 3, 4), np.int64)},
+    {"one": ((1,), np.uint8)},
+    {"empty": ((0, 4), np.float32), "after": ((3,), np.float64), "scalar": ((), np.int32)},
+])
+def test_shared_tensors_are_disjoint_aligned_views_of_one_block(specs: dict) -> None:
+    out = train_data.shared_tensors(specs)
+    assert {k: (tuple(t.shape), t.numpy().dtype) for k, t in out.items()} == {k: (s, np.dtype(d))
+                                                                                for k, (s, d) in specs.items()}
+    assert all(t.is_shared() and t.is_contiguous() and t.data_ptr() % 64 == 0 for t in out.values())
+    assert len({t.untyped_storage().data_ptr() for t in out.values()}) == 1
+    for n, t in enumerate(out.values()):  # written in turn, each keeps its own values: no two overlap
+        t.numpy()[...] = n + 1
+    assert all((t.numpy() == n + 1).all() for n, t in enumerate(out.values()))
 
 
 def test_sampler_splits_global_batches_and_resumes() -> None:

@@ -346,7 +346,8 @@ def test_info_at_80_columns_with_names_and_unset_fields(tmp_path: Path) -> None:
                           env={**os.environ, "COLUMNS": "80"})
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert max(len(line) for line in lines) <= 80, proc.stdout
+    assert lines[0] == url  # the store's path, whole however long the folder's (so it is not held to 80)
+    assert max(len(line) for line in lines[1:]) <= 80, proc.stdout
     out = proc.stdout
     assert "None" not in out and "irregular" in out and "not set" in out
     assert "joint_0" in out and "state eef (3): x, y, z" in out

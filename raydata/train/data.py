@@ -440,36 +440,65 @@ class StoreDataset(Dataset):
     def __getitem__(self, index: list[int] | np.ndarray) -> dict[str, torch.Tensor]:
         a = self.arrays
         idx = np.asarray(index, dtype=np.int64)
-        shared = get_worker_info() is not None
-        batch = {
-            "images": gather_views(a.rgb, idx, shared),
-            "lang": torch.from_numpy(a.lang[a.task[idx]]),
-            "actions": torch.from_numpy(a.actions[a.windows[idx]]),
-            "frame": torch.from_numpy(idx),
-        }
+        lang = a.lang[a.task[idx]]
+        actions = a.actions[a.windows[idx]]
+        if get_worker_info() is None:
+            batch = {"images": gather_views(a.rgb, idx), "lang": torch.from_numpy(lang),
+                     "actions": torch.from_numpy(actions), "frame": torch.from_numpy(idx)}
+            if a.rays is not None:
+                batch["rays"] = gather_views(a.rays, idx)
+            return batch
+        # In a worker every tensor is a view of one shared-memory block: sending the batch then passes
+        # one file descriptor, not one per tensor (each a socket round trip and, for the small ones, a
+        # new shared segment and a copy). Measured: 2.6 ms less worker CPU per 128x128 batch of 32.
+        specs = {"images": _views_spec(a.rgb, len(idx)), "lang": (lang.shape, lang.dtype),
+                 "actions": (actions.shape, actions.dtype), "frame": (idx.shape, idx.dtype)}
         if a.rays is not None:
-            batch["rays"] = gather_views(a.rays, idx, shared)
+            specs["rays"] = _views_spec(a.rays, len(idx))
+        batch = shared_tensors(specs)
+        gather_views(a.rgb, idx, out=batch["images"])
+        if a.rays is not None:
+            gather_views(a.rays, idx, out=batch["rays"])
+        for name, value in (("lang", lang), ("actions", actions), ("frame", idx)):
+            batch[name].numpy()[...] = value
         return batch
 
 
-def gather_views(views: list[Any], idx: np.ndarray, shared: bool = False) -> torch.Tensor:
+def _views_spec(views: list[Any], n: int) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype of :func:`gather_views` of ``n`` frames of ``views``."""
+    return (n, len(views)) + tuple(views[0].shape[1:]), np.dtype(views[0].dtype)
+
+
+def shared_tensors(specs: dict[str, tuple[tuple[int, ...], np.dtype]]) -> dict[str, torch.Tensor]:
+    """Uninitialised tensors ``{name: (shape, dtype)}``, all views of one block of shared memory (each
+    64-byte aligned), as a worker's batch should be: pickling it to the main process sends the block once."""
+    offsets, total = [], 0
+    for shape, dtype in specs.values():
+        offsets.append(total)
+        total += -(-int(np.prod(shape)) * np.dtype(dtype).itemsize // 64) * 64
+    storage = torch.UntypedStorage._new_shared(max(total, 1))
+    out = {}
+    for (name, (shape, dtype)), offset in zip(specs.items(), offsets, strict=True):
+        tdtype = torch.from_numpy(np.empty(0, dtype)).dtype
+        stride = tuple(int(np.prod(shape[i + 1:])) for i in range(len(shape)))  # C order
+        out[name] = torch.empty(0, dtype=tdtype).set_(storage, offset // np.dtype(dtype).itemsize, shape, stride)
+    return out
+
+
+def gather_views(views: list[Any], idx: np.ndarray, shared: bool = False,
+                 out: torch.Tensor | None = None) -> torch.Tensor:
     """``(B, V, ...)`` frames ``idx`` of per-view ``(N, ...)`` arrays, each frame written once.
 
     A per-frame copy into the preallocated output beats ``np.stack([a[idx] for a in views])``
     (a gather into a temporary, then a second copy) by ~2x on memmaps; :class:`StreamedFrames`
     decode each frame straight into its slot. ``shared=True`` allocates the output in shared
     memory, as ``default_collate`` does in workers, so sending it to the main process does not copy
-    it again.
+    it again; ``out`` is a caller's tensor of that shape and dtype (see :func:`shared_tensors`).
     """
-    first = views[0]
-    dtype_np = np.dtype(first.dtype)
-    shape = (len(idx), len(views)) + tuple(first.shape[1:])
-    dtype = torch.from_numpy(np.empty(0, dtype_np)).dtype
-    if shared:
-        nbytes = int(np.prod(shape)) * dtype_np.itemsize
-        out = torch.empty(0, dtype=dtype).set_(torch.UntypedStorage._new_shared(nbytes)).view(shape)
-    else:
-        out = torch.empty(shape, dtype=dtype)
+    shape, dtype_np = _views_spec(views, len(idx))
+    if out is None:
+        out = (shared_tensors({"out": (shape, dtype_np)})["out"] if shared
+               else torch.empty(shape, dtype=torch.from_numpy(np.empty(0, dtype_np)).dtype))
     dst = out.numpy()
     for v, src in enumerate(views):
         if hasattr(src, "read_into"):  # StreamedFrames, or raydata.dataset.SegmentedFrames of them
