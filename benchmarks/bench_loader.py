@@ -9,7 +9,11 @@ Prints JSON lines: samples/s (and per worker) of
 - ``decode_limit`` (the baseline, measured in the same run): the same stored image bytes, already in
   RAM, decoded by the store's own codec (simplejpeg, or imagecodecs' libavif) on one core, divided by
   the cameras per sample;
-- ``zarr_per_sample`` (``--naive``): one zarr ``a[i]`` per camera array per sample (context),
+- ``zarr_per_sample`` (``--naive``): one zarr ``a[i]`` per camera array per sample (context);
+- with workers, ``stream_jpeg_no_ring``: the streaming loader with a fresh shared-memory block per
+  batch instead of ``raydata train``'s reused ring blocks (``raydata.train.data.BatchRing``);
+  worker lines also give ``main_cpu_ms_per_batch`` (receiving batches, copying them out of the
+  ring) and ``ratio_per_cpu_s_all_processes_vs_in_process`` (workers' and main CPU together),
 for 3 cameras, action chunk 10, batch 32, at 128x128 and 256x256, with 0 and 2 workers. Streaming
 and cached samples include the rays (Blosc float32), as training the RayViT encoder reads them.
 
@@ -43,7 +47,9 @@ import os
 import subprocess
 import tempfile
 import time
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -52,7 +58,7 @@ from torch.utils.data import DataLoader, Dataset, get_worker_info
 from raydata.store import StoreLayout, StoreReader
 from raydata.store import format as fmt
 from raydata.store.codecs import FrameBatchReader, ImageCodec
-from raydata.train.data import BatchIndexSampler, StoreDataset, load_arrays
+from raydata.train.data import BatchIndexSampler, BatchRing, StoreArrays, StoreDataset, load_arrays, ring_batches
 from raydata.train.synthetic import make_store
 
 
@@ -93,19 +99,21 @@ class CpuTimed(Dataset):
         c = time.process_time()
         batch = self.inner[index]
         info = get_worker_info()
-        batch["cpu_s"] = torch.tensor([info.id if info else -1, time.process_time() - c, time.process_time()],
-                                      dtype=torch.float64)
+        # plain floats, not a tensor: a tensor would be one more shared-memory segment to send per batch,
+        # a cost of the measurement, not of the loader
+        batch["cpu_s"] = (float(info.id if info else -1), time.process_time() - c, time.process_time())
         return batch
 
 
-def rate(loader: DataLoader, batches: int, batch: int) -> tuple[float, float]:
+def rate(loader: Iterable[Any], batches: int, batch: int, workers: int = 0) -> tuple[float, float, float]:
     """Samples per wall second, and per CPU second of the processes that loaded them: on a machine
     whose cores other jobs share, CPU time is what the loader itself costs. For :class:`CpuTimed`
     datasets, a worker's CPU is its whole process's between its first and last timed batch (so what
     it spends sending batches counts too), over the batches in between; in the main process, the
-    ``__getitem__`` calls'. Other datasets are timed from this process."""
+    ``__getitem__`` calls'. Other datasets are timed from this process. Third: this (main) process's
+    CPU milliseconds per batch (with workers: receiving batches, and copying them out of a ring)."""
     it = iter(loader)
-    for _ in range(3 * max(1, loader.num_workers)):  # warm-up: every worker started, page cache
+    for _ in range(3 * max(1, workers)):  # warm-up: every worker started, page cache
         next(it)
     t, c = time.perf_counter(), time.process_time()
     marks: dict[int, list[float]] = {}
@@ -116,14 +124,14 @@ def rate(loader: DataLoader, batches: int, batch: int) -> tuple[float, float]:
             worker, call_cpu, total = (float(x) for x in item["cpu_s"])
             marks.setdefault(int(worker), []).append(total)
             own_cpu += call_cpu if worker < 0 else 0.0
-    wall = time.perf_counter() - t
+    wall, main_ms = time.perf_counter() - t, (time.process_time() - c) / batches * 1e3
     if not marks:
-        return batches * batch / wall, batches * batch / max(time.process_time() - c, 1e-9)
+        return batches * batch / wall, batches * batch / max(time.process_time() - c, 1e-9), main_ms
     if -1 in marks:
-        return batches * batch / wall, batches * batch / max(own_cpu, 1e-9)
+        return batches * batch / wall, batches * batch / max(own_cpu, 1e-9), main_ms
     counted = sum(len(m) - 1 for m in marks.values())  # the batches made between each worker's marks
     worker_cpu = sum(m[-1] - m[0] for m in marks.values())
-    return batches * batch / wall, counted * batch / max(worker_cpu, 1e-9)
+    return batches * batch / wall, counted * batch / max(worker_cpu, 1e-9), main_ms
 
 
 def image_chunks(reader: StoreReader, camera: str, frames: np.ndarray
@@ -188,46 +196,41 @@ def main() -> None:
             in_process: dict[str, float] = {}  # 0 workers: samples per CPU second / decode limit, this run
             streaming: dict[int, tuple[float, float]] = {}  # workers -> the stream_* line's rates
             for workers in args.workers:
-                def loader(ds: Dataset, w: int = workers, n: int = reader.num_frames) -> DataLoader:
-                    return DataLoader(ds, batch_size=None, num_workers=w, persistent_workers=False,
-                                      sampler=BatchIndexSampler(n, args.batch, seed=0))
+                def timed(arrays: StoreArrays, ring: bool = True, w: int = workers,
+                          n: int = reader.num_frames) -> tuple[float, float, float]:
+                    """``rate`` of a loader over ``arrays`` as ``raydata train`` reads it: with workers,
+                    their batches in reused ring blocks (``ring=False``: a fresh block per batch)."""
+                    batch_ring = BatchRing(w, 2 * w + 2) if w > 0 and ring else None  # 2 = DataLoader's prefetch
+                    loader = DataLoader(CpuTimed(StoreDataset(arrays, ring=batch_ring)), batch_size=None,
+                                        num_workers=w, persistent_workers=False,
+                                        sampler=BatchIndexSampler(n, args.batch, seed=0))
+                    return rate(ring_batches(loader, batch_ring), args.batches, args.batch, w)
                 # the stored codec's zarr name, "raydata.jpeg" -> "jpeg"
                 codec = image_chunks(reader, cams[0], np.arange(1))[1].to_dict()["name"].rsplit(".", 1)[-1]
                 # Rounds, each with its own decode limit measured just before: the machine's speed drifts
                 # (+-15 % between minutes on shared cores), so a ratio is taken within a round and the
                 # line reports the median round.
-                rounds: dict[str, list[tuple[float, float, float, float]]] = {}
+                rounds: dict[str, list[tuple[float, float, float, float, float]]] = {}
                 for _ in range(args.repeats):
                     limit_run = decode_limit(reader, cams, 256)
-                    results = {f"stream_{codec}": rate(loader(CpuTimed(StoreDataset(streamed))), args.batches,
-                                                       args.batch),
-                               f"stream_{codec}_no_rays": rate(loader(CpuTimed(StoreDataset(streamed_rgb))),
-                                                           args.batches, args.batch),
-                               "cached": rate(loader(CpuTimed(StoreDataset(cached))), args.batches, args.batch),
-                               "decode_limit": limit_run}
+                    results = {f"stream_{codec}": timed(streamed), f"stream_{codec}_no_rays": timed(streamed_rgb),
+                               "cached": timed(cached), "decode_limit": (*limit_run, 0.0)}
+                    if workers:
+                        results[f"stream_{codec}_no_ring"] = timed(streamed, ring=False)
                     if args.naive and workers == 0:
                         naive = DataLoader(ZarrPerSample(url, cams, 10), batch_size=args.batch, shuffle=True,
                                            num_workers=0)
                         results["zarr_per_sample"] = rate(naive, max(5, args.batches // 6), args.batch)
-                    for name, (value, per_cpu) in results.items():
-                        rounds.setdefault(name, []).append((value, per_cpu, *limit_run))
+                    for name, (value, per_cpu, main_ms) in results.items():
+                        rounds.setdefault(name, []).append((value, per_cpu, *limit_run, main_ms))
                 per = max(workers, 1)
                 for name, runs in rounds.items():
                     value, per_cpu = (float(np.median([r[k] for r in runs])) for k in (0, 1))
                     limit = float(np.median([r[2] for r in runs]))
-                    vs_limit = [r[1] / r[3] for r in runs]  # per CPU second, each round against its own limit
                     if name == f"stream_{codec}":
                         streaming[workers] = (value, per_cpu)
                     per_worker = value if name == "decode_limit" else value / per
-                    cpu = {} if name == "zarr_per_sample" else {  # per CPU second of the loading process
-                        "samples_per_cpu_s": round(per_cpu, 1),
-                        "ratio_per_cpu_s_vs_decode_limit": round(float(np.median(vs_limit)), 3),
-                        "ratio_per_cpu_s_vs_decode_limit_rounds": [round(x, 3) for x in vs_limit]}
-                    # workers vs in-process, each as a share of its own rounds' decode limit (the drift again)
-                    if workers == 0:
-                        in_process[name] = float(np.median(vs_limit))
-                    elif name in in_process and name != "decode_limit":
-                        cpu["ratio_per_cpu_s_vs_in_process"] = round(float(np.median(vs_limit)) / in_process[name], 3)
+                    cpu = cpu_fields(name, runs, workers, args.batch, in_process)
                     print(json.dumps({
                         "bench": "loader", "impl": name, "store": "synthetic" if not args.store else args.store,
                         "size": size, "cameras": len(cams), "chunk": 10, "batch": args.batch, "workers": workers,
@@ -238,6 +241,30 @@ def main() -> None:
                     }), flush=True)
             if args.lerobot_python:
                 lerobot_lines(args, args.lerobot_source or url, Path(tmp) / f"lerobot{size}", streaming, codec)
+
+
+def cpu_fields(name: str, runs: list[tuple[float, float, float, float, float]], workers: int, batch: int,
+               in_process: dict[str, float]) -> dict[str, Any]:
+    """A line's per-CPU-second fields from its rounds ``(samples/s, per CPU s, limit/s, limit per CPU s,
+    main ms per batch)``; with 0 workers also records ``in_process[name]``, which lines with workers
+    (``*_no_ring`` too) are compared with, each as a share of its own rounds' decode limit (the drift)."""
+    if name == "zarr_per_sample":
+        return {}
+    vs_limit = [r[1] / r[3] for r in runs]  # per CPU second, each round against its own limit
+    cpu: dict[str, Any] = {"samples_per_cpu_s": round(float(np.median([r[1] for r in runs])), 1),
+                           "ratio_per_cpu_s_vs_decode_limit": round(float(np.median(vs_limit)), 3),
+                           "ratio_per_cpu_s_vs_decode_limit_rounds": [round(x, 3) for x in vs_limit]}
+    key = name.replace("_no_ring", "")
+    if workers == 0:
+        in_process[name] = float(np.median(vs_limit))
+    elif name != "decode_limit":
+        cpu["main_cpu_ms_per_batch"] = round(float(np.median([r[4] for r in runs])), 2)  # receiving, copying out
+        if key in in_process:
+            cpu["ratio_per_cpu_s_vs_in_process"] = round(float(np.median(vs_limit)) / in_process[key], 3)
+            # the workers' CPU and this process's together: what the whole loader costs per sample
+            every = [batch / (batch / r[1] + r[4] / 1e3) / r[3] for r in runs]
+            cpu["ratio_per_cpu_s_all_processes_vs_in_process"] = round(float(np.median(every)) / in_process[key], 3)
+    return cpu
 
 
 def lerobot_lines(args: argparse.Namespace, source: str, out: Path, streaming: dict[int, tuple[float, float]],

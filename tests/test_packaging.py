@@ -22,6 +22,7 @@ INDIRECT = {
     "protobuf": "mcap_protobuf's decoder builds messages with it",
     "tensorboard": "torch.utils.tensorboard.SummaryWriter needs it",
     "pytest-timeout": "a pytest plugin (addopts --timeout)",
+    "pytest-xdist": "a pytest plugin (addopts -n: the suite on every core)",
     "s3fs": "fsspec loads it for s3:// store URLs",
     "ruff": "the linter .ci/run runs (a command, never imported)",
     "mypy": "the type checker .ci/run runs (a command, never imported)",

@@ -80,6 +80,39 @@ def test_shared_tensors_are_disjoint_aligned_views_of_one_block(specs: dict) -> 
     assert all((t.numpy() == n + 1).all() for n, t in enumerate(out.values()))
 
 
+@pytest.mark.parametrize("slots", [6, 1])
+def test_ring_batches_equal_in_process_ones_and_outlive_their_blocks(store: str, slots: int) -> None:
+    """Workers reuse their ring blocks (6 slots: every block written several times; 1 slot: most
+    batches find it taken and use a fresh block), yet every batch the caller keeps stays what the
+    in-process loader gives for the same frames: it was copied out before its block was released."""
+    import itertools
+
+    reader = StoreReader(store)
+    arrays = load_arrays(reader, sorted(reader.cameras), 10, True, 512, None, np.zeros(4, np.float32),
+                         np.ones(4, np.float32))
+    indices = list(itertools.islice(iter(BatchIndexSampler(reader.num_frames, 4, seed=1)), 30))
+    ring = train_data.BatchRing(2, slots)
+    loader = DataLoader(StoreDataset(arrays, ring=ring), batch_size=None, sampler=indices, num_workers=2,
+                        prefetch_factor=2)
+    seen = []
+
+    def recorded(batches):  # the slots the workers wrote into, before ring_batches takes them off
+        for batch in batches:
+            seen.append(tuple(int(x) for x in batch["slot"]))
+            yield batch
+    kept = list(train_data.ring_batches(recorded(loader), ring))
+    expected = [StoreDataset(arrays)[i] for i in indices]
+    assert len(kept) == len(expected) == 30
+    for got, want in zip(kept, expected, strict=True):
+        assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+    used = [s for s in seen if s[1] >= 0]
+    if slots == 6:
+        assert len(used) == 30 and len(set(used)) < len(used)  # blocks reused, and no batch without one
+    else:
+        assert len(used) < 30 and len(used) >= 2   # taken slots fall back to fresh blocks
+    assert bool(ring.free.all())  # every block released once its batch was copied out
+
+
 def test_sampler_splits_global_batches_and_resumes() -> None:
     one = iter(BatchIndexSampler(48, 8, seed=3))
     two = [iter(BatchIndexSampler(48, 8, seed=3, rank=r, world=2)) for r in range(2)]
@@ -111,6 +144,16 @@ def test_tiny_preset_overfits(store: str, tmp_path: Path) -> None:
     err = (((sampled - demo) / std) ** 2).mean()
     baseline = (((demo - policy.model.action_mean.numpy()) / std) ** 2).mean()   # predicting the mean action
     assert err < 0.5 * baseline, (err, baseline)
+
+
+def test_workers_train_the_same_loss_curve_as_the_main_process(store: str, tmp_path: Path) -> None:
+    """``--workers 2`` (batches made in workers, sent through the reused ring blocks and copied out)
+    trains on exactly the batches ``--workers 0`` makes: the same losses, step for step."""
+    main_process = train(tiny_cfg(store, tmp_path / "w0", 8), progress=False)
+    cfg = tiny_cfg(store, tmp_path / "w2", 8)
+    cfg.data.num_workers = 2
+    workers = train(cfg, progress=False)
+    np.testing.assert_allclose(workers.losses, main_process.losses, rtol=1e-6)
 
 
 def test_resume_continues_the_same_loss_curve(store: str, tmp_path: Path) -> None:

@@ -21,9 +21,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
 import shutil
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -428,11 +429,14 @@ class StoreDataset(Dataset):
 
     ``images`` (B, V, H, W, 3) uint8, ``rays`` (B, V, h, w, 6) float32 (absent for rgb),
     ``lang`` (B, D) float32, ``actions`` (B, horizon, A) float32 z-scored, ``frame`` (B,) int64.
-    Use with :class:`BatchIndexSampler` and ``DataLoader(batch_size=None)``.
+    Use with :class:`BatchIndexSampler` and ``DataLoader(batch_size=None)``. With ``ring`` (a
+    :class:`BatchRing`), a worker's batches also carry ``slot`` and the loader must be read through
+    :func:`ring_batches`, which copies each batch out and releases its block.
     """
 
-    def __init__(self, arrays: StoreArrays) -> None:
+    def __init__(self, arrays: StoreArrays, ring: BatchRing | None = None) -> None:
         self.arrays = arrays
+        self.ring = ring
 
     def __len__(self) -> int:
         return len(self.arrays.task)
@@ -442,7 +446,8 @@ class StoreDataset(Dataset):
         idx = np.asarray(index, dtype=np.int64)
         lang = a.lang[a.task[idx]]
         actions = a.actions[a.windows[idx]]
-        if get_worker_info() is None:
+        worker = get_worker_info()
+        if worker is None:
             batch = {"images": gather_views(a.rgb, idx), "lang": torch.from_numpy(lang),
                      "actions": torch.from_numpy(actions), "frame": torch.from_numpy(idx)}
             if a.rays is not None:
@@ -455,7 +460,14 @@ class StoreDataset(Dataset):
                  "actions": (actions.shape, actions.dtype), "frame": (idx.shape, idx.dtype)}
         if a.rays is not None:
             specs["rays"] = _views_spec(a.rays, len(idx))
-        batch = shared_tensors(specs)
+        if self.ring is None:
+            batch = shared_tensors(specs)
+        else:
+            specs["slot"] = ((2,), np.dtype(np.int64))
+            offsets, total = _block_layout(specs)
+            slot, block = self.ring.take(worker.id, total)
+            batch = _views_of(block, specs, offsets)
+            batch["slot"].numpy()[...] = (worker.id, slot)
         gather_views(a.rgb, idx, out=batch["images"])
         if a.rays is not None:
             gather_views(a.rays, idx, out=batch["rays"])
@@ -464,25 +476,93 @@ class StoreDataset(Dataset):
         return batch
 
 
+class BatchRing:
+    """Shared-memory blocks that a DataLoader's workers reuse for :class:`StoreDataset` batches.
+
+    A worker's batch must be in shared memory to reach the main process without a copy, and a fresh
+    block costs ~5 ms per 4.8 MB batch (``fallocate`` zeroing it, then first-touch page faults): the
+    largest part of what a worker spends beyond the in-process loader. With a ring each worker keeps
+    up to ``slots`` blocks and writes a batch into one the main process has released;
+    :func:`ring_batches` copies each batch out in the main process (~0.5 ms) and releases its block.
+    A worker that finds no block released takes a fresh one, so it never waits. Create the ring
+    before the DataLoader's workers start (it holds the release flags every process shares); give it
+    ``slots`` > the loader's ``prefetch_factor`` x workers so a released block is always there.
+    """
+
+    def __init__(self, workers: int, slots: int) -> None:
+        self.slots = slots
+        # free[w, k] == 1: worker w may write its block k. The worker clears it, the main process sets
+        # it again after copying the batch out; the lock orders those writes against the block's.
+        self.free = torch.ones((max(workers, 1), slots), dtype=torch.uint8).share_memory_()
+        self.lock = multiprocessing.Lock()
+        self.blocks: dict[int, torch.UntypedStorage] = {}  # this worker's blocks, by slot
+
+    def take(self, worker: int, nbytes: int) -> tuple[int, torch.UntypedStorage]:
+        """A released block of at least ``nbytes`` of worker ``worker`` and its slot, or ``(-1, fresh block)``."""
+        flags = self.free[worker].numpy()
+        with self.lock:
+            slot = next((k for k in range(self.slots) if flags[k]), -1)
+            if slot >= 0:
+                flags[slot] = 0
+        if slot < 0:
+            return -1, torch.UntypedStorage._new_shared(nbytes)
+        block = self.blocks.get(slot)
+        if block is None or block.nbytes() < nbytes:
+            block = self.blocks[slot] = torch.UntypedStorage._new_shared(nbytes)
+        return slot, block
+
+    def release(self, worker: int, slot: int) -> None:
+        if slot >= 0:
+            with self.lock:
+                self.free[worker, slot] = 1
+
+
+def ring_batches(batches: Iterable[dict[str, torch.Tensor]],
+                 ring: BatchRing | None) -> Iterator[dict[str, torch.Tensor]]:
+    """The batches of a loader over ``StoreDataset(..., ring=ring)``, each the caller's own memory: a
+    worker's batch is copied out of its ring block (unless ``pin_memory`` copied it already) and the
+    block released. Batches made in this process (0 workers) pass through."""
+    for batch in batches:
+        slot = batch.pop("slot", None)
+        if slot is not None and ring is not None:
+            worker, k = (int(x) for x in slot)
+            if k >= 0:
+                if not slot.is_pinned():
+                    batch = {name: t.clone() if isinstance(t, torch.Tensor) else t for name, t in batch.items()}
+                ring.release(worker, k)
+        yield batch
+
+
 def _views_spec(views: list[Any], n: int) -> tuple[tuple[int, ...], np.dtype]:
     """Shape and dtype of :func:`gather_views` of ``n`` frames of ``views``."""
     return (n, len(views)) + tuple(views[0].shape[1:]), np.dtype(views[0].dtype)
 
 
-def shared_tensors(specs: dict[str, tuple[tuple[int, ...], np.dtype]]) -> dict[str, torch.Tensor]:
-    """Uninitialised tensors ``{name: (shape, dtype)}``, all views of one block of shared memory (each
-    64-byte aligned), as a worker's batch should be: pickling it to the main process sends the block once."""
+def _block_layout(specs: dict[str, tuple[tuple[int, ...], np.dtype]]) -> tuple[list[int], int]:
+    """Byte offsets of ``specs``' tensors in one block (each 64-byte aligned), and the block's size."""
     offsets, total = [], 0
     for shape, dtype in specs.values():
         offsets.append(total)
         total += -(-int(np.prod(shape)) * np.dtype(dtype).itemsize // 64) * 64
-    storage = torch.UntypedStorage._new_shared(max(total, 1))
+    return offsets, max(total, 1)
+
+
+def _views_of(block: torch.UntypedStorage, specs: dict[str, tuple[tuple[int, ...], np.dtype]],
+              offsets: list[int]) -> dict[str, torch.Tensor]:
     out = {}
     for (name, (shape, dtype)), offset in zip(specs.items(), offsets, strict=True):
         tdtype = torch.from_numpy(np.empty(0, dtype)).dtype
         stride = tuple(int(np.prod(shape[i + 1:])) for i in range(len(shape)))  # C order
-        out[name] = torch.empty(0, dtype=tdtype).set_(storage, offset // np.dtype(dtype).itemsize, shape, stride)
+        out[name] = torch.empty(0, dtype=tdtype).set_(block, offset // np.dtype(dtype).itemsize, shape, stride)
     return out
+
+
+def shared_tensors(specs: dict[str, tuple[tuple[int, ...], np.dtype]]) -> dict[str, torch.Tensor]:
+    """Uninitialised tensors ``{name: (shape, dtype)}``, all views of one new block of shared memory
+    (each 64-byte aligned), as a worker's batch should be: pickling it to the main process sends the
+    block once."""
+    offsets, total = _block_layout(specs)
+    return _views_of(torch.UntypedStorage._new_shared(total), specs, offsets)
 
 
 def gather_views(views: list[Any], idx: np.ndarray, shared: bool = False,

@@ -38,12 +38,14 @@ from raydata.train.checkpoint import load_checkpoint, save_checkpoint
 from raydata.train.config import ConfigError, TrainConfig
 from raydata.train.data import (
     BatchIndexSampler,
+    BatchRing,
     StoreDataset,
     anchor_camera,
     color_jitter,
     load_arrays,
     pick_cameras,
     resolve_cache,
+    ring_batches,
 )
 from raydata.train.device import resolve_device
 from raydata.train.diffusion import sample_training_sigmas
@@ -221,7 +223,10 @@ def train(cfg: TrainConfig, resume: bool = False,
         raise ConfigError(f"batch {o.batch_size} / grad_accum {o.grad_accum} is not divisible by {ddp.world} ranks")
     local = micro_global // ddp.world
     data = load_training_data(cfg, reader, model, meta.cameras, out, ddp)
-    dataset = StoreDataset(data)
+    workers, prefetch = cfg.data.num_workers, 4
+    # workers reuse their batches' shared memory (a fresh block per batch costs them ~5 ms at 128x128)
+    ring = BatchRing(workers, prefetch * workers + 2) if workers > 0 else None
+    dataset = StoreDataset(data, ring=ring)
     meta = meta.replace(task_embedding=data.lang)
 
     # -- model, optimiser, EMA ---------------------------------------------------------------------
@@ -232,9 +237,9 @@ def train(cfg: TrainConfig, resume: bool = False,
     sampler = BatchIndexSampler(len(dataset), micro_global, o.seed, ddp.rank, ddp.world, start=step * o.grad_accum)
     steps_per_epoch = max(1, sampler.batches_per_epoch // o.grad_accum)
     total_steps = count_steps(cfg, steps_per_epoch)
-    loader = DataLoader(dataset, batch_size=None, sampler=sampler, num_workers=cfg.data.num_workers,
-                        pin_memory=device.type == "cuda", persistent_workers=cfg.data.num_workers > 0,
-                        prefetch_factor=4 if cfg.data.num_workers > 0 else None)
+    loader = DataLoader(dataset, batch_size=None, sampler=sampler, num_workers=workers,
+                        pin_memory=device.type == "cuda", persistent_workers=workers > 0,
+                        prefetch_factor=prefetch if workers > 0 else None)
     train_model = wrap_model(model, cfg, ddp, device)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16(cfg, device))
 
@@ -247,7 +252,7 @@ def train(cfg: TrainConfig, resume: bool = False,
 
     # -- the loop ----------------------------------------------------------------------------------
     result = TrainResult(out=out, step=step)
-    batches = iter(loader)
+    batches = ring_batches(loader, ring)
     model.train()
     t0, samples = time.perf_counter(), 0
     while step < total_steps:
