@@ -111,6 +111,11 @@ def test_ring_batches_equal_in_process_ones_and_outlive_their_blocks(store: str,
     else:
         assert len(used) < 30 and len(used) >= 2   # taken slots fall back to fresh blocks
     assert bool(ring.free.all())  # every block released once its batch was copied out
+    # a ring made for fewer workers than the loader has: the extra worker's batches take fresh blocks
+    small = train_data.BatchRing(1, slots)
+    loader = DataLoader(StoreDataset(arrays, ring=small), batch_size=None, sampler=indices[:6], num_workers=2)
+    assert all(all(torch.equal(g[k], w[k]) for k in w)
+               for g, w in zip(train_data.ring_batches(loader, small), expected[:6], strict=True))
 
 
 def test_sampler_splits_global_batches_and_resumes() -> None:

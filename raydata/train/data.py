@@ -483,7 +483,7 @@ class BatchRing:
     block costs ~5 ms per 4.8 MB batch (``fallocate`` zeroing it, then first-touch page faults): the
     largest part of what a worker spends beyond the in-process loader. With a ring each worker keeps
     up to ``slots`` blocks and writes a batch into one the main process has released;
-    :func:`ring_batches` copies each batch out in the main process (~0.5 ms) and releases its block.
+    :func:`ring_batches` copies each batch out in the main process (~1.3 ms) and releases its block.
     A worker that finds no block released takes a fresh one, so it never waits. Create the ring
     before the DataLoader's workers start (it holds the release flags every process shares); give it
     ``slots`` > the loader's ``prefetch_factor`` x workers so a released block is always there.
@@ -499,6 +499,8 @@ class BatchRing:
 
     def take(self, worker: int, nbytes: int) -> tuple[int, torch.UntypedStorage]:
         """A released block of at least ``nbytes`` of worker ``worker`` and its slot, or ``(-1, fresh block)``."""
+        if not 0 <= worker < len(self.free):  # a loader with more workers than the ring was made for
+            return -1, torch.UntypedStorage._new_shared(nbytes)
         flags = self.free[worker].numpy()
         with self.lock:
             slot = next((k for k in range(self.slots) if flags[k]), -1)
