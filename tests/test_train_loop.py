@@ -20,7 +20,7 @@ from raydata.cli import main
 from raydata.store import StoreReader
 from raydata.store import format as fmt
 from raydata.train import data as train_data
-from raydata.train.data import BatchIndexSampler, DecodedCache, StoreDataset, gather_views, load_arrays
+from raydata.train.data import BatchIndexSampler, DecodedCache, StoreDataset, load_arrays
 from raydata.train.loop import train
 from raydata.train.rollout import Policy
 from raydata.train.synthetic import HAND_CAMERA
@@ -45,8 +45,6 @@ def test_batches_come_from_the_store(store: str, tmp_path: Path, monkeypatch: py
     np.testing.assert_array_equal(batch["actions"][1, 3:].numpy(),
                                   np.repeat(actions[last : last + 1], 7, 0))  # end padding
     # a DataLoader worker gathers into shared memory: same batch, and no copy on the way to this process
-    shared = gather_views(arrays.rgb, np.array([0, last - 2, 30]), shared=True)
-    assert shared.is_shared() and torch.equal(shared, batch["images"])
     loader = DataLoader(StoreDataset(arrays), batch_size=None, sampler=[[0, last - 2, 30]], num_workers=1)
     from_worker = next(iter(loader))
     assert from_worker.keys() == batch.keys() and all(torch.equal(from_worker[k], batch[k]) for k in batch)
@@ -80,11 +78,27 @@ def test_shared_tensors_are_disjoint_aligned_views_of_one_block(specs: dict) -> 
     assert all((t.numpy() == n + 1).all() for n, t in enumerate(out.values()))
 
 
+def test_a_ring_block_is_reused_only_once_released() -> None:
+    ring = train_data.BatchRing(workers=1, slots=1)
+    slot, block = ring.take(0, 1000)
+    assert slot == 0 and block.nbytes() >= 1000
+    fresh_slot, fresh = ring.take(0, 1000)            # not released: a fresh block, never the ring's
+    assert fresh_slot == -1 and fresh.data_ptr() != block.data_ptr()
+    ring.release(0, slot)
+    again, reused = ring.take(0, 800)
+    assert again == 0 and reused.data_ptr() == block.data_ptr()  # the same memory, no new segment
+    bigger_slot, bigger = ring.take(0, 5000)          # taken again, and too small anyway
+    assert bigger_slot == -1 and bigger.nbytes() >= 5000
+    ring.release(0, again)
+    grown_slot, grown = ring.take(0, 5000)            # released but too small: that slot's block replaced
+    assert grown_slot == 0 and grown.nbytes() >= 5000
+
+
 @pytest.mark.parametrize("slots", [6, 1])
 def test_ring_batches_equal_in_process_ones_and_outlive_their_blocks(store: str, slots: int) -> None:
-    """Workers reuse their ring blocks (6 slots: every block written several times; 1 slot: most
-    batches find it taken and use a fresh block), yet every batch the caller keeps stays what the
-    in-process loader gives for the same frames: it was copied out before its block was released."""
+    """Workers reuse their ring blocks (6 slots: every block written several times; 1 slot: batches
+    that find it taken use a fresh block), yet every batch the caller keeps stays what the in-process
+    loader gives for the same frames: it was copied out before its block was released."""
     import itertools
 
     reader = StoreReader(store)
@@ -105,11 +119,9 @@ def test_ring_batches_equal_in_process_ones_and_outlive_their_blocks(store: str,
     assert len(kept) == len(expected) == 30
     for got, want in zip(kept, expected, strict=True):
         assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
-    used = [s for s in seen if s[1] >= 0]
-    if slots == 6:
-        assert len(used) == 30 and len(set(used)) < len(used)  # blocks reused, and no batch without one
-    else:
-        assert len(used) < 30 and len(used) >= 2   # taken slots fall back to fresh blocks
+    if slots == 6:  # more slots than a worker can have batches in flight (prefetch 2): every batch in
+        # one, 15 batches per worker in 6 blocks, so blocks were rewritten while kept batches lived on
+        assert all(s[1] >= 0 for s in seen) and len(set(seen)) < len(seen)
     assert bool(ring.free.all())  # every block released once its batch was copied out
     # a ring made for fewer workers than the loader has: the extra worker's batches take fresh blocks
     small = train_data.BatchRing(1, slots)

@@ -567,20 +567,17 @@ def shared_tensors(specs: dict[str, tuple[tuple[int, ...], np.dtype]]) -> dict[s
     return _views_of(torch.UntypedStorage._new_shared(total), specs, offsets)
 
 
-def gather_views(views: list[Any], idx: np.ndarray, shared: bool = False,
-                 out: torch.Tensor | None = None) -> torch.Tensor:
+def gather_views(views: list[Any], idx: np.ndarray, out: torch.Tensor | None = None) -> torch.Tensor:
     """``(B, V, ...)`` frames ``idx`` of per-view ``(N, ...)`` arrays, each frame written once.
 
     A per-frame copy into the preallocated output beats ``np.stack([a[idx] for a in views])``
     (a gather into a temporary, then a second copy) by ~2x on memmaps; :class:`StreamedFrames`
-    decode each frame straight into its slot. ``shared=True`` allocates the output in shared
-    memory, as ``default_collate`` does in workers, so sending it to the main process does not copy
-    it again; ``out`` is a caller's tensor of that shape and dtype (see :func:`shared_tensors`).
+    decode each frame straight into its slot. ``out`` is a caller's tensor of that shape and dtype
+    (in a worker, a view of the batch's shared block: see :func:`shared_tensors`).
     """
     shape, dtype_np = _views_spec(views, len(idx))
     if out is None:
-        out = (shared_tensors({"out": (shape, dtype_np)})["out"] if shared
-               else torch.empty(shape, dtype=torch.from_numpy(np.empty(0, dtype_np)).dtype))
+        out = torch.empty(shape, dtype=torch.from_numpy(np.empty(0, dtype_np)).dtype)
     dst = out.numpy()
     for v, src in enumerate(views):
         if hasattr(src, "read_into"):  # StreamedFrames, or raydata.dataset.SegmentedFrames of them
